@@ -1,0 +1,151 @@
+"""Pinhole cameras and rigid poses, with the conventions users know.
+
+* Poses are camera-to-world 4x4 matrices, OpenCV axes (x right, y down, z forward), metres.
+* Intrinsics are ``fx, fy, cx, cy`` in pixels, OpenCV's pixel-centre convention: the centre of the
+  top-left pixel is (0, 0). Resizing an image by ``s`` therefore maps ``u`` to ``(u + 0.5) * s - 0.5``;
+  :meth:`Intrinsics.scaled` applies exactly that, so pooled grids and full images stay consistent
+  (the reference DSM code ignores the half pixel, a known small bias we avoid).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @classmethod
+    def parse(cls, obj, field: str = "intrinsics") -> "Intrinsics":
+        """Validate a ``{"fx","fy","cx","cy"}`` mapping (or a 4-sequence) from a request or a file."""
+        if isinstance(obj, dict):
+            missing = [k for k in ("fx", "fy", "cx", "cy") if k not in obj]
+            if missing:
+                raise InputError(field, f"missing key(s) {', '.join(missing)}; expected fx, fy, cx, cy")
+            values = [obj["fx"], obj["fy"], obj["cx"], obj["cy"]]
+        elif isinstance(obj, (list, tuple)) and len(obj) == 4:
+            values = list(obj)
+        else:
+            raise InputError(field, 'expected a JSON object {"fx":..,"fy":..,"cx":..,"cy":..}')
+        out = []
+        for name, v in zip(("fx", "fy", "cx", "cy"), values):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise InputError(field, f"{name} must be a number, got {v!r}")
+            if not math.isfinite(v):
+                raise InputError(field, f"{name} must be finite, got {v!r}")
+            out.append(float(v))
+        if out[0] <= 0 or out[1] <= 0:
+            raise InputError(field, f"fx and fy must be positive, got fx={out[0]}, fy={out[1]}")
+        return cls(*out)
+
+    def scaled(self, sx: float, sy: float | None = None) -> "Intrinsics":
+        """Intrinsics of the same camera after resizing the image by ``sx`` (and ``sy``)."""
+        sy = sx if sy is None else sy
+        return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5)
+
+    def matrix(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
+
+    def as_dict(self) -> dict:
+        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
+
+
+def parse_pose(obj, field: str = "pose", tol: float = 1e-3) -> np.ndarray:
+    """Validate a camera-to-world 4x4 (nested lists, row-major, metres) and return it as float64.
+
+    Rigid means: finite, last row (0, 0, 0, 1), R orthonormal to ``tol`` and det(R) = +1. A slightly
+    non-orthonormal R (text files with 6 decimals) is re-orthonormalised so stored poses are exact.
+    """
+    try:
+        m = np.asarray(obj, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(field, "expected a 4x4 matrix of numbers (nested lists, row-major)") from None
+    if m.shape != (4, 4):
+        raise InputError(field, f"expected a 4x4 matrix, got shape {list(m.shape)}")
+    if not np.all(np.isfinite(m)):
+        raise InputError(field, "contains NaN or infinite values")
+    if np.abs(m[3] - [0, 0, 0, 1]).max() > tol:
+        raise InputError(field, f"last row must be [0, 0, 0, 1], got {m[3].tolist()}")
+    r = m[:3, :3]
+    err = np.abs(r @ r.T - np.eye(3)).max()
+    if err > tol:
+        raise InputError(field, f"rotation part is not orthonormal (max |R R^T - I| = {err:.3g})")
+    if np.linalg.det(r) < 0:
+        raise InputError(field, "rotation part has determinant -1 (a reflection, not a rotation)")
+    u, _, vt = np.linalg.svd(r)
+    out = m.copy()
+    out[:3, :3] = u @ vt
+    out[3] = [0, 0, 0, 1]
+    return out
+
+
+def invert_pose(t: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    r = t[:3, :3]
+    out[:3, :3] = r.T
+    out[:3, 3] = -r.T @ t[:3, 3]
+    return out
+
+
+def quaternion_wxyz(r: np.ndarray) -> list[float]:
+    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix."""
+    m = np.asarray(r, dtype=np.float64)
+    tr = np.trace(m)
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(max(1.0 + m[i, i] - m[j, j] - m[k, k], 1e-12))
+        q = [0.0] * 4
+        q[0] = (m[k, j] - m[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (m[j, i] + m[i, j]) / s
+        q[1 + k] = (m[k, i] + m[i, k]) / s
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    if q[0] < 0:
+        q = -q
+    return q.tolist()
+
+
+def rotation_from_quaternion_wxyz(q) -> np.ndarray:
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def backproject(depth_m: np.ndarray, k: Intrinsics) -> np.ndarray:
+    """Camera-frame points (H, W, 3) of a depth map in metres; NaN where depth is 0 or not finite."""
+    h, w = depth_m.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    z = depth_m.astype(np.float32)
+    z = np.where(np.isfinite(z) & (z > 0), z, np.nan)
+    return np.stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z], axis=-1)
+
+
+def transform(points: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 rigid transform to (..., 3) points (NaN stays NaN)."""
+    return points @ t[:3, :3].T.astype(points.dtype) + t[:3, 3].astype(points.dtype)
+
+
+def pose_errors(est_c2w: np.ndarray | None, true_c2w: np.ndarray) -> tuple[float, float]:
+    """(camera-centre distance in metres, rotation angle of R_est R_true^T in degrees); inf if no pose."""
+    if est_c2w is None:
+        return math.inf, math.inf
+    dt = float(np.linalg.norm(est_c2w[:3, 3] - true_c2w[:3, 3]))
+    r = est_c2w[:3, :3] @ true_c2w[:3, :3].T
+    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    return dt, float(np.degrees(np.arccos(cos)))

@@ -1,0 +1,78 @@
+"""Coarse-to-fine dense scene-coordinate regression: the correlation stage and the heads, alternating.
+
+One function for every method; a method is a :class:`DenseConfig` (hloc-style named configuration),
+not a separate code path: ``top1`` takes the best-correlated candidate at each level, ``dsm`` lets
+Net_coords regress the coordinate from the whole sorted cost-coordinate volume.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .camera import invert_pose, transform
+from .correlation import TOP_K, CostVolume, SceneView, coarse_volume, fine_volume, upsample
+from .features import Pyramid
+from .heads import Heads
+
+
+@dataclass(frozen=True)
+class DenseConfig:
+    learned: bool = True        # Net_coords (True) or top-1 candidate (False)
+    top_k: int = TOP_K
+    sort: bool = True           # sorted top-K (the paper) or unsorted first-K (ablation)
+    window: int = 7             # d x d window at finer levels
+
+
+@dataclass
+class DenseResult:
+    coords_world: np.ndarray            # (h, w, 3) finest level, world metres
+    confidence: np.ndarray              # (h, w) in [0, 1]
+    support: np.ndarray                 # (h, w) bool: the cell had at least one real candidate
+    volumes: list[CostVolume] = field(default_factory=list)
+    timings_ms: dict = field(default_factory=dict)
+
+
+def _top1_confidence(vol: CostVolume) -> np.ndarray:
+    """Without Net_conf: the margin of the best correlation, a cheap ratio-test-like score."""
+    c = vol.corr
+    return np.clip(c[..., 0], 0, 1) * np.clip(1 - c[..., 1] / np.maximum(c[..., 0], 1e-6) + 0.5, 0, 1)
+
+
+def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Heads | None) -> DenseResult:
+    """Finest-level scene coordinates of every query cell, from the retrieved ``views``."""
+    world_to_ref = invert_pose(views[0].pose)
+    t_corr = t_head = 0.0
+    est = None
+    vols = []
+    for level, query in enumerate(pyr.feats):
+        t0 = time.perf_counter()
+        if level == 0:
+            vol = coarse_volume(query, views, world_to_ref, conf.top_k, conf.sort)
+            prev_up = None
+        else:
+            vol = fine_volume(query, views, world_to_ref, level, est, conf.window, conf.top_k, conf.sort)
+            prev_up = upsample(est)
+        t1 = time.perf_counter()
+        t_corr += t1 - t0
+        n = vol.norm
+        if conf.learned:
+            prev_abs = np.zeros_like(query[..., :3]) if prev_up is None else (prev_up - n.mean) / n.scale
+            pred = heads.coords(vol, query, prev_abs.astype(np.float32))
+        else:
+            pred = vol.coords[..., 0, :]
+        est = (n.mean + n.scale * pred) if prev_up is None else (prev_up + n.rel_scale * pred)
+        est = est.astype(np.float32)
+        t_head += time.perf_counter() - t1
+        vols.append(vol)
+    t1 = time.perf_counter()
+    if conf.learned:
+        confidence = heads.confidence(((est - vol.norm.mean) / vol.norm.scale).astype(np.float32), vol.corr)
+    else:
+        confidence = _top1_confidence(vol)
+    t_head += time.perf_counter() - t1
+    support = vol.valid[..., 0]
+    coords_world = transform(est, invert_pose(world_to_ref))
+    return DenseResult(coords_world, confidence.astype(np.float32), support, vols,
+                       {"correlation": 1e3 * t_corr, "heads": 1e3 * t_head})

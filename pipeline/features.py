@@ -1,0 +1,84 @@
+"""Backbone stage: an image becomes a coarse-to-fine feature pyramid and a global descriptor.
+
+The ONNX backbone (XFeat, see ``model_export/backbone.py``) gives 64-d L2-normalised descriptors at
+1/8 of its fixed 480x640 input. Coarser levels (1/16, 1/32) are made by average-pooling that map and
+re-normalising: on our data pooled 1/8 features matched better at coarse levels than XFeat's own
+deeper blocks (REFERENCE_NOTES), and one network pass serves all levels.
+
+The global descriptor for retrieval is VLAD over the 1/8 descriptors with a fixed 64-word codebook
+(``model_export/vlad.py``): on the kitchen it put a co-visible frame in the top 5 for 88 % of
+queries against 74 % for a mean-pooled descriptor.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .camera import Intrinsics
+
+INPUT_HW = (480, 640)          # the backbone's fixed input (height, width)
+STRIDES = (32, 16, 8)          # pyramid levels, coarse to fine
+FEATURE_DIM = 64
+
+
+@dataclass
+class Pyramid:
+    """Per-level L2-normalised features, coarse to fine: ``feats[l]`` is (h_l, w_l, 64) float32."""
+
+    feats: list[np.ndarray]
+    descriptor: np.ndarray      # (D,) float32, L2-normalised VLAD
+    heatmap: np.ndarray         # (60, 80) XFeat keypoint reliability at 1/8
+    intrinsics: Intrinsics      # of the image at INPUT_HW (after resizing)
+
+
+def to_model_resolution(rgb: np.ndarray, k: Intrinsics) -> tuple[np.ndarray, Intrinsics]:
+    """Resize an RGB image to the backbone's input and scale the intrinsics with it (x and y apart,
+    so any aspect ratio stays a valid pinhole camera)."""
+    h, w = rgb.shape[:2]
+    th, tw = INPUT_HW
+    if (h, w) == (th, tw):
+        return rgb, k
+    interp = cv2.INTER_AREA if w > tw else cv2.INTER_LINEAR
+    return cv2.resize(rgb, (tw, th), interpolation=interp), k.scaled(tw / w, th / h)
+
+
+def l2_normalise(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=axis, keepdims=True), 1e-8)
+
+
+def pool2(x: np.ndarray) -> np.ndarray:
+    """2x2 average pooling of an (h, w, c) map with even h, w."""
+    h, w, c = x.shape
+    return x.reshape(h // 2, 2, w // 2, 2, c).mean(axis=(1, 3))
+
+
+def vlad(desc: np.ndarray, codebook: np.ndarray) -> np.ndarray:
+    """VLAD of (n, d) unit descriptors over a (k, d) codebook: residual sums per word, intra-normalised,
+    signed square root, L2 — the usual recipe that keeps bursty words from dominating."""
+    assign = np.argmax(desc @ codebook.T, axis=1)
+    k, d = codebook.shape
+    out = np.zeros((k, d), np.float32)
+    np.add.at(out, assign, desc - codebook[assign])
+    out = l2_normalise(out, axis=1).reshape(-1)
+    out = np.sign(out) * np.sqrt(np.abs(out))
+    return l2_normalise(out).astype(np.float32)
+
+
+class Backbone:
+    """Runs the ONNX backbone; one instance per process, shared by every request."""
+
+    def __init__(self, session, codebook: np.ndarray):
+        self.session = session
+        self.codebook = codebook.astype(np.float32)
+
+    def __call__(self, rgb: np.ndarray, k: Intrinsics) -> Pyramid:
+        rgb, k = to_model_resolution(rgb, k)
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+        desc, heat = self.session.run(None, {"gray": gray[None, None]})
+        fine = np.ascontiguousarray(desc[0].transpose(1, 2, 0))       # (60, 80, 64)
+        levels = [fine]
+        for _ in STRIDES[:-1]:
+            levels.insert(0, l2_normalise(pool2(levels[0])))
+        return Pyramid(levels, vlad(fine.reshape(-1, FEATURE_DIM), self.codebook), heat[0, 0], k)

@@ -1,0 +1,62 @@
+"""PnP + RANSAC on the finest coordinate map -> camera pose.
+
+Two solvers behind one function: OpenCV's USAC (MAGSAC++ scoring, local optimisation) and poselib's
+LO-RANSAC with a final bundle adjustment. ``benchmark`` measures both; the default is whichever was
+more accurate there (see docs/benchmarks.md).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .camera import Intrinsics, invert_pose
+
+
+@dataclass
+class PnPResult:
+    ok: bool
+    pose_c2w: np.ndarray | None
+    inliers: np.ndarray          # (n,) bool over the input correspondences
+    reason: str = ""
+
+
+def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px: float = 6.0,
+              solver: str = "poselib", max_iterations: int = 2000, min_inliers: int = 12,
+              seed: int = 0) -> PnPResult:
+    """Camera-to-world pose from 2D pixels (OpenCV pixel centres) and their world points (metres)."""
+    n = len(pts2d)
+    none = np.zeros(n, bool)
+    if n < max(min_inliers, 6):
+        return PnPResult(False, None, none, f"only {n} usable correspondences (need {max(min_inliers, 6)})")
+    pts2d = np.ascontiguousarray(pts2d, np.float64)
+    pts3d = np.ascontiguousarray(pts3d, np.float64)
+    if solver == "poselib":
+        import poselib
+
+        camera = {"model": "PINHOLE", "width": int(2 * k.cx + 1), "height": int(2 * k.cy + 1),
+                  "params": [k.fx, k.fy, k.cx, k.cy]}
+        pose, info = poselib.estimate_absolute_pose(
+            pts2d, pts3d, camera,
+            {"max_reproj_error": threshold_px, "max_iterations": max_iterations, "seed": seed}, {})
+        inliers = np.asarray(info["inliers"], bool)
+        w2c = np.eye(4)
+        w2c[:3, :4] = pose.Rt
+    elif solver == "opencv":
+        cv2.setRNGSeed(seed)
+        ok, rvec, tvec, idx = cv2.solvePnPRansac(
+            pts3d, pts2d, k.matrix(), None, iterationsCount=max_iterations,
+            reprojectionError=threshold_px, confidence=0.9999, flags=cv2.USAC_MAGSAC)
+        inliers = np.zeros(n, bool)
+        if not ok or idx is None:
+            return PnPResult(False, None, none, "RANSAC found no pose")
+        inliers[idx.reshape(-1)] = True
+        w2c = np.eye(4)
+        w2c[:3, :3] = cv2.Rodrigues(rvec)[0]
+        w2c[:3, 3] = tvec.reshape(3)
+    else:
+        raise ValueError(f"unknown PnP solver {solver!r}")
+    if inliers.sum() < min_inliers or not np.all(np.isfinite(w2c)):
+        return PnPResult(False, None, inliers, f"only {int(inliers.sum())} inliers (need {min_inliers})")
+    return PnPResult(True, invert_pose(w2c), inliers)
