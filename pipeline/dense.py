@@ -7,7 +7,7 @@ Net_coords regress the coordinate from the whole sorted cost-coordinate volume.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -42,6 +42,8 @@ def _top1_confidence(vol: CostVolume) -> np.ndarray:
 
 def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Heads | None) -> DenseResult:
     """Finest-level scene coordinates of every query cell, from the retrieved ``views``."""
+    # float16 on disk; one conversion of the N views is far cheaper than converting gathered windows
+    views = [replace(v, feats=[np.asarray(f, np.float32) for f in v.feats]) for v in views]
     world_to_ref = invert_pose(views[0].pose)
     t_corr = t_head = 0.0
     est = None

@@ -233,9 +233,10 @@ def reproject_depth(depth_m: np.ndarray, depth_k: Intrinsics, image_k: Intrinsic
     if u.size == 0:
         return out
     z = z[v, u]
-    # Normalised ray coordinates x/z, y/z in the depth camera, then pixels of the image camera.
-    ui = np.rint((u - depth_k.cx) * (image_k.fx / depth_k.fx) + image_k.cx).astype(np.int64)
-    vi = np.rint((v - depth_k.cy) * (image_k.fy / depth_k.fy) + image_k.cy).astype(np.int64)
+    # Normalised ray coordinates x/z, y/z in the depth camera, then the nearest pixel of the image
+    # camera (floor(x + 0.5): halves round up, unlike np.rint's round-half-to-even).
+    ui = np.floor((u - depth_k.cx) * (image_k.fx / depth_k.fx) + image_k.cx + 0.5).astype(np.int64)
+    vi = np.floor((v - depth_k.cy) * (image_k.fy / depth_k.fy) + image_k.cy + 0.5).astype(np.int64)
     inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
     idx, z = vi[inside] * W + ui[inside], z[inside]
     # z-buffer in one sort: key = (pixel index, depth). Positive float32 bit patterns order like the

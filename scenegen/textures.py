@@ -28,28 +28,34 @@ def fbm(rng: np.random.Generator, h: int, w: int, channels: int = 1, base_cells:
         octaves: int = 5, persistence: float = 0.55, texels_per_cell: float | None = None) -> np.ndarray:
     """Fractal value noise in roughly [-1, 1], shape ``(h, w)`` or ``(h, w, channels)`` float32.
 
-    Each octave is a small grid of uniform random values upsampled with bicubic interpolation
-    (cheap in cv2) at twice the previous frequency. ``base_cells`` is the number of cells of the
-    coarsest octave along the longer side, or give ``texels_per_cell`` to fix its size in texels
-    (so noise has the same physical scale on faces of different size).
+    Built like a Laplacian-pyramid synthesis: start from a small grid of uniform random values,
+    repeatedly upsample (bicubic) to twice the resolution and add fresh random values with amplitude
+    times ``persistence``, then upsample once to ``(h, w)``. Only the last resize touches the full
+    texture, so this is cheap. ``base_cells`` is the number of cells of the coarsest octave along the
+    longer side, or give ``texels_per_cell`` to fix its size in texels (so noise has the same
+    physical scale on faces of different size).
     """
     if texels_per_cell is not None:
         base_cells = max(max(h, w) / texels_per_cell, 1.0)
-    out = np.zeros((h, w, channels), np.float32)
-    amp, total = 1.0, 0.0
-    cells = base_cells
-    for _ in range(octaves):
-        gh = max(int(np.ceil(cells * h / max(h, w))) + 2, 3)
-        gw = max(int(np.ceil(cells * w / max(h, w))) + 2, 3)
-        if gh > h or gw > w:  # finer than a texel: stop
-            break
-        grid = rng.random((gh, gw, channels), dtype=np.float32) * 2 - 1
-        up = cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC)
-        out += amp * up.reshape(h, w, channels)
-        total += amp
-        amp *= persistence
+    longer = max(h, w)
+
+    def dims(cells):
+        return (max(int(np.ceil(cells * h / longer)) + 3, 3), max(int(np.ceil(cells * w / longer)) + 3, 3))
+
+    gh, gw = dims(base_cells)
+    acc = rng.random((gh, gw, channels), dtype=np.float32) * 2 - 1
+    amp, total, cells = 1.0, 1.0, base_cells
+    for _ in range(octaves - 1):
         cells *= 2.0
-    out /= max(total, 1e-6) * 0.5  # value noise sums are narrower than [-1, 1]; stretch a bit
+        nh, nw = dims(cells)
+        if nh > h or nw > w:  # finer than a texel: stop
+            break
+        acc = cv2.resize(acc, (nw, nh), interpolation=cv2.INTER_CUBIC).reshape(nh, nw, channels)
+        amp *= persistence
+        acc += amp * (rng.random((nh, nw, channels), dtype=np.float32) * 2 - 1)
+        total += amp
+    acc *= 2.0 / total  # value-noise sums are narrower than [-1, 1]; stretch a bit
+    out = cv2.resize(acc, (w, h), interpolation=cv2.INTER_CUBIC).reshape(h, w, channels)
     return out[..., 0] if channels == 1 else out
 
 
@@ -63,17 +69,23 @@ def warp(img: np.ndarray, rng: np.random.Generator, amount: float, cells: float 
 
 
 def random_colour(rng: np.random.Generator, sat: tuple[float, float] = (0.1, 0.7),
-                  val: tuple[float, float] = (0.3, 0.95)) -> np.ndarray:
-    """An RGB colour in [0, 255] (float) drawn in HSV so saturation/brightness ranges are meaningful."""
-    hsv = np.array([[[rng.uniform(0, 180), rng.uniform(*sat) * 255, rng.uniform(*val) * 255]]], np.float32)
+                  val: tuple[float, float] = (0.3, 0.95), hue: tuple[float, float] = (0, 180)) -> np.ndarray:
+    """An RGB colour in [0, 255] (float) drawn in HSV so saturation/brightness ranges are meaningful.
+
+    ``hue`` is in OpenCV's 0..180 scale (wood is about 8..22).
+    """
+    hsv = np.array([[[rng.uniform(*hue), rng.uniform(*sat) * 255, rng.uniform(*val) * 255]]], np.float32)
     return cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB)[0, 0].astype(np.float32)
 
 
 def _tinted(base: np.ndarray, rng, h, w, strength: float, texels_per_cell: float) -> np.ndarray:
-    """``base`` colour modulated by coloured fbm: ``strength`` is the relative brightness swing."""
-    n = fbm(rng, h, w, 3, texels_per_cell=texels_per_cell, octaves=6)
-    lum = fbm(rng, h, w, 1, texels_per_cell=texels_per_cell * 0.5, octaves=5)[..., None]
-    return base * (1 + strength * (0.35 * n + 0.65 * lum))
+    """``base`` colour modulated by fbm: ``strength`` is the relative brightness swing.
+
+    Mostly luminance noise with a little chroma: real materials vary in brightness more than hue.
+    """
+    lum = fbm(rng, h, w, 1, texels_per_cell=texels_per_cell, octaves=7)[..., None]
+    chroma = fbm(rng, h, w, 3, texels_per_cell=texels_per_cell * 2, octaves=3)
+    return base * (1 + strength * (lum + 0.12 * chroma))
 
 
 # --------------------------------------------------------------------------- overlays (in place, float32 RGB)
@@ -109,7 +121,11 @@ def add_text(img: np.ndarray, rng, n_lines: int, region=None, colour=None) -> No
 
 def add_shapes(img: np.ndarray, rng, n: int, size_range: tuple[float, float], region=None,
                alpha_range=(0.5, 1.0)) -> None:
-    """Scatter random circles, rectangles, lines, polygons (blobs) and rings, semi-transparent."""
+    """Scatter random circles, rectangles, lines, polygons (blobs), rings and scribbles.
+
+    Each shape is drawn on a copy of its own bounding box only and alpha-blended back, so the cost
+    does not grow with the texture size.
+    """
     h, w = img.shape[:2]
     x0, y0, x1, y1 = region if region is not None else (0, 0, w, h)
     if x1 - x0 < 4 or y1 - y0 < 4:
@@ -117,14 +133,21 @@ def add_shapes(img: np.ndarray, rng, n: int, size_range: tuple[float, float], re
     for _ in range(n):
         s = rng.uniform(*size_range)
         cx, cy = rng.uniform(x0, x1), rng.uniform(y0, y1)
-        col = random_colour(rng, (0.0, 1.0), (0.05, 1.0)).tolist()
+        col = random_colour(rng, (0.0, 0.9), (0.05, 1.0)).tolist()
         kind = rng.integers(0, 6)
-        layer = img.copy()
+        alpha = rng.uniform(*alpha_range)
+        r = int(1.2 * s) + 4
+        ys, ye = max(int(cy) - r, 0), min(int(cy) + r, h)
+        xs, xe = max(int(cx) - r, 0), min(int(cx) + r, w)
+        if ye <= ys or xe <= xs:
+            continue
+        crop = img[ys:ye, xs:xe]
+        layer = crop.copy()
+        cx, cy = cx - xs, cy - ys  # crop coordinates
         if kind == 0:
             cv2.circle(layer, (int(cx), int(cy)), max(int(s / 2), 1), col, -1, cv2.LINE_AA)
         elif kind == 1:
-            ang = rng.uniform(0, 180)
-            box = cv2.boxPoints(((cx, cy), (s, s * rng.uniform(0.2, 1.0)), ang))
+            box = cv2.boxPoints(((cx, cy), (s, s * rng.uniform(0.2, 1.0)), rng.uniform(0, 180)))
             cv2.fillConvexPoly(layer, box.astype(np.int32), col, cv2.LINE_AA)
         elif kind == 2:
             a = rng.uniform(0, np.pi)
@@ -144,12 +167,8 @@ def add_shapes(img: np.ndarray, rng, n: int, size_range: tuple[float, float], re
             k = int(rng.integers(3, 8))
             pts = np.stack([cx + np.cumsum(rng.normal(0, s / 3, k)), cy + np.cumsum(rng.normal(0, s / 3, k))], 1)
             cv2.polylines(layer, [pts.astype(np.int32)], False, col, max(int(s * 0.04), 1), cv2.LINE_AA)
-        a = rng.uniform(*alpha_range)
-        # blend only the touched bounding box (cheap on big textures)
-        r = int(s) + 4
-        ys, ye = max(int(cy) - r, 0), min(int(cy) + r, h)
-        xs, xe = max(int(cx) - r, 0), min(int(cx) + r, w)
-        img[ys:ye, xs:xe] = a * layer[ys:ye, xs:xe] + (1 - a) * img[ys:ye, xs:xe]
+        crop *= 1 - alpha
+        crop += alpha * layer
 
 
 def add_stains(img: np.ndarray, rng, amount: float) -> None:
@@ -196,8 +215,7 @@ def plaster(rng, h, w, d):
 
 def planks(rng, h, w, d):
     """Wooden planks along ``u``: per-plank tint, grain from warped rings, dark gaps, staggered ends."""
-    base = random_colour(rng, (0.35, 0.7), (0.35, 0.8))
-    base[0], base[2] = max(base[0], base[2]), min(base[0], base[2])  # keep wood warm
+    base = random_colour(rng, (0.3, 0.7), (0.35, 0.85), hue=(8, 22))
     xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     pw = rng.uniform(0.1, 0.25) * d  # plank width in texels
     row = np.floor(ys / pw).astype(np.int32)
@@ -211,7 +229,7 @@ def planks(rng, h, w, d):
     grain = 0.5 + 0.5 * np.sin((ys + grain_n * 0.4 * d + xs * 0.02) * 2 * np.pi / (0.012 * d + 1.5)
                                + pid.astype(np.float32))
     img = base * (tint[pid] * (0.8 + 0.25 * grain))[..., None]
-    img *= (1 + 0.15 * fbm(rng, h, w, 3, texels_per_cell=0.1 * d))
+    img *= 1 + 0.15 * fbm(rng, h, w, 1, texels_per_cell=0.1 * d)[..., None]
     gap = (np.abs(ys - (row + 0.5) * pw) > pw * 0.5 - 1.2) | (np.abs(((xs + shift[row]) % plank_len)) < 1.5)
     img[gap] *= 0.35
     # knots
@@ -224,30 +242,39 @@ def planks(rng, h, w, d):
 
 
 def tiles(rng, h, w, d):
-    """Tiles with jittered per-tile colour and grout, some tiles patterned; not a clean checkerboard."""
-    size = rng.uniform(0.2, 0.6) * d
-    c1, c2 = random_colour(rng, (0.0, 0.5), (0.4, 0.95)), random_colour(rng, (0.0, 0.6), (0.2, 0.9))
+    """Tiles with jittered size, colour and grout; a few odd or patterned tiles; stains on top.
+
+    Deliberately not a clean checkerboard: per-tile brightness, rare replacement tiles and a noise
+    warp of the whole grid make every tile neighbourhood distinct.
+    """
+    size = rng.uniform(0.15, 0.5) * d
+    c1 = random_colour(rng, (0.0, 0.4), (0.45, 0.95))
+    c2 = random_colour(rng, (0.0, 0.5), (0.25, 0.9)) if rng.random() < 0.5 else c1 * rng.uniform(0.6, 0.9)
+    two_tone = rng.random() < 0.5
     img = np.empty((h, w, 3), np.float32)
-    noise = fbm(rng, h, w, 3, texels_per_cell=0.08 * d, octaves=4)
     nty, ntx = int(np.ceil(h / size)), int(np.ceil(w / size))
+    jit = rng.uniform(0.8, 1.2, (nty, ntx, 1)).astype(np.float32) * rng.uniform(0.95, 1.05, (nty, ntx, 3))
     for ty in range(nty):
         for tx in range(ntx):
             ys, xs = int(ty * size), int(tx * size)
             ye, xe = min(int((ty + 1) * size), h), min(int((tx + 1) * size), w)
-            mix = rng.random()
-            col = (c1 if (tx + ty) % 2 == 0 or mix < 0.15 else c2) * rng.uniform(0.8, 1.15, 3)
-            img[ys:ye, xs:xe] = col
-            if rng.random() < 0.25:
+            odd = rng.random()
+            col = c2 if (two_tone and (tx + ty) % 2) else c1
+            if odd < 0.06:
+                col = random_colour(rng, (0.1, 0.7), (0.2, 0.9))
+            img[ys:ye, xs:xe] = col * jit[ty, tx]
+            if odd > 0.85:
                 add_shapes(img, rng, int(rng.integers(1, 4)), (size * 0.2, size * 0.7), (xs, ys, xe, ye))
-    img *= 1 + 0.12 * noise
+    img *= 1 + 0.12 * fbm(rng, h, w, 1, texels_per_cell=0.1 * d, octaves=5)[..., None]
     grout = random_colour(rng, (0, 0.2), (0.15, 0.6))
     gw = max(1, int(0.006 * d))
     for ty in range(nty + 1):
         cv2.line(img, (0, int(ty * size)), (w, int(ty * size)), grout.tolist(), gw)
     for tx in range(ntx + 1):
         cv2.line(img, (int(tx * size), 0), (int(tx * size), h), grout.tolist(), gw)
-    img = warp(img, rng, 0.004 * d)
-    add_stains(img, rng, 0.15)
+    img = warp(img, rng, 0.01 * d)
+    add_stains(img, rng, 0.2)
+    add_shapes(img, rng, int(h * w / d ** 2 * 4), (0.01 * d, 0.06 * d), alpha_range=(0.2, 0.6))
     return img
 
 
@@ -255,14 +282,14 @@ def marble(rng, h, w, d):
     """Marble/stone: turbulent sine veins (noise-warped) over a tinted base."""
     xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     ang = rng.uniform(0, np.pi)
-    turb = np.abs(fbm(rng, h, w, 1, texels_per_cell=0.4 * d, octaves=6))
-    v = np.sin((xs * np.cos(ang) + ys * np.sin(ang)) / (rng.uniform(0.05, 0.2) * d) + turb * rng.uniform(4, 9))
+    turb = np.abs(fbm(rng, h, w, 1, texels_per_cell=0.8 * d, octaves=6))
+    v = np.sin((xs * np.cos(ang) + ys * np.sin(ang)) / (rng.uniform(0.1, 0.3) * d) + turb * rng.uniform(3, 7))
     veins = np.abs(v) ** rng.uniform(0.2, 0.5)
     base = random_colour(rng, (0.0, 0.4), (0.5, 0.95))
     vein_col = random_colour(rng, (0.0, 0.6), (0.05, 0.5))
     m = (1 - veins)[..., None]
     img = base * (1 - m) + vein_col * m
-    img *= 1 + 0.12 * fbm(rng, h, w, 3, texels_per_cell=0.05 * d, octaves=4)
+    img *= 1 + 0.12 * fbm(rng, h, w, 1, texels_per_cell=0.05 * d, octaves=4)[..., None]
     add_shapes(img, rng, int(h * w / d ** 2 * 10), (0.005 * d, 0.03 * d), alpha_range=(0.3, 0.7))
     return img
 
@@ -279,8 +306,8 @@ def painted(rng, h, w, d):
     """Painted/laminated furniture: tinted noise, scratches, stickers, labels (random shapes + text)."""
     img = _tinted(random_colour(rng, (0.1, 0.8), (0.2, 0.9)), rng, h, w, 0.3, 0.3 * d)
     area = h * w / d ** 2
-    add_shapes(img, rng, int(area * 40) + 3, (0.02 * d, 0.25 * d), alpha_range=(0.3, 0.9))
-    add_text(img, rng, int(area * 10) + 1)
+    add_shapes(img, rng, int(area * 25) + 3, (0.02 * d, 0.2 * d), alpha_range=(0.3, 0.9))
+    add_text(img, rng, int(area * 4) + 1)
     add_stains(img, rng, 0.1)
     return img
 
@@ -288,12 +315,13 @@ def painted(rng, h, w, d):
 def wood(rng, h, w, d):
     """Solid wood: warped ring grain along u, with knots and small marks."""
     xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    base = random_colour(rng, (0.3, 0.75), (0.3, 0.85))
-    base[0], base[2] = max(base[0], base[2]), min(base[0], base[2])
-    n = fbm(rng, h, w, 1, texels_per_cell=0.3 * d, octaves=5)
-    rings = 0.5 + 0.5 * np.sin((ys + n * 0.25 * d) * 2 * np.pi / (rng.uniform(0.01, 0.03) * d + 2))
-    img = base * (0.75 + 0.3 * rings ** 2)[..., None]
-    img *= 1 + 0.15 * fbm(rng, h, w, 3, texels_per_cell=0.06 * d, octaves=4)
+    base = random_colour(rng, (0.3, 0.75), (0.3, 0.85), hue=(8, 22))
+    n = fbm(rng, h, w, 1, texels_per_cell=0.4 * d, octaves=5)
+    ang = rng.uniform(-0.1, 0.1)
+    coord = ys * np.cos(ang) + xs * np.sin(ang) + n * rng.uniform(0.05, 0.15) * d
+    rings = 0.5 + 0.5 * np.sin(coord * 2 * np.pi / (rng.uniform(0.02, 0.05) * d + 3))
+    img = base * (0.7 + 0.4 * rings ** 3)[..., None]
+    img *= 1 + 0.15 * fbm(rng, h, w, 1, texels_per_cell=0.06 * d, octaves=4)[..., None]
     add_shapes(img, rng, int(h * w / d ** 2 * 15) + 2, (0.01 * d, 0.08 * d), alpha_range=(0.2, 0.6))
     add_stains(img, rng, 0.1)
     return img
@@ -309,7 +337,8 @@ def cardboard(rng, h, w, d):
     for _ in range(int(rng.integers(1, 4))):
         lw, lh = int(rng.uniform(0.2, 0.6) * w), int(rng.uniform(0.15, 0.5) * h)
         x0, y0 = int(rng.uniform(0, w - lw)), int(rng.uniform(0, h - lh))
-        img[y0:y0 + lh, x0:x0 + lw] = poster(rng, lh, lw) if rng.random() < 0.5 else 235
+        img[y0:y0 + lh, x0:x0 + lw] = poster(rng, lh, lw) if rng.random() < 0.5 else \
+            _tinted(random_colour(rng, (0, 0.2), (0.8, 1.0)), rng, lh, lw, 0.08, 0.05 * d)
         add_text(img, rng, int(rng.integers(1, 5)), (x0, y0, x0 + lw, y0 + lh))
     add_text(img, rng, int(rng.integers(1, 4)))
     return img
@@ -325,7 +354,7 @@ def books(rng, h, w, d):
         top = int(rng.uniform(0, 0.3) * h)
         img[:top, x:x + bw] *= 0.3
         x += bw
-    img *= 1 + 0.15 * fbm(rng, h, w, 3, texels_per_cell=0.05 * d, octaves=4)
+    img *= 1 + 0.15 * fbm(rng, h, w, 1, texels_per_cell=0.05 * d, octaves=4)[..., None]
     add_text(img, rng, int(w / d * 8) + 2)
     add_shapes(img, rng, int(w * h / d ** 2 * 20) + 2, (0.005 * d, 0.03 * d))
     return img

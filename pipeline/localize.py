@@ -1,0 +1,114 @@
+"""The localization pipeline, one entry point: image + intrinsics + scene -> pose.
+
+retrieval (FAISS over VLAD) -> backbone pyramid -> coarse-to-fine correlation / top-K (numpy)
+-> heads (ONNX) -> PnP + RANSAC. Methods are named configurations of the same stages (hloc style).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scene_store.store import SceneStore
+
+from .camera import Intrinsics
+from .dense import DenseConfig, DenseResult, regress
+from .errors import ConflictError
+from .features import STRIDES
+from .models import Models
+from .pnp import solve_pnp
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    dense: DenseConfig
+    retrieve: int = 5               # N retrieved scene frames
+    pnp_threshold_px: float = 6.0   # at the backbone resolution (480x640)
+    pnp_solver: str = "poselib"
+    min_confidence: float = 0.0     # cells below this confidence are left out of PnP
+    min_inliers: int = 20
+
+
+METHODS: dict[str, MethodConfig] = {
+    "dsm": MethodConfig(DenseConfig(learned=True), min_confidence=0.3),
+    "top1": MethodConfig(DenseConfig(learned=False)),
+}
+
+
+@dataclass
+class LocalizeResult:
+    localized: bool
+    pose_c2w: np.ndarray | None
+    inliers: int
+    confidence: float                       # share of PnP inliers among the cells used
+    retrieved: list[tuple[int, float]]      # (frame id, retrieval similarity)
+    timings_ms: dict
+    reason: str = ""
+    dense: DenseResult | None = None
+    scene_id: str | None = None
+    method: str = "dsm"
+    extra: dict = field(default_factory=dict)
+
+
+def cell_centres(h: int, w: int) -> np.ndarray:
+    """(h, w, 2) pixel coordinates (x, y) of the finest cells' centres at the backbone resolution."""
+    s = STRIDES[-1]
+    u, v = np.meshgrid(np.arange(w) * s + (s - 1) / 2, np.arange(h) * s + (s - 1) / 2)
+    return np.stack([u, v], axis=-1).astype(np.float64)
+
+
+def method_config(method: str, models: Models) -> MethodConfig:
+    if method not in METHODS:
+        raise ConflictError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    conf = METHODS[method]
+    if conf.dense.learned and models.heads is None:
+        raise ConflictError("method 'dsm' needs the trained heads, which this installation lacks; use 'top1'")
+    return conf
+
+
+def localize(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
+             method: str = "dsm", conf: MethodConfig | None = None) -> LocalizeResult:
+    """Localize one RGB image (any size; intrinsics of that image) in ``scene_id``, or, when
+    ``scene_id`` is None, in whichever scene retrieval finds best."""
+    conf = conf or method_config(method, models)
+    timings = {}
+    t0 = time.perf_counter()
+    pyr = models.backbone(rgb, intrinsics)
+    t1 = time.perf_counter()
+    timings["backbone"] = 1e3 * (t1 - t0)
+    if scene_id is None:
+        scene_id, retrieved = _best_scene(store, pyr.descriptor, conf.retrieve)
+    else:
+        retrieved = store.search(scene_id, pyr.descriptor, conf.retrieve)
+    views = store.load_views(scene_id, [fid for fid, _ in retrieved])
+    t2 = time.perf_counter()
+    timings["retrieval"] = 1e3 * (t2 - t1)
+    dense = regress(pyr, views, conf.dense, models.heads)
+    timings.update(dense.timings_ms)
+    t3 = time.perf_counter()
+    h, w = dense.coords_world.shape[:2]
+    use = dense.support & np.isfinite(dense.coords_world[..., 0]) & (dense.confidence >= conf.min_confidence)
+    pix = cell_centres(h, w)[use]
+    pnp = solve_pnp(pix, dense.coords_world[use], pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver,
+                    min_inliers=conf.min_inliers)
+    timings["pnp"] = 1e3 * (time.perf_counter() - t3)
+    timings["total"] = 1e3 * (time.perf_counter() - t0)
+    n_in = int(pnp.inliers.sum())
+    return LocalizeResult(pnp.ok, pnp.pose_c2w, n_in, n_in / max(int(use.sum()), 1), retrieved, timings,
+                          pnp.reason, dense, scene_id, method)
+
+
+def _best_scene(store: SceneStore, descriptor: np.ndarray, n: int) -> tuple[str, list]:
+    """Retrieval over every scene: the scene whose best frames are most similar wins."""
+    best = None
+    for info in store.list_scenes():
+        if info.frames == 0 or info.damaged:
+            continue
+        hits = store.search(info.id, descriptor, n)
+        score = float(np.mean([s for _, s in hits[:3]])) if hits else -1.0
+        if best is None or score > best[0]:
+            best = (score, info.id, hits)
+    if best is None:
+        raise ConflictError("no scene with frames is registered: create a scene and upload frames first")
+    return best[1], best[2]

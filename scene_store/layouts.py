@@ -1,0 +1,475 @@
+"""Reading scene data in the 7-Scenes and TUM RGB-D layouts, from a folder or an uploaded archive.
+
+The reader only *finds* frames and returns their raw bytes and poses; each frame is then validated by
+:func:`pipeline.frames.make_frame`, the same path as an HTTP upload. A frame with a missing piece (no
+depth, no pose, no timestamp match) becomes an entry in :attr:`SceneLayout.errors`, not an exception,
+so one bad frame does not sink a 500-frame import.
+
+Intrinsics found in the data are reported as they are; the *caller* decides precedence: explicit form
+fields > file. Careful with ``camera-intrinsics.txt``: in real 7-Scenes it holds the *depth* camera's
+intrinsics (585, unregistered depth; the RGB camera is 525), while in ICL-NUIM-style exports it is the
+RGB camera's (depth registered). The file cannot tell which, so the caller must.
+
+Archives (:func:`extract_archive`) are untrusted: no absolute paths, no ``..``, no links or devices,
+and the member count and unpacked bytes are capped *while* extracting (zip/tar bombs).
+"""
+from __future__ import annotations
+
+import bisect
+import io
+import math
+import os
+import re
+import shutil
+import stat
+import tarfile
+import zipfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.camera import Intrinsics, rotation_from_quaternion_wxyz
+from pipeline.errors import InputError
+
+DEFAULT_MAX_MEMBERS = 20_000
+"""Members per archive; 7-Scenes' 1000-frame sequence has 3001."""
+DEFAULT_MAX_TOTAL_BYTES = 4 << 30
+"""Unpacked bytes per archive (4 GiB); a 1000-frame 640x480 sequence is about 120 MB."""
+DEFAULT_MAX_DT = 0.02
+"""TUM association tolerance in seconds (the TUM tools use 0.02 s)."""
+
+SEVEN_SCENES_DEPTH_SCALE = 1000.0  # millimetres
+TUM_DEPTH_SCALE = 5000.0  # 1/5 mm
+
+_NOT_A_LAYOUT = ("neither 7-Scenes layout (frame-XXXXXX.color/.depth/.pose) nor TUM layout "
+                 "(rgb.txt, depth.txt, groundtruth.txt) found")
+_SEVEN_SCENES_FILE = re.compile(r"(frame-(\d+))\.(color\.(?:jpg|jpeg|png)|depth\.png|pose\.txt)",
+                                re.IGNORECASE)
+_NUMBER = r"([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)"
+
+
+@dataclass
+class LayoutFrame:
+    """One frame as raw bytes, validated later by make_frame."""
+    name: str
+    image: bytes
+    depth: bytes
+    pose: np.ndarray  # 4x4 camera-to-world, metres (not yet checked for rigidity)
+
+
+@dataclass
+class _FrameRef:
+    name: str
+    image_path: Path
+    depth_path: Path
+    pose: np.ndarray
+
+
+class LazyFrames(Sequence):
+    """The frames of a layout, each read from disk only when indexed, so memory stays at one frame.
+
+    Indexing raises ``InputError("archive", ...)`` if a file vanished or became unreadable since the
+    layout was scanned.
+    """
+
+    def __init__(self, refs: list[_FrameRef]):
+        self._refs = refs
+
+    def __len__(self) -> int:
+        return len(self._refs)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return LazyFrames(self._refs[i])
+        ref = self._refs[i]
+        try:
+            return LayoutFrame(ref.name, ref.image_path.read_bytes(), ref.depth_path.read_bytes(),
+                               ref.pose.copy())
+        except OSError as e:
+            raise InputError("archive", f"{ref.name}: cannot read {e.filename}: {e.strerror}") from None
+
+    @property
+    def names(self) -> list[str]:
+        return [r.name for r in self._refs]
+
+
+@dataclass
+class SceneLayout:
+    kind: str  # "7scenes" or "tum"
+    frames: LazyFrames
+    intrinsics: Intrinsics | None  # as found in the data; see the module docstring for precedence
+    depth_scale: float | None  # depth units per metre: 1000 (7-Scenes), 5000 or DepthMapFactor (TUM)
+    errors: list[tuple[str, str]] = field(default_factory=list)  # (frame name, message)
+
+
+# --------------------------------------------------------------------------------------------------
+# Layout reading
+# --------------------------------------------------------------------------------------------------
+
+def read_layout(folder: Path, max_dt: float = DEFAULT_MAX_DT) -> SceneLayout:
+    """Find the frames of a 7-Scenes or TUM layout in ``folder`` (not recursive).
+
+    7-Scenes is tried first (any ``frame-XXXXXX.*`` file), then TUM. ``max_dt`` (seconds) bounds the
+    TUM timestamp association. Raises ``InputError("archive", ...)`` when neither layout is present
+    or a calibration file is malformed.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError("archive", f"{folder.name or folder}: not a folder")
+    files = {p.name: p for p in folder.iterdir() if p.is_file()}
+    if any(_SEVEN_SCENES_FILE.fullmatch(n) for n in files):
+        return _read_7scenes(folder, files)
+    tum_files = ("rgb.txt", "depth.txt", "groundtruth.txt")
+    present = [n for n in tum_files if n in files]
+    if len(present) == len(tum_files):
+        return _read_tum(folder, files, max_dt)
+    if present:
+        missing = ", ".join(n for n in tum_files if n not in files)
+        raise InputError("archive", f"{_NOT_A_LAYOUT}: TUM layout incomplete, missing {missing}")
+    raise InputError("archive", _NOT_A_LAYOUT)
+
+
+def _numbers(text: str) -> list[float]:
+    return [float(x) for x in text.split()]
+
+
+def _read_7scenes(folder: Path, files: dict[str, Path]) -> SceneLayout:
+    pieces: dict[str, dict[str, Path]] = {}
+    order: dict[str, int] = {}
+    errors: list[tuple[str, str]] = []
+    for fname, path in files.items():
+        m = _SEVEN_SCENES_FILE.fullmatch(fname)
+        if not m:
+            continue
+        name, kind = m.group(1), m.group(3).split(".")[0].lower()
+        order[name] = int(m.group(2))
+        slot = pieces.setdefault(name, {})
+        if kind in slot:
+            slot["duplicate"] = path
+        slot[kind] = path
+    refs = []
+    for name in sorted(pieces, key=lambda n: (order[n], n)):
+        slot = pieces[name]
+        if "duplicate" in slot:
+            errors.append((name, "more than one colour image (e.g. both .color.jpg and .color.png)"))
+            continue
+        missing = [f"{name}.{k}" + {"color": ".jpg/.png", "depth": ".png", "pose": ".txt"}[k]
+                   for k in ("color", "depth", "pose") if k not in slot]
+        if missing:
+            errors.append((name, f"missing {', '.join(missing)}"))
+            continue
+        try:
+            values = _numbers(slot["pose"].read_text(errors="replace"))
+        except ValueError:
+            errors.append((name, f"{slot['pose'].name}: not a 4x4 matrix of numbers"))
+            continue
+        except OSError as e:
+            errors.append((name, f"{slot['pose'].name}: cannot read: {e.strerror}"))
+            continue
+        if len(values) != 16:
+            errors.append((name, f"{slot['pose'].name}: expected 16 numbers (4x4), got {len(values)}"))
+            continue
+        refs.append(_FrameRef(name, slot["color"], slot["depth"], np.array(values).reshape(4, 4)))
+    intrinsics = None
+    if "camera-intrinsics.txt" in files:
+        intrinsics = _read_k_matrix(files["camera-intrinsics.txt"])
+    return SceneLayout("7scenes", LazyFrames(refs), intrinsics, SEVEN_SCENES_DEPTH_SCALE, errors)
+
+
+def _read_k_matrix(path: Path) -> Intrinsics:
+    """A 3x3 pinhole matrix ``[[fx 0 cx] [0 fy cy] [0 0 1]]`` in pixels."""
+    try:
+        k = np.array(_numbers(path.read_text(errors="replace")), dtype=np.float64)
+    except ValueError:
+        raise InputError("archive", f"{path.name}: not a 3x3 matrix of numbers") from None
+    if k.size != 9:
+        raise InputError("archive", f"{path.name}: expected 9 numbers (3x3 matrix), got {k.size}")
+    k = k.reshape(3, 3)
+    if not np.all(np.isfinite(k)) or np.abs(k[2] - [0, 0, 1]).max() > 1e-9 or abs(k[0, 1]) > 1e-9 \
+            or abs(k[1, 0]) > 1e-9:
+        raise InputError("archive", f"{path.name}: not a pinhole matrix [[fx 0 cx] [0 fy cy] [0 0 1]]")
+    return _intrinsics_from(path.name, k[0, 0], k[1, 1], k[0, 2], k[1, 2])
+
+
+def _intrinsics_from(source: str, fx, fy, cx, cy) -> Intrinsics:
+    try:
+        return Intrinsics.parse({"fx": fx, "fy": fy, "cx": cx, "cy": cy})
+    except InputError as e:
+        raise InputError("archive", f"{source}: {e.message}") from None
+
+
+def _inside(folder: Path, rel: str) -> Path | None:
+    """``folder/rel`` if it is a file that stays inside ``folder`` (rgb.txt could say ../../etc)."""
+    root = folder.resolve()
+    p = (root / rel).resolve()
+    return p if p.is_relative_to(root) and p.is_file() else None
+
+
+def _read_list(path: Path, ncols: int, errors: list[tuple[str, str]]) -> list[tuple[float, str, list[str]]]:
+    """(timestamp, timestamp text, other columns) per data line, sorted by time; bad lines -> errors."""
+    rows = []
+    for lineno, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        cols = line.split()
+        try:
+            t = float(cols[0])
+            if len(cols) < ncols or not math.isfinite(t):
+                raise ValueError
+        except ValueError:
+            errors.append((f"{path.name}:{lineno}", f"expected {ncols} columns starting with a timestamp, "
+                                                    f"got {line[:80]!r}"))
+            continue
+        rows.append((t, cols[0], cols[1:]))
+    rows.sort(key=lambda r: r[0])
+    return rows
+
+
+def _nearest(times: list[float], t: float, max_dt: float) -> int | None:
+    i = bisect.bisect_left(times, t)
+    best = min((j for j in (i - 1, i) if 0 <= j < len(times)), key=lambda j: abs(times[j] - t),
+               default=None)
+    return best if best is not None and abs(times[best] - t) <= max_dt else None
+
+
+def _tum_pose(cols: list[str]) -> np.ndarray | None:
+    """``tx ty tz qx qy qz qw`` (camera-to-world, metres) -> 4x4; None if not 7 finite numbers."""
+    try:
+        tx, ty, tz, qx, qy, qz, qw = (float(c) for c in cols[:7])
+    except ValueError:
+        return None
+    q = np.array([qw, qx, qy, qz])  # the file's order is x y z w; camera.py wants w x y z
+    if not np.all(np.isfinite(q)) or not np.all(np.isfinite([tx, ty, tz])) or np.linalg.norm(q) < 1e-6:
+        return None
+    pose = np.eye(4)
+    pose[:3, :3] = rotation_from_quaternion_wxyz(q)
+    pose[:3, 3] = [tx, ty, tz]
+    return pose
+
+
+def _read_tum(folder: Path, files: dict[str, Path], max_dt: float) -> SceneLayout:
+    errors: list[tuple[str, str]] = []
+    rgb = _read_list(files["rgb.txt"], 2, errors)
+    depth = _read_list(files["depth.txt"], 2, errors)
+    gt = _read_list(files["groundtruth.txt"], 8, errors)
+    depth_t, gt_t = [r[0] for r in depth], [r[0] for r in gt]
+    refs = []
+    for t, name, (rel, *_) in rgb:
+        di, gi = _nearest(depth_t, t, max_dt), _nearest(gt_t, t, max_dt)
+        if di is None or gi is None:
+            what = " and ".join(w for w, i in (("depth", di), ("groundtruth pose", gi)) if i is None)
+            errors.append((name, f"no {what} within {max_dt} s of this rgb timestamp"))
+            continue
+        pose = _tum_pose(gt[gi][2])
+        if pose is None:
+            errors.append((name, f"groundtruth line at {gt[gi][1]}: expected tx ty tz qx qy qz qw "
+                                 "(finite, non-zero quaternion)"))
+            continue
+        image_path, depth_path = _inside(folder, rel), _inside(folder, depth[di][2][0])
+        if image_path is None or depth_path is None:
+            bad = rel if image_path is None else depth[di][2][0]
+            errors.append((name, f"{bad}: no such file inside the scene folder"))
+            continue
+        refs.append(_FrameRef(name, image_path, depth_path, pose))
+    intrinsics, depth_scale = _read_tum_yaml(folder)
+    return SceneLayout("tum", LazyFrames(refs), intrinsics, depth_scale, errors)
+
+
+def _read_tum_yaml(folder: Path) -> tuple[Intrinsics | None, float]:
+    """Intrinsics and DepthMapFactor from the first ``*.yaml``/``*.yml`` (sorted) that has Camera.fx.
+
+    ORB-SLAM style files (``Camera.fx: 535.4``, ``Camera1.fx`` in v3); parsed with regexes so we need no
+    YAML library (and OpenCV's ``%YAML:1.0`` header trips PyYAML anyway).
+    """
+    for path in sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in (".yaml", ".yml")):
+        text = path.read_text(errors="replace")
+        values = {}
+        for key in ("fx", "fy", "cx", "cy"):
+            m = re.search(rf"^\s*Camera1?\.{key}\s*:\s*{_NUMBER}\s*(?:#.*)?$", text, re.MULTILINE)
+            if m:
+                values[key] = float(m.group(1))
+        if not values:
+            continue
+        if len(values) < 4:
+            missing = ", ".join(f"Camera.{k}" for k in ("fx", "fy", "cx", "cy") if k not in values)
+            raise InputError("archive", f"{path.name}: missing {missing}")
+        intrinsics = _intrinsics_from(path.name, **values)
+        m = re.search(rf"^\s*DepthMapFactor\s*:\s*{_NUMBER}", text, re.MULTILINE)
+        scale = float(m.group(1)) if m else TUM_DEPTH_SCALE
+        if not (math.isfinite(scale) and scale > 0):
+            raise InputError("archive", f"{path.name}: DepthMapFactor must be positive, got {scale}")
+        return intrinsics, scale
+    return None, TUM_DEPTH_SCALE
+
+
+# --------------------------------------------------------------------------------------------------
+# Archive extraction
+# --------------------------------------------------------------------------------------------------
+
+def extract_archive(data_or_path, dest: Path, max_members: int = DEFAULT_MAX_MEMBERS,
+                    max_total_bytes: int = DEFAULT_MAX_TOTAL_BYTES) -> Path:
+    """Safely unpack a zip or tar (plain, gz, bz2, xz) into the empty folder ``dest``.
+
+    ``data_or_path``: the archive's bytes, a path, or a seekable binary file object. Rejected with
+    ``InputError("archive", ...)``: absolute or ``..`` member paths, symlinks, hardlinks, devices and
+    FIFOs, encrypted zip members, duplicate names, more than ``max_members`` members, more than
+    ``max_total_bytes`` unpacked (counted as bytes are written, so lying headers do not help), and
+    corrupt archives. On error ``dest`` is emptied again. macOS ``__MACOSX/`` and ``.DS_Store`` are
+    skipped. Returns the folder holding the layout: ``dest``, or the single top-level folder (repeatedly,
+    so ``scene/seq-01/`` works).
+    """
+    dest = Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    if any(dest.iterdir()):
+        raise ValueError(f"extract_archive needs an empty destination, {dest} is not")
+    if isinstance(data_or_path, (bytes, bytearray, memoryview)):
+        f, owned = io.BytesIO(data_or_path), True
+    elif isinstance(data_or_path, (str, os.PathLike)):
+        f, owned = open(data_or_path, "rb"), True
+    else:
+        f, owned = data_or_path, False
+    try:
+        head = f.read(4)
+        f.seek(0)
+        if head[:2] == b"PK":
+            _extract_zip(f, dest, max_members, max_total_bytes)
+        else:
+            _extract_tar(f, dest, max_members, max_total_bytes)
+    except InputError:
+        _empty(dest)
+        raise
+    except (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError, ValueError, NotImplementedError,
+            RuntimeError) as e:  # zlib/lzma/bz2 errors are OSError or ValueError subclasses (or EOFError)
+        _empty(dest)
+        raise InputError("archive", f"corrupt or unsupported archive: {e}") from None
+    finally:
+        if owned:
+            f.close()
+    root = dest
+    while True:
+        entries = list(root.iterdir())
+        if not entries:
+            raise InputError("archive", "archive contains no files")
+        if len(entries) == 1 and entries[0].is_dir():
+            root = entries[0]
+        else:
+            return root
+
+
+def _empty(dest: Path) -> None:
+    for p in dest.iterdir():
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+
+
+def _member_parts(name: str) -> list[str] | None:
+    """Path components of a member name, or None for members to skip; InputError if it escapes."""
+    n = name.replace("\\", "/")
+    if "\x00" in n:
+        raise InputError("archive", f"member name {name!r} contains a NUL byte")
+    if n.startswith("/") or re.match(r"[A-Za-z]:", n):
+        raise InputError("archive", f"member {name!r} has an absolute path")
+    parts = [p for p in n.split("/") if p not in ("", ".")]
+    if ".." in parts:
+        raise InputError("archive", f"member {name!r} points outside the archive ('..')")
+    if not parts or parts[0] == "__MACOSX" or parts[-1] == ".DS_Store":
+        return None
+    return parts
+
+
+def _mkdir(dest: Path, parts: list[str]) -> None:
+    try:
+        dest.joinpath(*parts).mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # e.g. a file of that name came first; never echo server paths
+        raise InputError("archive", f"folder {'/'.join(parts)!r} cannot be created: {e.strerror}") from None
+
+
+class _Budget:
+    """Counts members and unpacked bytes across the whole archive."""
+
+    def __init__(self, max_members: int, max_total_bytes: int):
+        self.members_left, self.bytes_left = max_members, max_total_bytes
+        self.max_members, self.max_total_bytes = max_members, max_total_bytes
+
+    def member(self) -> None:
+        self.members_left -= 1
+        if self.members_left < 0:
+            raise InputError("archive", f"more than {self.max_members} members")
+
+    def _too_big(self) -> InputError:
+        return InputError("archive", f"unpacks to more than {self.max_total_bytes} bytes")
+
+    def declare(self, size: int) -> None:
+        if size > self.bytes_left:
+            raise self._too_big()
+
+    def copy(self, src, dest_dir: Path, parts: list[str]) -> None:
+        target = dest_dir.joinpath(*parts)
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            out = open(target, "xb")
+        except FileExistsError:
+            raise InputError("archive", f"member {'/'.join(parts)!r} appears twice, or as a file "
+                                        "and a folder") from None
+        except OSError as e:
+            raise InputError("archive", f"member {'/'.join(parts)!r} cannot be created: {e.strerror}") from None
+        with out:
+            while chunk := src.read(1 << 20):
+                self.bytes_left -= len(chunk)
+                if self.bytes_left < 0:
+                    raise self._too_big()
+                out.write(chunk)
+
+
+def _extract_zip(f, dest: Path, max_members: int, max_total_bytes: int) -> None:
+    budget = _Budget(max_members, max_total_bytes)
+    with zipfile.ZipFile(f) as zf:
+        for info in zf.infolist():
+            budget.member()
+            parts = _member_parts(info.filename)
+            mode = info.external_attr >> 16  # Unix st_mode when made on Unix, else 0
+            if stat.S_ISLNK(mode):
+                raise InputError("archive", f"member {info.filename!r} is a symbolic link; links are not allowed")
+            if parts is None:
+                continue
+            if info.is_dir():
+                _mkdir(dest, parts)
+                continue
+            if stat.S_IFMT(mode) not in (0, stat.S_IFREG):
+                raise InputError("archive", f"member {info.filename!r} is not a regular file")
+            if info.flag_bits & 0x1:
+                raise InputError("archive", f"member {info.filename!r} is encrypted")
+            budget.declare(info.file_size)
+            with zf.open(info) as src:
+                budget.copy(src, dest, parts)
+
+
+def _extract_tar(f, dest: Path, max_members: int, max_total_bytes: int) -> None:
+    budget = _Budget(max_members, max_total_bytes)
+    try:
+        tf = tarfile.open(fileobj=f, mode="r:*")
+    except tarfile.ReadError:
+        raise InputError("archive", "not a zip or tar archive (.zip, .tar, .tar.gz, .tar.bz2, .tar.xz)") from None
+    with tf:
+        for m in tf:  # one header at a time: the member limit also bounds header parsing
+            budget.member()
+            parts = _member_parts(m.name)
+            if m.issym() or m.islnk():
+                kind = "symbolic link" if m.issym() else "hard link"
+                raise InputError("archive", f"member {m.name!r} is a {kind}; links are not allowed")
+            if not (m.isdir() or m.isfile()):
+                raise InputError("archive", f"member {m.name!r} is a device, FIFO or other special file")
+            if parts is None:
+                continue
+            if m.isdir():
+                _mkdir(dest, parts)
+                continue
+            budget.declare(m.size)
+            src = tf.extractfile(m)
+            with src:
+                budget.copy(src, dest, parts)

@@ -1,0 +1,392 @@
+"""The scene store on disk: SQLite for metadata, memory-mappable ``.npy`` files for frame arrays,
+a persisted FAISS index per scene.
+
+Layout under the data dir::
+
+    dsmloc.sqlite                 scenes, frames, jobs (WAL mode: many readers, one writer)
+    scenes/<scene>/frames/<uid>/  feats.npy (float16, all levels stacked) and xyz.npy (float32)
+    scenes/<scene>/index.faiss    retrieval index (frame ids inside)
+
+Crash safety, by construction rather than by recovery code:
+* a frame's files are written into a hidden temp folder, fsynced and renamed into place; only then
+  is its row inserted, in one transaction. A frame exists iff its row exists, so a kill at any point
+  leaves either the whole frame or none of it; unreferenced folders are swept on start.
+* the FAISS index is derived data: written atomically, checked against the database (the ids inside
+  it) when loaded, rebuilt from the descriptors kept in SQLite if they disagree.
+* scenes are independent: a scene whose files are damaged is reported as such and refuses to
+  localize, the others keep serving.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import sqlite3
+import threading
+import time
+import uuid
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.camera import Intrinsics
+from pipeline.correlation import SceneView
+from pipeline.errors import ConflictError, DamagedSceneError, InputError, NotFoundError
+
+from .index import build_index, index_ids, load_index, save_index, search
+
+_ID = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS scenes (
+    id TEXT PRIMARY KEY, name TEXT NOT NULL, created_at REAL NOT NULL,
+    version INTEGER NOT NULL DEFAULT 0);
+CREATE TABLE IF NOT EXISTS frames (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    scene_id TEXT NOT NULL REFERENCES scenes(id) ON DELETE CASCADE,
+    uid TEXT NOT NULL, name TEXT, created_at REAL NOT NULL,
+    pose TEXT NOT NULL, intrinsics TEXT NOT NULL, shapes TEXT NOT NULL,
+    width INTEGER NOT NULL, height INTEGER NOT NULL, descriptor BLOB NOT NULL);
+CREATE INDEX IF NOT EXISTS frames_scene ON frames(scene_id);
+CREATE TABLE IF NOT EXISTS jobs (
+    id TEXT PRIMARY KEY, scene_id TEXT NOT NULL, status TEXT NOT NULL, done INTEGER NOT NULL,
+    total INTEGER NOT NULL, frame_ids TEXT NOT NULL, errors TEXT NOT NULL,
+    created_at REAL NOT NULL, updated_at REAL NOT NULL);
+"""
+
+
+@dataclass
+class SceneInfo:
+    id: str
+    name: str
+    created_at: float
+    frames: int
+    damaged: str | None = None   # why the scene cannot serve, if it cannot
+
+
+@dataclass
+class FrameInfo:
+    id: int
+    scene_id: str
+    name: str | None
+    created_at: float
+    pose: list
+    intrinsics: dict             # at the backbone resolution
+    width: int                   # of the uploaded image
+    height: int
+
+
+@dataclass
+class FrameRecord:
+    """What registration computed for one frame, ready to persist."""
+
+    feats: list[np.ndarray]      # per level (h, w, C), any float dtype; stored as float16
+    xyz: list[np.ndarray]        # per level (h, w, 3) float32 world, NaN = unknown
+    descriptor: np.ndarray       # (D,) float32
+    pose: np.ndarray             # (4, 4) camera-to-world
+    intrinsics: Intrinsics       # at the backbone resolution
+    width: int
+    height: int
+    name: str | None = None
+
+
+@dataclass
+class JobInfo:
+    id: str
+    scene_id: str
+    status: str                  # queued | running | done | failed | interrupted
+    done: int
+    total: int
+    frame_ids: list
+    errors: list                 # [{"frame": name, "error": message}]
+    created_at: float
+    updated_at: float
+
+
+def _fsync_write(path: Path, array: np.ndarray) -> None:
+    with open(path, "wb") as f:
+        np.save(f, array)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def check_id(value: str, what: str = "scene id") -> str:
+    if not isinstance(value, str) or not _ID.match(value):
+        raise NotFoundError(f"unknown {what} {value!r}")
+    return value
+
+
+class SceneStore:
+    def __init__(self, root: Path | str, index_spec: str = "Flat"):
+        self.root = Path(root)
+        self.index_spec = index_spec
+        (self.root / "scenes").mkdir(parents=True, exist_ok=True)
+        self.db_path = self.root / "dsmloc.sqlite"
+        self._indexes: dict[str, tuple[int, object]] = {}
+        self._lock = threading.Lock()
+        with self._db() as db:
+            db.executescript(_SCHEMA)
+        self.sweep()
+
+    # -- plumbing ---------------------------------------------------------------------------
+    @contextmanager
+    def _db(self):
+        db = sqlite3.connect(self.db_path, timeout=30, isolation_level=None)
+        try:
+            db.execute("PRAGMA journal_mode=WAL")
+            db.execute("PRAGMA foreign_keys=ON")
+            db.execute("PRAGMA synchronous=FULL")
+            db.row_factory = sqlite3.Row
+            yield db
+        finally:
+            db.close()
+
+    @contextmanager
+    def _tx(self):
+        with self._db() as db:
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                yield db
+                db.execute("COMMIT")
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
+
+    def scene_dir(self, scene_id: str) -> Path:
+        return self.root / "scenes" / check_id(scene_id)
+
+    def sweep(self) -> None:
+        """Remove what a crash may have left: temp folders, frame folders without a row, and the
+        folders of deleted scenes. Jobs that were running are marked interrupted."""
+        with self._db() as db:
+            known = {r["id"] for r in db.execute("SELECT id FROM scenes")}
+            uids = {(r["scene_id"], r["uid"]) for r in db.execute("SELECT scene_id, uid FROM frames")}
+            db.execute("UPDATE jobs SET status='interrupted', updated_at=? WHERE status IN ('queued','running')",
+                       (time.time(),))
+        for sdir in (self.root / "scenes").iterdir():
+            if sdir.name not in known:
+                shutil.rmtree(sdir, ignore_errors=True)
+                continue
+            fdir = sdir / "frames"
+            for f in fdir.iterdir() if fdir.exists() else []:
+                if (sdir.name, f.name) not in uids:
+                    shutil.rmtree(f, ignore_errors=True)
+            for tmp in sdir.glob(".*.tmp"):
+                tmp.unlink(missing_ok=True)
+
+    # -- scenes -----------------------------------------------------------------------------
+    def create_scene(self, name: str) -> SceneInfo:
+        if not isinstance(name, str) or not name.strip() or len(name) > 200:
+            raise InputError("name", "must be a non-empty string of at most 200 characters")
+        scene_id = uuid.uuid4().hex[:12]
+        now = time.time()
+        with self._tx() as db:
+            db.execute("INSERT INTO scenes (id, name, created_at) VALUES (?, ?, ?)", (scene_id, name.strip(), now))
+        (self.scene_dir(scene_id) / "frames").mkdir(parents=True, exist_ok=True)
+        return SceneInfo(scene_id, name.strip(), now, 0)
+
+    def _scene_info(self, row) -> SceneInfo:
+        return SceneInfo(row["id"], row["name"], row["created_at"], row["n"], self.damage(row["id"]))
+
+    def list_scenes(self) -> list[SceneInfo]:
+        with self._db() as db:
+            rows = db.execute("SELECT s.*, (SELECT COUNT(*) FROM frames f WHERE f.scene_id = s.id) AS n "
+                              "FROM scenes s ORDER BY created_at").fetchall()
+        return [self._scene_info(r) for r in rows]
+
+    def get_scene(self, scene_id: str) -> SceneInfo:
+        check_id(scene_id)
+        with self._db() as db:
+            row = db.execute("SELECT s.*, (SELECT COUNT(*) FROM frames f WHERE f.scene_id = s.id) AS n "
+                             "FROM scenes s WHERE id = ?", (scene_id,)).fetchone()
+        if row is None:
+            raise NotFoundError(f"unknown scene id {scene_id!r}")
+        return self._scene_info(row)
+
+    def delete_scene(self, scene_id: str) -> None:
+        self.get_scene(scene_id)
+        with self._tx() as db:
+            db.execute("DELETE FROM frames WHERE scene_id = ?", (scene_id,))
+            db.execute("DELETE FROM jobs WHERE scene_id = ?", (scene_id,))
+            db.execute("DELETE FROM scenes WHERE id = ?", (scene_id,))
+        self._indexes.pop(scene_id, None)
+        shutil.rmtree(self.scene_dir(scene_id), ignore_errors=True)
+
+    def damage(self, scene_id: str) -> str | None:
+        """Cheap integrity check (files present, sizes plausible); None when the scene is healthy."""
+        sdir = self.scene_dir(scene_id)
+        with self._db() as db:
+            rows = db.execute("SELECT id, uid FROM frames WHERE scene_id = ?", (scene_id,)).fetchall()
+        for r in rows:
+            for name in ("feats.npy", "xyz.npy"):
+                p = sdir / "frames" / r["uid"] / name
+                if not p.is_file() or p.stat().st_size < 128:
+                    return f"frame {r['id']}: {name} is missing or truncated"
+        return None
+
+    # -- frames -----------------------------------------------------------------------------
+    def add_frame(self, scene_id: str, rec: FrameRecord) -> int:
+        self.get_scene(scene_id)
+        uid = uuid.uuid4().hex
+        fdir = self.scene_dir(scene_id) / "frames"
+        fdir.mkdir(parents=True, exist_ok=True)
+        tmp = fdir / f".{uid}.tmp"
+        tmp.mkdir()
+        try:
+            shapes = [list(f.shape) for f in rec.feats]
+            _fsync_write(tmp / "feats.npy", np.concatenate([f.reshape(-1, f.shape[-1]) for f in rec.feats]).astype(np.float16))
+            _fsync_write(tmp / "xyz.npy", np.concatenate([x.reshape(-1, 3) for x in rec.xyz]).astype(np.float32))
+            os.replace(tmp, fdir / uid)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        try:
+            with self._tx() as db:
+                if db.execute("SELECT 1 FROM scenes WHERE id = ?", (scene_id,)).fetchone() is None:
+                    raise NotFoundError(f"unknown scene id {scene_id!r}")  # deleted meanwhile
+                cur = db.execute(
+                    "INSERT INTO frames (scene_id, uid, name, created_at, pose, intrinsics, shapes, width, height,"
+                    " descriptor) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (scene_id, uid, rec.name, time.time(), json.dumps(rec.pose.tolist()),
+                     json.dumps(rec.intrinsics.as_dict()), json.dumps(shapes), rec.width, rec.height,
+                     np.ascontiguousarray(rec.descriptor, np.float32).tobytes()))
+                frame_id = int(cur.lastrowid)
+                db.execute("UPDATE scenes SET version = version + 1 WHERE id = ?", (scene_id,))
+        except BaseException:
+            shutil.rmtree(fdir / uid, ignore_errors=True)
+            raise
+        self._refresh_index(scene_id)
+        return frame_id
+
+    def delete_frame(self, scene_id: str, frame_id: int) -> None:
+        info = self.get_frame(scene_id, frame_id)
+        with self._tx() as db:
+            uid = db.execute("SELECT uid FROM frames WHERE id = ?", (info.id,)).fetchone()["uid"]
+            db.execute("DELETE FROM frames WHERE id = ?", (info.id,))
+            db.execute("UPDATE scenes SET version = version + 1 WHERE id = ?", (scene_id,))
+        shutil.rmtree(self.scene_dir(scene_id) / "frames" / uid, ignore_errors=True)
+        self._refresh_index(scene_id)
+
+    def _frame_info(self, r) -> FrameInfo:
+        return FrameInfo(r["id"], r["scene_id"], r["name"], r["created_at"], json.loads(r["pose"]),
+                         json.loads(r["intrinsics"]), r["width"], r["height"])
+
+    def list_frames(self, scene_id: str) -> list[FrameInfo]:
+        self.get_scene(scene_id)
+        with self._db() as db:
+            rows = db.execute("SELECT * FROM frames WHERE scene_id = ? ORDER BY id", (scene_id,)).fetchall()
+        return [self._frame_info(r) for r in rows]
+
+    def get_frame(self, scene_id: str, frame_id: int) -> FrameInfo:
+        self.get_scene(scene_id)
+        with self._db() as db:
+            r = db.execute("SELECT * FROM frames WHERE scene_id = ? AND id = ?", (scene_id, int(frame_id))).fetchone()
+        if r is None:
+            raise NotFoundError(f"unknown frame id {frame_id} in scene {scene_id!r}")
+        return self._frame_info(r)
+
+    def load_views(self, scene_id: str, frame_ids: list[int]) -> list[SceneView]:
+        """The retrieved frames' arrays, memory-mapped (features stay float16 on disk)."""
+        with self._db() as db:
+            rows = {r["id"]: r for r in db.execute(
+                f"SELECT * FROM frames WHERE scene_id = ? AND id IN ({','.join('?' * len(frame_ids))})",
+                (scene_id, *map(int, frame_ids)))}
+        views = []
+        for fid in frame_ids:
+            r = rows.get(fid)
+            if r is None:
+                raise DamagedSceneError(f"scene {scene_id}: index names frame {fid} that is not stored")
+            fdir = self.scene_dir(scene_id) / "frames" / r["uid"]
+            try:
+                feats = np.load(fdir / "feats.npy", mmap_mode="r")
+                xyz = np.load(fdir / "xyz.npy", mmap_mode="r")
+                shapes = json.loads(r["shapes"])
+                f_levels, x_levels, o = [], [], 0
+                for h, w, c in shapes:
+                    f_levels.append(feats[o:o + h * w].reshape(h, w, c))
+                    x_levels.append(np.asarray(xyz[o:o + h * w]).reshape(h, w, 3))
+                    o += h * w
+                if o != len(feats) or o != len(xyz):
+                    raise ValueError("array sizes do not match the frame's shapes")
+            except (OSError, ValueError) as e:
+                raise DamagedSceneError(f"scene {scene_id}: frame {fid} is unreadable ({e})") from e
+            views.append(SceneView(f_levels, x_levels, np.array(json.loads(r["pose"])),
+                                   Intrinsics(**json.loads(r["intrinsics"])), fid))
+        return views
+
+    # -- retrieval --------------------------------------------------------------------------
+    def _descriptors(self, scene_id: str):
+        with self._db() as db:
+            rows = db.execute("SELECT id, descriptor FROM frames WHERE scene_id = ? ORDER BY id", (scene_id,)).fetchall()
+            version = db.execute("SELECT version FROM scenes WHERE id = ?", (scene_id,)).fetchone()
+        ids = np.array([r["id"] for r in rows], np.int64)
+        desc = np.stack([np.frombuffer(r["descriptor"], np.float32) for r in rows]) if rows else None
+        return ids, desc, (version["version"] if version else -1)
+
+    def _refresh_index(self, scene_id: str):
+        """Rebuild and persist the scene's index from SQLite (the source of truth)."""
+        with self._lock:
+            ids, desc, version = self._descriptors(scene_id)
+            path = self.scene_dir(scene_id) / "index.faiss"
+            if desc is None:
+                path.unlink(missing_ok=True)
+                self._indexes.pop(scene_id, None)
+                return None
+            index = build_index(desc, ids, self.index_spec)
+            save_index(index, path)
+            self._indexes[scene_id] = (version, index)
+            return index
+
+    def index(self, scene_id: str):
+        """The scene's index: cached per process, reloaded when another writer changed the scene,
+        rebuilt when the persisted file is missing, unreadable or disagrees with the database."""
+        with self._db() as db:
+            row = db.execute("SELECT version FROM scenes WHERE id = ?", (scene_id,)).fetchone()
+        if row is None:
+            raise NotFoundError(f"unknown scene id {scene_id!r}")
+        cached = self._indexes.get(scene_id)
+        if cached and cached[0] == row["version"]:
+            return cached[1]
+        path = self.scene_dir(scene_id) / "index.faiss"
+        ids, _, version = self._descriptors(scene_id)
+        try:
+            index = load_index(path)
+            if not np.array_equal(np.sort(index_ids(index)), ids):
+                raise ValueError("index and database disagree")
+        except Exception:
+            return self._refresh_index(scene_id)
+        self._indexes[scene_id] = (version, index)
+        return index
+
+    def search(self, scene_id: str, descriptor: np.ndarray, n: int) -> list[tuple[int, float]]:
+        index = self.index(scene_id)
+        if index is None:
+            raise ConflictError(f"scene {scene_id!r} has no frames yet: register frames before localizing")
+        return search(index, descriptor, n)
+
+    # -- import jobs ------------------------------------------------------------------------
+    def create_job(self, scene_id: str, total: int) -> JobInfo:
+        self.get_scene(scene_id)
+        now = time.time()
+        job = JobInfo(uuid.uuid4().hex[:16], scene_id, "queued", 0, total, [], [], now, now)
+        with self._tx() as db:
+            db.execute("INSERT INTO jobs VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                       (job.id, scene_id, job.status, 0, total, "[]", "[]", now, now))
+        return job
+
+    def update_job(self, job: JobInfo) -> None:
+        job.updated_at = time.time()
+        with self._tx() as db:
+            db.execute("UPDATE jobs SET status=?, done=?, total=?, frame_ids=?, errors=?, updated_at=? WHERE id=?",
+                       (job.status, job.done, job.total, json.dumps(job.frame_ids), json.dumps(job.errors),
+                        job.updated_at, job.id))
+
+    def get_job(self, job_id: str) -> JobInfo:
+        with self._db() as db:
+            r = db.execute("SELECT * FROM jobs WHERE id = ?", (str(job_id),)).fetchone()
+        if r is None:
+            raise NotFoundError(f"unknown job id {job_id!r}")
+        return JobInfo(r["id"], r["scene_id"], r["status"], r["done"], r["total"], json.loads(r["frame_ids"]),
+                       json.loads(r["errors"]), r["created_at"], r["updated_at"])
