@@ -76,16 +76,29 @@ def normaliser(views: list[SceneView], level: int, world_to_ref: np.ndarray) -> 
     return Normaliser(mean.astype(np.float32), std, std / 2 ** level)
 
 
-def _pixel_keys(pts_ref: np.ndarray, k: Intrinsics) -> np.ndarray:
-    """Integer key of the rounded reference-camera pixel of each point; unique negative keys for
+def _transform_elementwise(pts, t: np.ndarray) -> list:
+    x, y, z = (pts[..., i].astype(np.float64) for i in range(3))
+    return [t[i, 0] * x + t[i, 1] * y + t[i, 2] * z + t[i, 3] for i in range(3)]
+
+
+def _project_elementwise(pts, t: np.ndarray, k: Intrinsics):
+    """Pixel (u, v) of world points in the camera with world-to-camera ``t``, in float64 with one
+    elementwise operation at a time: bit-identical in numpy and torch, so both implementations round
+    a point at a pixel border the same way (a matrix product may sum in another order)."""
+    c = _transform_elementwise(pts, t)
+    ok = np.isfinite(c[2]) & (c[2] > 1e-6)
+    zs = np.where(ok, c[2], 1.0)
+    u = k.fx * np.where(ok, c[0], 0.0) / zs + k.cx
+    v = k.fy * np.where(ok, c[1], 0.0) / zs + k.cy
+    return u, v, ok
+
+
+def _pixel_keys(pts_world: np.ndarray, world_to_ref: np.ndarray, k: Intrinsics) -> np.ndarray:
+    """Integer key of the rounded reference-camera pixel of each world point; unique negative keys for
     points that cannot be projected, so they are never merged."""
-    z = pts_ref[..., 2]
-    ok = np.isfinite(z) & (z > 1e-6)
-    zs = np.where(ok, z, 1.0)
-    x = np.where(ok, pts_ref[..., 0], 0.0)
-    y = np.where(ok, pts_ref[..., 1], 0.0)
-    u = np.clip(np.rint(k.fx * x / zs + k.cx), -1e6, 1e6).astype(np.int64)
-    v = np.clip(np.rint(k.fy * y / zs + k.cy), -1e6, 1e6).astype(np.int64)
+    u, v, ok = _project_elementwise(pts_world, world_to_ref, k)
+    u = np.clip(np.rint(u), -1e6, 1e6).astype(np.int64)
+    v = np.clip(np.rint(v), -1e6, 1e6).astype(np.int64)
     keys = (v + 2_000_000) * 4_000_001 + (u + 2_000_000)
     return np.where(ok, keys, -1 - np.arange(keys.size).reshape(keys.shape))
 
@@ -132,10 +145,10 @@ def coarse_volume(query: np.ndarray, views: list[SceneView], world_to_ref: np.nd
     feats = np.concatenate([v.feats[0].reshape(-1, c) for v in views]).astype(np.float32)
     xyz = np.concatenate([v.xyz[0].reshape(-1, 3) for v in views])
     ok = np.isfinite(xyz[:, 0])
+    keys = _pixel_keys(xyz[ok], world_to_ref, level_intrinsics(views[0].intrinsics, 0))
     feats, xyz = feats[ok], transform(xyz[ok], world_to_ref)
     norm = normaliser(views, 0, world_to_ref)
     corr = query.reshape(-1, c) @ feats.T if len(feats) else np.zeros((h * w, 0), np.float32)
-    keys = _pixel_keys(xyz, level_intrinsics(views[0].intrinsics, 0))
     sel, valid = select_top_k(corr, keys, k, sort)
     if len(feats) < k:
         sel = np.minimum(sel, max(len(feats) - 1, 0))
@@ -162,18 +175,12 @@ def fine_volume(query: np.ndarray, views: list[SceneView], world_to_ref: np.ndar
     r = window // 2
     dy, dx = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
     dy, dx = dy.reshape(-1), dx.reshape(-1)
-    ref_to_world = invert_pose(world_to_ref)
-    prev_world = transform(prev_ref.reshape(-1, 3).astype(np.float64), ref_to_world)
+    prev_world = np.stack(_transform_elementwise(prev_ref.reshape(-1, 3), invert_pose(world_to_ref)), -1)
     flat_idx, ok_all = [], []
     hs, ws = views[0].xyz[level].shape[:2]
     for n, v in enumerate(views):
-        kv = level_intrinsics(v.intrinsics, level)
-        cam = transform(prev_world, invert_pose(v.pose))
-        z = cam[:, 2]
-        front = z > 1e-6
-        zs = np.where(front, z, 1.0)
-        cu = np.rint(kv.fx * cam[:, 0] / zs + kv.cx)
-        cv = np.rint(kv.fy * cam[:, 1] / zs + kv.cy)
+        u, v_, front = _project_elementwise(prev_world, invert_pose(v.pose), level_intrinsics(v.intrinsics, level))
+        cu, cv = np.rint(u), np.rint(v_)
         cu = np.clip(np.nan_to_num(cu, nan=-10 * ws), -10 * ws, 10 * ws).astype(np.int64)
         cv = np.clip(np.nan_to_num(cv, nan=-10 * hs), -10 * hs, 10 * hs).astype(np.int64)
         iy, ix = cv[:, None] + dy, cu[:, None] + dx                    # (P', d^2)
@@ -191,7 +198,7 @@ def fine_volume(query: np.ndarray, views: list[SceneView], world_to_ref: np.ndar
     children = query.reshape(ph, 2, pw, 2, c).transpose(0, 2, 1, 3, 4).reshape(ph * pw, 4, c)
     corr = np.matmul(children, gf.transpose(0, 2, 1))                  # (P', 4, M)
     corr = np.where(exists[:, None, :], corr, -np.inf).reshape(ph * pw * 4, -1)
-    keys = _pixel_keys(gx_ref, level_intrinsics(views[0].intrinsics, level))
+    keys = _pixel_keys(gx, world_to_ref, level_intrinsics(views[0].intrinsics, level))
     keys = np.where(exists, keys, -1 - np.arange(keys.size).reshape(keys.shape))
     keys = np.repeat(keys, 4, axis=0)
     sel, valid = select_top_k(corr, keys, k, sort)

@@ -224,15 +224,23 @@ def reproject_depth(depth_m: np.ndarray, depth_k: Intrinsics, image_k: Intrinsic
     a point's depth along the optical axis is the same in both cameras, so only its pixel moves.
     When several points land on one pixel the nearest wins (z-buffer); pixels nobody lands on stay 0.
 
+    If the image grid is finer than the depth grid (image fx or fy larger than the depth camera's, e.g.
+    a 256x192 phone depth map for a 1920x1440 photo), forward splatting alone would leave a regular
+    pattern of holes; there each image pixel also competes with the nearest depth pixel along its
+    own ray, which is what splatting every depth pixel's full footprint gives. When the image grid is
+    coarser or equal (7-Scenes: 585 -> 525) that extra candidate is provably already one of the
+    splatted points, so the step is skipped.
+
     ``depth_m``: (h, w) metres, 0/NaN = none. ``image_hw``: (H, W) of the image. Returns (H, W) float32.
     """
     H, W = int(image_hw[0]), int(image_hw[1])
     out = np.zeros((H, W), np.float32)
-    z = np.asarray(depth_m, dtype=np.float32)
-    v, u = np.nonzero(np.isfinite(z) & (z > 0))
+    src = np.asarray(depth_m, dtype=np.float32)
+    valid = np.isfinite(src) & (src > 0)
+    v, u = np.nonzero(valid)
     if u.size == 0:
         return out
-    z = z[v, u]
+    z = src[v, u]
     # Normalised ray coordinates x/z, y/z in the depth camera, then the nearest pixel of the image
     # camera (floor(x + 0.5): halves round up, unlike np.rint's round-half-to-even).
     ui = np.floor((u - depth_k.cx) * (image_k.fx / depth_k.fx) + image_k.cx + 0.5).astype(np.int64)
@@ -247,7 +255,27 @@ def reproject_depth(depth_m: np.ndarray, depth_k: Intrinsics, image_k: Intrinsic
     first[0] = True
     np.not_equal(pix[1:], pix[:-1], out=first[1:])
     out.reshape(-1)[pix[first]] = (key[first] & 0xFFFFFFFF).astype(np.uint32).view(np.float32)
+    if image_k.fx > depth_k.fx or image_k.fy > depth_k.fy:
+        _fill_from_nearest_source(out, src, valid, depth_k, image_k)
     return out
+
+
+def _fill_from_nearest_source(out, src, valid, depth_k: Intrinsics, image_k: Intrinsics) -> None:
+    """z-buffer ``out`` (in place) against the depth pixel nearest to each image pixel's ray."""
+    H, W = out.shape
+    h, w = src.shape
+    us = np.floor((np.arange(W) - image_k.cx) * (depth_k.fx / image_k.fx) + depth_k.cx + 0.5).astype(int)
+    vs = np.floor((np.arange(H) - image_k.cy) * (depth_k.fy / image_k.fy) + depth_k.cy + 0.5).astype(int)
+    cols, rows = (us >= 0) & (us < w), (vs >= 0) & (vs < h)
+    if not cols.any() or not rows.any():
+        return
+    # separable nearest-neighbour lookup: pick rows, then columns (two 1-D takes, no 2-D fancy index)
+    sample = np.where(valid, src, np.inf).take(np.clip(vs, 0, h - 1), axis=0)
+    sample = sample.take(np.clip(us, 0, w - 1), axis=1)
+    sample[~rows] = np.inf
+    sample[:, ~cols] = np.inf
+    np.minimum(out, sample, out=out, where=out > 0)
+    np.copyto(out, sample, where=(out == 0) & np.isfinite(sample))
 
 
 # --------------------------------------------------------------------------------------------------

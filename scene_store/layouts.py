@@ -417,7 +417,8 @@ class _Budget:
             raise InputError("archive", f"member {'/'.join(parts)!r} appears twice, or as a file "
                                         "and a folder") from None
         except OSError as e:
-            raise InputError("archive", f"member {'/'.join(parts)!r} cannot be created: {e.strerror}") from None
+            raise InputError("archive",
+                             f"member {'/'.join(parts)!r} cannot be created: {e.strerror}") from None
         with out:
             while chunk := src.read(1 << 20):
                 self.bytes_left -= len(chunk)
@@ -434,7 +435,8 @@ def _extract_zip(f, dest: Path, max_members: int, max_total_bytes: int) -> None:
             parts = _member_parts(info.filename)
             mode = info.external_attr >> 16  # Unix st_mode when made on Unix, else 0
             if stat.S_ISLNK(mode):
-                raise InputError("archive", f"member {info.filename!r} is a symbolic link; links are not allowed")
+                raise InputError("archive",
+                                 f"member {info.filename!r} is a symbolic link; links are not allowed")
             if parts is None:
                 continue
             if info.is_dir():
@@ -454,7 +456,8 @@ def _extract_tar(f, dest: Path, max_members: int, max_total_bytes: int) -> None:
     try:
         tf = tarfile.open(fileobj=f, mode="r:*")
     except tarfile.ReadError:
-        raise InputError("archive", "not a zip or tar archive (.zip, .tar, .tar.gz, .tar.bz2, .tar.xz)") from None
+        raise InputError("archive",
+                         "not a zip or tar archive (.zip, .tar, .tar.gz, .tar.bz2, .tar.xz)") from None
     with tf:
         for m in tf:  # one header at a time: the member limit also bounds header parsing
             budget.member()

@@ -1,0 +1,75 @@
+"""Whole synthetic sequences: a room, a camera path, rendered RGB-D frames, and 7-Scenes export.
+
+Seeds: everything derives from ``seed`` through independent ``np.random.SeedSequence`` streams
+(``[seed, 1]`` layout, ``[seed, 2]`` textures, ``[seed, 3]`` trajectory, ``[seed, 4, i]`` frame
+``i``'s photometric / depth noise), so the same seed gives bit-identical frames, and frame ``i``
+does not depend on how many frames were asked for except through the trajectory spacing.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .render import Room, default_intrinsics
+from .trajectory import sample_trajectory
+
+
+@dataclass
+class SyntheticFrame:
+    rgb: np.ndarray        # (H, W, 3) uint8 RGB
+    depth_m: np.ndarray    # (H, W) float32 z-depth in metres, 0 = no depth
+    pose: np.ndarray       # (4, 4) float64 camera-to-world, OpenCV axes, metres
+
+
+@dataclass
+class SyntheticScene:
+    frames: list[SyntheticFrame]
+    intrinsics: tuple[float, float, float, float]  # fx, fy, cx, cy; top-left pixel centre is (0, 0)
+    seed: int
+    room: Room | None = field(default=None, repr=False, compare=False)  # re-render other poses with it
+
+
+def generate_scene(seed: int, n_frames: int = 60, width: int = 640, height: int = 480,
+                   fov_deg: float = 60.0, kinect_noise: bool = False) -> SyntheticScene:
+    """Build the room for ``seed``, walk a smooth path of ``n_frames`` poses and render them.
+
+    ``fov_deg`` is the horizontal field of view (square pixels). Depth is exact z-depth unless
+    ``kinect_noise`` is set. Auto-exposure is imitated by a slowly varying gain (±10 %) along the
+    sequence plus small per-frame jitter.
+    """
+    room = Room.build(seed)
+    intr = default_intrinsics(width, height, fov_deg)
+    traj_rng = np.random.default_rng(np.random.SeedSequence([seed, 3]))
+    poses = sample_trajectory(room.layout, n_frames, traj_rng)
+    g_amp, g_freq, g_ph = traj_rng.uniform(0.03, 0.1), traj_rng.uniform(0.5, 2.0), traj_rng.uniform(0, 2 * np.pi)
+    frames = []
+    for i, pose in enumerate(poses):
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 4, i]))
+        gain = float(np.exp(g_amp * np.sin(2 * np.pi * g_freq * i / max(n_frames, 1) + g_ph)))
+        rgb, depth = room.render(pose, intr, width, height, rng=rng, gain=gain, kinect_noise=kinect_noise)
+        frames.append(SyntheticFrame(rgb=rgb, depth_m=depth, pose=pose))
+    return SyntheticScene(frames=frames, intrinsics=intr, seed=seed, room=room)
+
+
+def write_7scenes_layout(scene: SyntheticScene, folder) -> None:
+    """Write ``scene`` as a 7-Scenes-style sequence folder (created if missing):
+
+    * ``frame-000000.color.png``: 8-bit RGB (lossless PNG),
+    * ``frame-000000.depth.png``: uint16 depth in millimetres, 0 = invalid,
+    * ``frame-000000.pose.txt``: 4x4 camera-to-world, metres, space-separated rows,
+    * ``camera-intrinsics.txt``: the 3x3 K matrix (pixel-centre convention, cx = (W - 1) / 2).
+    """
+    os.makedirs(folder, exist_ok=True)
+    fx, fy, cx, cy = scene.intrinsics
+    k = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64)
+    np.savetxt(os.path.join(folder, "camera-intrinsics.txt"), k, fmt="%.10g", delimiter=" ")
+    for i, fr in enumerate(scene.frames):
+        stem = os.path.join(folder, f"frame-{i:06d}")
+        if not cv2.imwrite(stem + ".color.png", cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"could not write {stem}.color.png")
+        mm = np.where(fr.depth_m > 0, np.round(fr.depth_m.astype(np.float64) * 1000.0), 0)
+        cv2.imwrite(stem + ".depth.png", np.clip(mm, 0, 65535).astype(np.uint16))
+        np.savetxt(stem + ".pose.txt", fr.pose, fmt="%.10f", delimiter=" ")
