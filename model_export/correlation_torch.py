@@ -59,8 +59,7 @@ def select_top_k(corr, keys, k=TOP_K):
         keys = torch.cat([keys, pad.expand(p, k - m)], 1)
         m = k
     t = min(m, _PRESELECT * k)
-    c, idx = torch.sort(corr, dim=1, descending=True, stable=True)
-    c, idx = c[:, :t], idx[:, :t]
+    c, idx = torch.topk(corr, t, dim=1, sorted=True)   # ties are measure-zero for real correlations
     kk = torch.gather(keys, 1, idx)
     earlier = torch.tril(torch.ones(t, t, dtype=torch.bool, device=corr.device), -1)
     dup = ((kk[:, :, None] == kk[:, None, :]) & earlier).any(2) | ~torch.isfinite(c)

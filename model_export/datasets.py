@@ -15,3 +15,28 @@ def trainable_image_paths() -> list[Path]:
         folder = SHARED_DATA / name
         out += sorted(folder.glob("frame-*.color.*")) + sorted((folder / "rgb").glob("*.jpg"))
     return out
+
+
+def load_real_frames(name: str, step: int = 1):
+    """(rgb, depth metres, pose, Intrinsics) of a trainable real scene, through the serving validation."""
+    from pipeline.frames import make_frame
+    from scene_store.layouts import read_layout
+
+    if name not in TRAINABLE:
+        raise ValueError(f"{name} is not a trainable scene (trainable: {', '.join(TRAINABLE)})")
+    layout = read_layout(SHARED_DATA / name)
+    for i in range(0, len(layout.frames), step):
+        f = layout.frames[i]
+        fr = make_frame(f.image, f.depth, f.pose, layout.intrinsics, depth_scale=layout.depth_scale or 1000.0,
+                        name=f.name)
+        yield fr.rgb, fr.depth_m, fr.pose, fr.intrinsics
+
+
+def synthetic_frames(seed: int, n_frames: int, kinect_noise: bool = True):
+    from pipeline.camera import Intrinsics
+    from scenegen import generate_scene
+
+    scene = generate_scene(seed, n_frames=n_frames, kinect_noise=kinect_noise)
+    k = Intrinsics(*scene.intrinsics)
+    for f in scene.frames:
+        yield f.rgb, f.depth_m, f.pose, k

@@ -33,12 +33,28 @@ _NEAR = 1e-3          # metres; hits closer than this along z are ignored
 
 @dataclass
 class Hits:
-    """Per-pixel result of :meth:`Room.raycast` (all (H, W)): z-depth (m), face id, world point."""
-    depth: np.ndarray      # float32, z-depth in the camera frame, metres (> 0 everywhere: the room is closed)
-    face: np.ndarray       # int32, global face index (6 * box + 2 * axis + side)
-    points: np.ndarray     # float32 (H, W, 3) world coordinates of the hit
-    normals: np.ndarray    # float32 (H, W, 3) world unit normal of the face, towards the camera side
-    cos_incidence: np.ndarray  # float32, |cos| of the angle between ray and normal
+    """Per-pixel result of :meth:`Room.raycast`; all arrays (H, W) float32 unless noted.
+
+    Components are stored planar (``px, py, pz`` ...) because per-pixel maths on separate
+    contiguous arrays is much faster in numpy than on a trailing axis of 3.
+    """
+    depth: np.ndarray          # z-depth in the camera frame, metres (> 0 everywhere: the room is closed)
+    face: np.ndarray           # int32 global face index (6 * box + 2 * axis + side), see layout
+    px: np.ndarray             # world coordinates of the hit, metres
+    py: np.ndarray
+    pz: np.ndarray
+    attrs: np.ndarray          # (12, H, W) per-face attributes gathered: U, u0, V, v0, N, density
+    cos_incidence: np.ndarray  # |cos| of the angle between ray and surface normal
+
+    @property
+    def points(self) -> np.ndarray:
+        """(H, W, 3) world points of the hits."""
+        return np.stack([self.px, self.py, self.pz], -1)
+
+    @property
+    def normals(self) -> np.ndarray:
+        """(H, W, 3) world unit normals, pointing to the side the surface is seen from."""
+        return np.moveaxis(self.attrs[8:11], 0, -1)
 
 
 def _pack_atlas(images: list[np.ndarray]) -> tuple[np.ndarray, list[tuple[int, int]]]:
@@ -92,19 +108,17 @@ class Room:
         self.atlas, pos = _pack_atlas(images)
         nf = len(frames)
         f32 = np.float32
-        self.face_n = np.array([f["N"] for f in frames], f32)          # (F, 3)
-        self.face_u = np.array([f["U"] for f in frames], f32)
-        self.face_v = np.array([f["V"] for f in frames], f32)
-        self.face_u0 = np.array([f["P0"] @ f["U"] for f in frames], f32)  # u of the world origin offset
-        self.face_v0 = np.array([f["P0"] @ f["V"] for f in frames], f32)
         dens = np.repeat([box.density for box in layout.boxes], 6).astype(f32)
+        # (12, F) table gathered per pixel in one go: U (3), P0.U, V (3), P0.V, N (3), density;
+        # so that u = P.U - P0.U and v = P.V - P0.V (metres)
+        self.face_table = np.array([[*f["U"], f["P0"] @ f["U"], *f["V"], f["P0"] @ f["V"], *f["N"], dens[i]]
+                                    for i, f in enumerate(frames)], f32).T.copy()
         # per (face, level) tables, flattened as face * N_LEVELS + level
         self.lvl_scale = (dens[:, None] / (2.0 ** np.arange(N_LEVELS))[None]).reshape(-1).astype(f32)
         self.lvl_ox = np.array([p[0] + _GUTTER for p in pos], f32)
         self.lvl_oy = np.array([p[1] + _GUTTER for p in pos], f32)
         self.lvl_wmax = np.array([lv.shape[1] - 1 for pyr in levels for lv in pyr], f32)
         self.lvl_hmax = np.array([lv.shape[0] - 1 for pyr in levels for lv in pyr], f32)
-        self.face_density = dens
         assert len(self.lvl_ox) == nf * N_LEVELS
         self._grid_cache: dict = {}
 
@@ -156,11 +170,11 @@ class Room:
                 y0, y1, x0, x1 = win
                 self._hit_box(box, 6 * b, c, [dk[y0:y1, x0:x1] for dk in d],
                               best[y0:y1, x0:x1], face[y0:y1, x0:x1])
-        pts = np.stack([np.float32(c[k]) + best * d[k] for k in range(3)], -1)
-        n = self.face_n[face]
-        dn = (d[0] * n[..., 0] + d[1] * n[..., 1] + d[2] * n[..., 2])
+        attrs = np.take(self.face_table, face, axis=1)
+        dn = d[0] * attrs[8] + d[1] * attrs[9] + d[2] * attrs[10]
         cos = np.abs(dn) / np.sqrt(xn * xn + yn * yn + 1)
-        return Hits(depth=best, face=face, points=pts, normals=n, cos_incidence=cos)
+        px, py, pz = (np.float32(c[k]) + best * d[k] for k in range(3))
+        return Hits(depth=best, face=face, px=px, py=py, pz=pz, attrs=attrs, cos_incidence=cos)
 
     @staticmethod
     def _screen_window(box, pose, intrinsics, width, height):
@@ -220,40 +234,46 @@ class Room:
 
     # ------------------------------------------------------------------ appearance
     def _albedo(self, hits: Hits, fx: float) -> np.ndarray:
-        """Trilinear texture lookup in the atlas; returns float32 RGB (H, W, 3) in [0, 255]."""
-        f, p = hits.face, hits.points
-        u = p[..., 0] * self.face_u[f, 0] + p[..., 1] * self.face_u[f, 1] + p[..., 2] * self.face_u[f, 2] - self.face_u0[f]
-        v = p[..., 0] * self.face_v[f, 0] + p[..., 1] * self.face_v[f, 1] + p[..., 2] * self.face_v[f, 2] - self.face_v0[f]
-        # texels per pixel at level 0: pixel footprint t/fx (m) stretched by 1/sqrt(cos) on tilted faces
-        fp = hits.depth / np.float32(fx) * self.face_density[f] / np.sqrt(np.maximum(hits.cos_incidence, 0.02))
-        lod = np.clip(np.log2(np.maximum(fp, 1e-6)), 0, N_LEVELS - 1)
+        """Trilinear texture lookup in the atlas; returns uint8 RGB (H, W, 3)."""
+        a, f = hits.attrs, hits.face
+        px, py, pz = hits.px, hits.py, hits.pz
+        u = px * a[0] + py * a[1] + pz * a[2] - a[3]
+        v = px * a[4] + py * a[5] + pz * a[6] - a[7]
+        # texels per pixel at level 0: pixel footprint depth/fx (m) stretched by 1/sqrt(cos) when tilted
+        fp = hits.depth * a[11] / (np.float32(fx) * np.sqrt(np.maximum(hits.cos_incidence, np.float32(0.02))))
+        lod = np.clip(np.log2(np.maximum(fp, np.float32(1e-6))), 0, N_LEVELS - 1)
         l0 = np.minimum(lod.astype(np.int32), N_LEVELS - 2)
-        frac = (lod - l0)[..., None]
-        out = None
+        frac = (lod - l0).astype(np.float32)
+        samples = []
         for lv in (l0, l0 + 1):
             idx = f * N_LEVELS + lv
-            s = self.lvl_scale[idx]
-            mx = np.clip(u * s - 0.5, 0, self.lvl_wmax[idx]) + self.lvl_ox[idx]
-            my = np.clip(v * s - 0.5, 0, self.lvl_hmax[idx]) + self.lvl_oy[idx]
-            smp = cv2.remap(self.atlas, mx, my, cv2.INTER_LINEAR).astype(np.float32)
-            out = smp * (1 - frac) if out is None else out + smp * frac
-        return out
+            sc = self.lvl_scale[idx]
+            mx = np.clip(u * sc - np.float32(0.5), 0, self.lvl_wmax[idx]) + self.lvl_ox[idx]
+            my = np.clip(v * sc - np.float32(0.5), 0, self.lvl_hmax[idx]) + self.lvl_oy[idx]
+            samples.append(cv2.remap(self.atlas, mx, my, cv2.INTER_LINEAR))
+        return cv2.blendLinear(samples[0], samples[1], 1 - frac, frac)
 
-    def _shading(self, hits: Hits) -> np.ndarray:
-        """Lambertian irradiance (H, W, 3): ambient + sum of point lights with soft 1/r^2 falloff."""
-        p, n = hits.points, hits.normals
+    def _shading(self, hits: Hits) -> list[np.ndarray]:
+        """Lambertian irradiance per channel [R, G, B] (H, W): hemispherical ambient + point lights
+        with a soft ``r0^2 / (r0^2 + d^2)`` falloff (no shadows), then a highlight roll-off."""
+        a = hits.attrs
+        nx, ny, nz = a[8], a[9], a[10]
         lay = self.layout
-        # hemispherical ambient: faces looking up get a bit more (light bounced from the ceiling)
-        amb = np.float32(lay.ambient) * (np.float32(0.85) + np.float32(0.15) * n[..., 2])
-        shade = np.repeat(amb[..., None], 3, axis=-1)
+        # faces looking up get a bit more ambient (light bounced from the ceiling)
+        amb = np.float32(lay.ambient) * (np.float32(0.85) + np.float32(0.15) * nz)
+        shade = [amb.copy(), amb.copy(), amb]
         r0sq = np.float32(4.0)
         for light in lay.lights:
-            lv = light.position.astype(np.float32) - p
-            dist2 = (lv * lv).sum(-1)
-            ndotl = (lv * n).sum(-1) / np.sqrt(dist2)
-            w = np.maximum(ndotl, 0) * (r0sq / (r0sq + dist2)) * np.float32(1.6)
-            shade += w[..., None] * light.intensity.astype(np.float32)
-        return shade
+            lx = np.float32(light.position[0]) - hits.px
+            ly = np.float32(light.position[1]) - hits.py
+            lz = np.float32(light.position[2]) - hits.pz
+            dist2 = lx * lx + ly * ly + lz * lz
+            ndotl = (lx * nx + ly * ny + lz * nz) / np.sqrt(dist2)
+            w = np.maximum(ndotl, 0) * (np.float32(1.3) * r0sq) / (r0sq + dist2)
+            for ch in range(3):
+                shade[ch] += w * np.float32(light.intensity[ch])
+        # soft highlight roll-off (Reinhard, white point 2.5) so close lamps do not clip whole walls
+        return [sh * np.float32(1.25) / (1 + sh * np.float32(0.4)) for sh in shade]
 
     def render(self, pose: np.ndarray, intrinsics, width: int, height: int, *,
                rng: np.random.Generator | None = None, gain: float = 1.0,
@@ -268,20 +288,22 @@ class Room:
         """
         fx = float(intrinsics[0])
         hits = self.raycast(pose, intrinsics, width, height)
-        img = self._albedo(hits, fx)
-        img *= self._shading(hits)
+        albedo = self._albedo(hits, fx)
+        shade = self._shading(hits)
+        gains = np.full(3, gain, np.float32)
         if rng is not None:
-            gain = gain * rng.uniform(0.95, 1.05)
-            wb = rng.uniform(0.96, 1.04, 3).astype(np.float32)
-            img *= np.float32(gain) * wb
+            gains *= np.float32(rng.uniform(0.95, 1.05)) * rng.uniform(0.96, 1.04, 3).astype(np.float32)
             xn, yn = self._rays(intrinsics, width, height)
-            vig = np.float32(1) - np.float32(rng.uniform(0.1, 0.3)) * (xn * xn + yn * yn) * np.float32(fx * fx / (width * width / 4 + height * height / 4))
-            img *= vig[..., None]
-            img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.4, 0.7))
+            r2 = (xn * xn + yn * yn) * np.float32(fx * fx / (width * width / 4 + height * height / 4))
+            vig = np.float32(1) - np.float32(rng.uniform(0.1, 0.3)) * r2  # 1 at the centre, lower in the corners
+            shade = [sh * vig for sh in shade]
+        factor = np.stack([sh * g for sh, g in zip(shade, gains)], -1)
+        img = albedo * factor
+        if rng is not None:
+            img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.4, 0.7))  # optics / anti-aliasing
             img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(rng.uniform(1.0, 3.0))
-        elif gain != 1.0:
-            img *= np.float32(gain)
-        rgb = np.clip(img, 0, 255).astype(np.uint8) if rng is None else np.clip(img + 0.5, 0, 255).astype(np.uint8)
+            img += np.float32(0.5)  # round to nearest on the cast below
+        rgb = np.clip(img, 0, 255).astype(np.uint8)
         depth = hits.depth.astype(np.float32, copy=True)
         if kinect_noise:
             from .kinect import corrupt_depth

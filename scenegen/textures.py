@@ -93,18 +93,27 @@ def _rand_text(rng, n: int) -> str:
     return "".join(rng.choice(list(_CHARS), size=n))
 
 
-def add_text(img: np.ndarray, rng, n_lines: int, region=None, colour=None) -> None:
-    """Print random strings (Hershey fonts) inside ``region`` (x0, y0, x1, y1): dense, unique detail."""
+def add_text(img: np.ndarray, rng, n_lines: int, region=None, colour=None,
+             density: float | None = None, height_m: tuple[float, float] = (0.02, 0.08)) -> None:
+    """Print random strings (Hershey fonts) inside ``region`` (x0, y0, x1, y1): dense, unique detail.
+
+    With ``density`` (texels/m) letters are ``height_m`` tall (metres); otherwise they scale with
+    the region (for posters and labels of any size).
+    """
     h, w = img.shape[:2]
     x0, y0, x1, y1 = region if region is not None else (0, 0, w, h)
     if x1 - x0 < 12 or y1 - y0 < 12:
         return
     for _ in range(n_lines):
-        scale = rng.uniform(0.3, 1.6) * min(1.0, (y1 - y0) / 60)
+        if density is not None:
+            scale = rng.uniform(*height_m) * density / 22.0  # Hershey capitals are ~22 px at scale 1
+        else:
+            scale = rng.uniform(0.3, 1.2) * min(1.0, (y1 - y0) / 60)
         font = int(rng.choice(_FONTS))
         txt = _rand_text(rng, int(rng.integers(3, 14)))
         col = colour if colour is not None else random_colour(rng, (0, 0.9), (0.0, 0.6))
-        scale, thick = max(scale, 0.3), int(rng.integers(1, 3))
+        scale = max(scale, 0.25)
+        thick = 1 if scale < 0.6 else int(rng.integers(1, 3))
         (tw, th), base = cv2.getTextSize(txt, font, scale, thick)
         ox = int(rng.integers(x0, max(x0 + 1, x1 - 20)))
         oy = int(rng.integers(y0 + 10, max(y0 + 11, y1)))
@@ -194,8 +203,9 @@ def poster(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
 # --------------------------------------------------------------------------- materials (float32 RGB)
 def plaster(rng, h, w, d):
     """Painted plaster / wallpaper: tinted noise, optional warped (non-periodic) pattern, stains."""
-    img = _tinted(random_colour(rng, (0.05, 0.45), (0.55, 0.95)), rng, h, w, 0.22, 0.5 * d)
-    if rng.random() < 0.6:  # wallpaper: noise-warped stripes or dots with a second colour
+    img = _tinted(random_colour(rng, (0.05, 0.4), (0.55, 0.95)), rng, h, w, 0.15, 0.5 * d)
+    img *= 1 + 0.06 * fbm(rng, h, w, 1, texels_per_cell=0.02 * d + 2, octaves=2)[..., None]  # grain
+    if rng.random() < 0.75:  # wallpaper: noise-warped stripes or dots with a second colour
         xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         period = rng.uniform(0.06, 0.25) * d
         ang = rng.uniform(0, np.pi)
@@ -205,7 +215,7 @@ def plaster(rng, h, w, d):
             coord2 = -xs * np.sin(ang) + ys * np.cos(ang) + fbm(rng, h, w, 1, texels_per_cell=0.9 * d) * period
             pat = pat * (0.5 + 0.5 * np.sin(coord2 * 2 * np.pi / (period * rng.uniform(0.6, 1.6))))
         col2 = random_colour(rng, (0.1, 0.6), (0.3, 0.9))
-        m = (pat ** rng.uniform(1, 4) * rng.uniform(0.2, 0.5))[..., None]
+        m = (np.clip(pat, 0, 1) ** rng.uniform(1, 4) * rng.uniform(0.2, 0.5))[..., None]
         img = img * (1 - m) + col2 * m * (1 + 0.2 * fbm(rng, h, w, 1, texels_per_cell=0.2 * d)[..., None])
     add_stains(img, rng, 0.12)
     area = h * w / d ** 2  # m^2
@@ -251,8 +261,9 @@ def tiles(rng, h, w, d):
     c1 = random_colour(rng, (0.0, 0.4), (0.45, 0.95))
     c2 = random_colour(rng, (0.0, 0.5), (0.25, 0.9)) if rng.random() < 0.5 else c1 * rng.uniform(0.6, 0.9)
     two_tone = rng.random() < 0.5
-    img = np.empty((h, w, 3), np.float32)
+    img = np.zeros((h, w, 3), np.float32)
     nty, ntx = int(np.ceil(h / size)), int(np.ceil(w / size))
+    patterned = []
     jit = rng.uniform(0.8, 1.2, (nty, ntx, 1)).astype(np.float32) * rng.uniform(0.95, 1.05, (nty, ntx, 3))
     for ty in range(nty):
         for tx in range(ntx):
@@ -264,7 +275,9 @@ def tiles(rng, h, w, d):
                 col = random_colour(rng, (0.1, 0.7), (0.2, 0.9))
             img[ys:ye, xs:xe] = col * jit[ty, tx]
             if odd > 0.85:
-                add_shapes(img, rng, int(rng.integers(1, 4)), (size * 0.2, size * 0.7), (xs, ys, xe, ye))
+                patterned.append((xs, ys, xe, ye))
+    for region in patterned:  # after all tiles are laid, so shapes may overlap the neighbours
+        add_shapes(img, rng, int(rng.integers(1, 4)), (size * 0.2, size * 0.7), region)
     img *= 1 + 0.12 * fbm(rng, h, w, 1, texels_per_cell=0.1 * d, octaves=5)[..., None]
     grout = random_colour(rng, (0, 0.2), (0.15, 0.6))
     gw = max(1, int(0.006 * d))
@@ -296,8 +309,8 @@ def marble(rng, h, w, d):
 
 def carpet(rng, h, w, d):
     """Carpet/rug: strong fine noise plus a large random pattern and a border."""
-    img = _tinted(random_colour(rng, (0.2, 0.8), (0.2, 0.7)), rng, h, w, 0.45, 0.15 * d)
-    add_shapes(img, rng, int(h * w / d ** 2 * 12), (0.05 * d, 0.5 * d), alpha_range=(0.3, 0.8))
+    img = _tinted(random_colour(rng, (0.1, 0.6), (0.25, 0.7)), rng, h, w, 0.35, 0.15 * d)
+    add_shapes(img, rng, int(h * w / d ** 2 * 10), (0.05 * d, 0.5 * d), alpha_range=(0.25, 0.6))
     img *= 1 + 0.2 * fbm(rng, h, w, 1, texels_per_cell=0.01 * d + 2, octaves=2)[..., None]
     return img
 
@@ -307,7 +320,7 @@ def painted(rng, h, w, d):
     img = _tinted(random_colour(rng, (0.1, 0.8), (0.2, 0.9)), rng, h, w, 0.3, 0.3 * d)
     area = h * w / d ** 2
     add_shapes(img, rng, int(area * 25) + 3, (0.02 * d, 0.2 * d), alpha_range=(0.3, 0.9))
-    add_text(img, rng, int(area * 4) + 1)
+    add_text(img, rng, int(area * 4) + 1, density=d)
     add_stains(img, rng, 0.1)
     return img
 
@@ -340,13 +353,13 @@ def cardboard(rng, h, w, d):
         img[y0:y0 + lh, x0:x0 + lw] = poster(rng, lh, lw) if rng.random() < 0.5 else \
             _tinted(random_colour(rng, (0, 0.2), (0.8, 1.0)), rng, lh, lw, 0.08, 0.05 * d)
         add_text(img, rng, int(rng.integers(1, 5)), (x0, y0, x0 + lw, y0 + lh))
-    add_text(img, rng, int(rng.integers(1, 4)))
+    add_text(img, rng, int(rng.integers(1, 4)), density=d, height_m=(0.02, 0.1))
     return img
 
 
 def books(rng, h, w, d):
     """A shelf front: vertical spines of random widths/colours with titles."""
-    img = np.empty((h, w, 3), np.float32)
+    img = np.zeros((h, w, 3), np.float32)
     x = 0
     while x < w:
         bw = int(rng.uniform(0.015, 0.07) * d) + 2
@@ -355,7 +368,7 @@ def books(rng, h, w, d):
         img[:top, x:x + bw] *= 0.3
         x += bw
     img *= 1 + 0.15 * fbm(rng, h, w, 1, texels_per_cell=0.05 * d, octaves=4)[..., None]
-    add_text(img, rng, int(w / d * 8) + 2)
+    add_text(img, rng, int(w / d * 8) + 2, density=d, height_m=(0.015, 0.04))
     add_shapes(img, rng, int(w * h / d ** 2 * 20) + 2, (0.005 * d, 0.03 * d))
     return img
 
@@ -387,8 +400,8 @@ def wall_texture(rng, h, w, d) -> np.ndarray:
     img = plaster(rng, h, w, d)
     width_m = w / d
     placed = []
-    for _ in range(int(width_m * rng.uniform(1.0, 2.0)) + 1):
-        pw, ph = int(rng.uniform(0.3, 1.2) * d), int(rng.uniform(0.3, 1.0) * d)
+    for _ in range(int(width_m * rng.uniform(2.0, 3.5)) + 1):
+        pw, ph = int(rng.uniform(0.25, 1.1) * d), int(rng.uniform(0.25, 0.9) * d)
         if pw >= w or ph >= h:
             continue
         for _try in range(10):
@@ -401,7 +414,7 @@ def wall_texture(rng, h, w, d) -> np.ndarray:
         r = rng.random()
         patch = poster(rng, ph, pw) if r < 0.6 else books(rng, ph, pw, d) if r < 0.8 else marble(rng, ph, pw, d)
         img[y0:y0 + ph, x0:x0 + pw] = patch
-    add_text(img, rng, int(width_m * 3))
+    add_text(img, rng, int(width_m * 2), density=d, height_m=(0.03, 0.12))
     add_shapes(img, rng, int(width_m * 6), (0.03 * d, 0.08 * d), alpha_range=(0.6, 1.0))  # sockets, marks
     return img
 

@@ -2,8 +2,8 @@
 
 Why this shape: localisation needs overlapping views and revisits. The camera centre runs a little
 more than one loop (``loops = 1.15``) of a closed, smooth sum-of-sines curve around the room centre,
-so the last frames revisit where the first ones were, from slightly different viewpoints because
-the view direction and height also carry non-periodic terms. The camera looks roughly across the
+so the last frames revisit where the first ones were, looking the same way give or take a few
+degrees and a few decimetres of height (small non-periodic terms). The camera looks roughly across the
 room (towards its centre, plus a smooth yaw offset of up to ~±50 degrees and a downward pitch), so
 consecutive frames overlap a lot and walls, floor and objects all appear.
 
@@ -90,15 +90,19 @@ def sample_trajectory(layout: Layout, n_frames: int, rng: np.random.Generator,
                 centres[i, 2] = zz
                 if _clearance(layout, centres[i:i + 1])[0] >= OBJECT_CLEARANCE:
                     break
-    # view direction: towards the room centre, plus smooth non-periodic yaw / pitch / roll offsets
+    # view direction: towards the room centre plus smooth offsets. The big yaw/pitch terms have
+    # integer frequencies (periodic over one loop) so that revisits look at the same places;
+    # a small non-periodic term (and the height) makes them differ slightly, as a real revisit.
+    def offsets(amp_range):
+        k1, k2 = rng.integers(1, 3), rng.integers(2, 5)
+        a1, a2 = rng.uniform(*amp_range), rng.uniform(*amp_range) * 0.4
+        p1, p2, p3 = rng.uniform(0, 2 * np.pi, 3)
+        drift = 0.15 * amp_range[1] * np.sin(rng.uniform(0.3, 0.7) * s + p3)
+        return a1 * np.sin(k1 * s + p1) + a2 * np.sin(k2 * s + p2) + drift
+
     to_c = c0 - xy
     base_yaw = np.unwrap(np.arctan2(to_c[:, 1], to_c[:, 0]))
-    terms = []
-    for amp_range in ((0.35, 0.8), (0.2, 0.45), (0.02, 0.06)):
-        a, f, ph = rng.uniform(*amp_range), rng.uniform(0.6, 2.4), rng.uniform(0, 2 * np.pi)
-        a2, f2, ph2 = rng.uniform(*amp_range) * 0.4, rng.uniform(2.5, 4.5), rng.uniform(0, 2 * np.pi)
-        terms.append(a * np.sin(f * s + ph) + a2 * np.sin(f2 * s + ph2))
-    yaw = base_yaw + terms[0]
-    pitch = -rng.uniform(0.15, 0.4) + terms[1]
-    roll = terms[2]
+    yaw = base_yaw + offsets((0.35, 0.8))
+    pitch = -rng.uniform(0.12, 0.35) + offsets((0.08, 0.2))
+    roll = offsets((0.02, 0.06))
     return [look_pose(centres[i], yaw[i], pitch[i], roll[i]) for i in range(len(s))]

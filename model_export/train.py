@@ -1,0 +1,238 @@
+"""Train Net_coords and Net_conf on top of the frozen XFeat backbone.
+
+    python -m model_export.train --out runs/heads --minutes 60          # resumes if runs/heads has a checkpoint
+    python -m model_export.export --checkpoint runs/heads/last.pt      # ONNX + manifest into artifacts
+
+Data: the trainable real scenes (TUM cabinet, ICL living room) and procedurally generated rooms
+(``scenegen``), each frame encoded once by the serving code and cached under ``--out/cache``.
+Validation: held-out *generated* rooms (seeds never trained on); it reports the share of finest
+cells whose coordinate is within 5 / 10 cm, for the heads and for top-1 on the same samples.
+Losses as in the paper: L1 on normalised coordinates with level weights, AP loss for confidence
+with the label "reprojects within 1 cell (8 px at 1/8) under the true pose".
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.camera import invert_pose, transform
+from pipeline.correlation import upsample
+from pipeline.features import STRIDES
+from pipeline.heads import pixel_grid
+from pipeline.models import load_models
+
+from . import correlation_torch as ct
+from .data import EncodedScene, encode_scene, make_sample
+from .datasets import TRAINABLE, load_real_frames, synthetic_frames
+from .losses import ap_loss, masked_l1
+from .nets import Heads
+
+LEVEL_WEIGHTS = (0.9, 1.0, 1.1)
+TRAIN_SEEDS = range(1, 1000)
+VAL_SEEDS = (100_001, 100_002, 100_003)
+
+
+def nchw(a) -> torch.Tensor:
+    return torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32).permute(2, 0, 1)[None]
+
+
+def load_scenes(cache: Path, names_and_sources, backbone) -> list[EncodedScene]:
+    cache.mkdir(parents=True, exist_ok=True)
+    out = []
+    for name, frames, gap in names_and_sources:
+        path = cache / f"{name}.pkl"
+        if path.exists():
+            out.append(pickle.loads(path.read_bytes()))
+            continue
+        t = time.time()
+        scene = encode_scene(name, frames(), backbone, gap)
+        path.write_bytes(pickle.dumps(scene))
+        print(f"encoded {name}: {len(scene.frames)} frames in {time.time() - t:.0f}s", flush=True)
+        out.append(scene)
+    return out
+
+
+def forward_sample(heads: Heads, sample, window: int = 7, train: bool = True):
+    """Coarse to fine through the torch correlation and the heads; returns losses and metrics."""
+    q = sample.query
+    views = [v.__class__([np.asarray(f, np.float32) for f in v.feats], v.xyz, v.pose, v.intrinsics)
+             for v in sample.views]
+    w2r = invert_pose(views[0].pose)
+    gt_world = q.view.xyz
+    losses, est, vol = [], None, None
+    for level, feats in enumerate(q.query_feats):
+        if level == 0:
+            corr, coords, valid, norm = ct.coarse_volume(feats, views, w2r)
+            prev_up = None
+        else:
+            corr, coords, valid, norm = ct.fine_volume(feats, views, w2r, level, est, window)
+            prev_up = upsample(est)
+        h, w = feats.shape[:2]
+        gt_ref = transform(gt_world[level], w2r)
+        if prev_up is None:
+            target = (gt_ref - norm.mean) / norm.scale
+            prev_abs = np.zeros((h, w, 3), np.float32)
+        else:
+            target = (gt_ref - prev_up) / norm.rel_scale
+            prev_abs = (prev_up - norm.mean) / norm.scale
+        volume = torch.cat([corr, coords.reshape(h, w, -1)], -1).permute(2, 0, 1)[None]
+        pred, first = heads.coords[level](volume, nchw(feats), nchw(prev_abs))
+        tgt = nchw(target)
+        losses.append(LEVEL_WEIGHTS[level] * (masked_l1(pred, tgt) + 0.5 * masked_l1(first, tgt)))
+        p = pred.detach()[0].permute(1, 2, 0).numpy()
+        est = (norm.mean + norm.scale * p if prev_up is None else prev_up + norm.rel_scale * p).astype(np.float32)
+        top1 = coords[..., 0, :].numpy()
+        top1_ref = norm.mean + norm.scale * top1 if prev_up is None else prev_up + norm.rel_scale * top1
+    # confidence on the finest level: label = reprojects within one cell under the true pose
+    coords_abs = (est - norm.mean) / norm.scale
+    conf = heads.conf(nchw(coords_abs), nchw(pixel_grid(h, w)), corr.permute(2, 0, 1)[None])
+    est_world = transform(est, invert_pose(w2r))
+    cam = transform(est_world, invert_pose(q.view.pose))
+    k = q.intrinsics
+    s = STRIDES[-1]
+    u = (k.fx * cam[..., 0] / np.maximum(cam[..., 2], 1e-6) + k.cx)
+    v = (k.fy * cam[..., 1] / np.maximum(cam[..., 2], 1e-6) + k.cy)
+    uu, vv = np.meshgrid(np.arange(w) * s + (s - 1) / 2, np.arange(h) * s + (s - 1) / 2)
+    reproj = np.hypot(u - uu, v - vv) / s
+    label = (reproj < 1.0) & (cam[..., 2] > 0)
+    conf_loss = ap_loss(conf[0, 0], torch.as_tensor(label))
+    err = np.linalg.norm(est - gt_ref, axis=-1)
+    err1 = np.linalg.norm(top1_ref - gt_ref, axis=-1)
+    ok = np.isfinite(err)
+    metrics = {"within5": float((err[ok] < 0.05).mean()) if ok.any() else 0.0,
+               "within10": float((err[ok] < 0.10).mean()) if ok.any() else 0.0,
+               "top1_within5": float((err1[ok] < 0.05).mean()) if ok.any() else 0.0,
+               "top1_within10": float((err1[ok] < 0.10).mean()) if ok.any() else 0.0,
+               "label_rate": float(label.mean())}
+    return sum(losses), conf_loss, metrics
+
+
+def top1_baseline(samples) -> dict:
+    """The non-learned top-1 chain (the serving code) on the same samples: the bar the heads must beat."""
+    from pipeline.dense import DenseConfig, regress
+    from pipeline.features import Pyramid
+
+    w5, w10 = [], []
+    for s in samples:
+        pyr = Pyramid(s.query.query_feats, s.query.descriptor, None, s.query.intrinsics)
+        res = regress(pyr, s.views, DenseConfig(learned=False), None)
+        err = np.linalg.norm(res.coords_world - s.query.view.xyz[-1], axis=-1)
+        ok = np.isfinite(err)
+        w5.append((err[ok] < 0.05).mean())
+        w10.append((err[ok] < 0.10).mean())
+    return {"top1_chain_within5": float(np.mean(w5)), "top1_chain_within10": float(np.mean(w10))}
+
+
+def validate(heads, samples) -> dict:
+    heads.eval()
+    agg = {}
+    with torch.no_grad():
+        for s in samples:
+            lc, la, m = forward_sample(heads, s, train=False)
+            m = {**m, "coord_loss": float(lc), "ap_loss": float(la)}
+            for k, v in m.items():
+                agg.setdefault(k, []).append(v)
+    heads.train()
+    return {k: float(np.mean(v)) for k, v in agg.items()}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("runs/heads"))
+    ap.add_argument("--minutes", type=float, default=60.0, help="stop after this much training time")
+    ap.add_argument("--steps", type=int, default=10 ** 9, help="or after this many samples")
+    ap.add_argument("--synthetic-scenes", type=int, default=12)
+    ap.add_argument("--frames-per-scene", type=int, default=48)
+    ap.add_argument("--retrieve", type=int, default=5, help="N scene frames per sample (paper: 5 in training)")
+    ap.add_argument("--lr", type=float, default=5e-4)
+    ap.add_argument("--val-every", type=int, default=500)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(args.seed)
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    backbone = load_models(threads=args.threads).backbone
+    fpc = args.frames_per_scene
+    sources = [("tum_fr3_cabinet", lambda: load_real_frames("tum_fr3_cabinet"), 2),
+               ("icl_livingroom1", lambda: load_real_frames("icl_livingroom1"), 10)]
+    assert all(n in TRAINABLE for n, _, _ in sources)
+    sources += [(f"synth_{s}", (lambda s=s: synthetic_frames(s, fpc)), 3)
+                for s in list(TRAIN_SEEDS)[:args.synthetic_scenes]]
+    train_scenes = load_scenes(args.out / "cache", sources, backbone)
+    val_scenes = load_scenes(args.out / "cache", [(f"val_{s}", (lambda s=s: synthetic_frames(s, 32)), 3)
+                                                  for s in VAL_SEEDS], backbone)
+    vrng = np.random.default_rng(12345)
+    val_samples = [x for sc in val_scenes for q in vrng.choice(len(sc.frames), 8, replace=False)
+                   if (x := make_sample(sc, int(q), args.retrieve)) is not None]
+
+    baseline = top1_baseline(val_samples)
+    print("validation baseline (top-1, no heads):", json.dumps(baseline), flush=True)
+    heads = Heads()
+    opt = torch.optim.Adam(heads.parameters(), lr=args.lr)
+    step = 0
+    ckpt = args.out / "last.pt"
+    if ckpt.exists():
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        heads.load_state_dict(state["heads"])
+        opt.load_state_dict(state["opt"])
+        step = state["step"]
+        rng = np.random.default_rng([args.seed, step])
+        print(f"resumed from {ckpt} at step {step}", flush=True)
+    log = open(args.out / "log.jsonl", "a")
+    weights = np.array([len(s.frames) ** 0.5 for s in train_scenes])
+    weights /= weights.sum()
+    t_end = time.time() + 60 * args.minutes
+    t_last, run_loss, run_ap, n_run = time.time(), 0.0, 0.0, 0
+    from tqdm import tqdm
+
+    bar = tqdm(initial=step, desc="train", unit="sample", mininterval=10)
+    while time.time() < t_end and step < args.steps:
+        sc = train_scenes[rng.choice(len(train_scenes), p=weights)]
+        sample = make_sample(sc, int(rng.integers(len(sc.frames))), args.retrieve, rng)
+        if sample is None:
+            continue
+        lc, la, _ = forward_sample(heads, sample)
+        loss = lc + la
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(heads.parameters(), 5.0)
+        opt.step()
+        if time.time() > t_end - 0.2 * 60 * args.minutes:   # last fifth of the budget: lr / 10
+            for g in opt.param_groups:
+                g["lr"] = args.lr * 0.1
+        step += 1
+        bar.update(1)
+        run_loss, run_ap, n_run = run_loss + lc.item(), run_ap + la.item(), n_run + 1
+        if step % args.val_every == 0:
+            val = validate(heads, val_samples)
+            rec = {"step": step, "time": time.time(), "train_coord_loss": run_loss / n_run,
+                   "train_ap_loss": run_ap / n_run, **{f"val_{k}": v for k, v in val.items()}, **baseline}
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+            bar.write(json.dumps(rec))
+            run_loss, run_ap, n_run = 0.0, 0.0, 0
+            _save(ckpt, heads, opt, step, args)
+    _save(ckpt, heads, opt, step, args)
+    val = validate(heads, val_samples)
+    log.write(json.dumps({"step": step, "time": time.time(), "final": True, **{f"val_{k}": v for k, v in val.items()}}) + "\n")
+    print("final validation", json.dumps(val), flush=True)
+
+
+def _save(path: Path, heads, opt, step, args):
+    tmp = path.with_suffix(".tmp")
+    torch.save({"heads": heads.state_dict(), "opt": opt.state_dict(), "step": step,
+                "args": {k: str(v) for k, v in vars(args).items()}}, tmp)
+    tmp.replace(path)
+
+
+if __name__ == "__main__":
+    main()
