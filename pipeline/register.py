@@ -1,10 +1,15 @@
-"""Registration: one validated RGB-D frame -> what the store keeps (computed once, never per query)."""
+"""Registration: validated RGB-D frames -> what the store keeps (computed once, never per query)."""
 from __future__ import annotations
 
-from scene_store.store import FrameRecord
+import time
 
+from scene_store.layouts import SceneLayout
+from scene_store.store import FrameRecord, JobInfo, SceneStore
+
+from .camera import Intrinsics
+from .errors import DsmlocError, NotFoundError
 from .features import Backbone
-from .frames import RGBDFrame
+from .frames import RGBDFrame, make_frame
 from .scene_coords import coordinate_pyramid
 
 
@@ -13,3 +18,55 @@ def frame_record(frame: RGBDFrame, backbone: Backbone) -> FrameRecord:
     xyz = coordinate_pyramid(frame.depth_m, frame.intrinsics, frame.pose)
     h, w = frame.rgb.shape[:2]
     return FrameRecord(pyr.feats, xyz, pyr.descriptor, frame.pose, pyr.intrinsics, w, h, frame.name)
+
+
+def register(store: SceneStore, backbone: Backbone, scene_id: str, frame: RGBDFrame) -> tuple[int, dict]:
+    """Persist one frame; returns its id and the time spent per step (ms)."""
+    t0 = time.perf_counter()
+    rec = frame_record(frame, backbone)
+    t1 = time.perf_counter()
+    frame_id = store.add_frame(scene_id, rec)
+    return frame_id, {"features": 1e3 * (t1 - t0), "store": 1e3 * (time.perf_counter() - t1)}
+
+
+def import_layout(store: SceneStore, backbone: Backbone, job: JobInfo, layout: SceneLayout,
+                  intrinsics: Intrinsics | None, depth_intrinsics: Intrinsics | None,
+                  depth_scale: float | None, max_pixels: int) -> JobInfo:
+    """Register every frame of a layout, recording progress and per-frame errors in ``job``.
+
+    Precedence: explicit ``intrinsics`` / ``depth_intrinsics`` / ``depth_scale`` (form fields) over
+    what the data holds. With form intrinsics and no depth intrinsics the depth is taken as
+    registered to the image. Without form intrinsics the layout's own (a 7-Scenes
+    ``camera-intrinsics.txt``, a TUM yaml) are used for the image.
+    """
+    k = intrinsics or layout.intrinsics
+    scale = depth_scale or layout.depth_scale or 1000.0
+    job.errors = [{"frame": n, "error": m} for n, m in layout.errors]
+    job.total = len(layout.frames) + len(layout.errors)
+    job.done = len(layout.errors)
+    job.status = "running"
+    store.update_job(job)
+    if k is None:
+        job.status = "failed"
+        job.errors.append({"frame": None, "error": "intrinsics: the archive has none; give the intrinsics "
+                                                   "form field"})
+        store.update_job(job)
+        return job
+    for i, name in enumerate(layout.frames.names):
+        try:
+            raw = layout.frames[i]
+            frame = make_frame(raw.image, raw.depth, raw.pose, k, depth_intrinsics, scale, name, max_pixels)
+            frame_id, _ = register(store, backbone, job.scene_id, frame)
+            job.frame_ids.append(frame_id)
+        except NotFoundError:          # the scene was deleted while importing: nothing left to do
+            job.status = "failed"
+            job.errors.append({"frame": name, "error": "scene was deleted during the import"})
+            store.update_job(job)
+            return job
+        except DsmlocError as e:
+            job.errors.append({"frame": name, "error": str(e)})
+        job.done += 1
+        store.update_job(job)
+    job.status = "done" if job.frame_ids or not job.total else "failed"
+    store.update_job(job)
+    return job

@@ -130,23 +130,38 @@ class Room:
 
     # ------------------------------------------------------------------ geometry
     def _rays(self, intrinsics, width, height):
-        key = (tuple(float(x) for x in intrinsics), width, height)
-        if key not in self._grid_cache:
+        """Normalised image coordinates ``(x/z, y/z)`` of every pixel centre, (H, W) float32 each.
+
+        Cached for the last camera used (read-only arrays; replacing the cache is atomic, so
+        concurrent renders from several threads stay correct).
+        """
+        key = (tuple(float(x) for x in intrinsics), int(width), int(height))
+        cached = self._grid_cache.get(key)
+        if cached is None:
             fx, fy, cx, cy = key[0]
             xn = ((np.arange(width, dtype=np.float64) - cx) / fx).astype(np.float32)
             yn = ((np.arange(height, dtype=np.float64) - cy) / fy).astype(np.float32)
             xn, yn = np.meshgrid(xn, yn)
-            self._grid_cache = {key: (xn, yn)}  # keep one entry: callers use one size at a time
-        return self._grid_cache[key]
+            xn.flags.writeable = False
+            yn.flags.writeable = False
+            cached = (xn, yn)
+            self._grid_cache = {key: cached}
+        return cached
 
     def raycast(self, pose: np.ndarray, intrinsics, width: int, height: int) -> Hits:
-        """First hit of every pixel's ray. The camera centre must be inside the room."""
+        """First hit of every pixel's ray (geometry only, no colour).
+
+        The camera centre must be strictly inside the room (else ``ValueError``); a centre inside
+        an object sees through that object (trajectories keep clear of objects).
+        """
         pose = np.asarray(pose, np.float64)
         r, c = pose[:3, :3], pose[:3, 3]
         xn, yn = self._rays(intrinsics, width, height)
         rf = r.astype(np.float32)
         # world ray directions with camera-frame z = 1, so the ray parameter t *is* the z-depth
         d = [rf[i, 0] * xn + rf[i, 1] * yn + rf[i, 2] for i in range(3)]
+        for dk in d:  # exact zeros would make 0 * inf = NaN in the slab tests below
+            dk[dk == 0] = np.float32(1e-12)
         size = self.layout.size
         if np.any(c <= 0) or np.any(c >= size):
             raise ValueError(f"camera centre {c} is outside the room [0, {size}]")
@@ -210,6 +225,8 @@ class Room:
         cs, sn = np.float32(np.cos(box.yaw)), np.float32(np.sin(box.yaw))
         o = box.rotation.T @ (c - box.centre)  # camera centre in box frame (float64 scalars)
         dl = [cs * d[0] + sn * d[1], -sn * d[0] + cs * d[1], d[2]]
+        for dk in dl[:2]:
+            dk[dk == 0] = np.float32(1e-12)
         tnear = tfar = axis = None
         for k in range(3):
             inv = np.float32(1.0) / dl[k]

@@ -43,8 +43,9 @@ def _clearance(layout: Layout, pts: np.ndarray) -> np.ndarray:
     return np.min([box.distance(pts) for box in layout.objects], axis=0)
 
 
-def _centres(layout: Layout, rng: np.random.Generator, s: np.ndarray, shrink: float) -> tuple:
-    """One random closed curve (parameters drawn from ``rng``) evaluated at phases ``s``."""
+def _centres(layout: Layout, rng: np.random.Generator, shrink: float) -> tuple:
+    """A random closed curve: functions ``curve(s) -> (N, 2)`` xy and ``height(s) -> (N,)`` of the
+    phase ``s`` (radians, period 2 pi for xy), and the loop centre; amplitudes scaled by ``shrink``."""
     size = layout.size
     c0 = size[:2] / 2 + rng.uniform(-0.1, 0.1, 2) * size[:2]
     room_half = size[:2] / 2 - WALL_MARGIN
@@ -74,7 +75,7 @@ def sample_trajectory(layout: Layout, n_frames: int, rng: np.random.Generator,
     dense = np.linspace(0.0, 2 * np.pi * loops, 600)
     best = None
     for attempt in range(40):
-        curve, height, c0 = _centres(layout, rng, dense, shrink=1.0 - 0.012 * attempt)
+        curve, height, c0 = _centres(layout, rng, shrink=1.0 - 0.012 * attempt)
         pts = np.column_stack([curve(dense), height(dense)])
         clear = _clearance(layout, pts).min()
         if best is None or clear > best[0]:

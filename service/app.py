@@ -1,0 +1,48 @@
+"""The FastAPI application: wiring only (settings -> store + models -> routers)."""
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from pipeline.models import load_models
+from scene_store.store import SceneStore
+
+from . import errors
+from .demo import ensure_demo_scene
+from .deps import Runtime
+from .jobs import ImportJobs
+from .limits import BodyLimit, Gate
+from .routes import health, localize, scenes
+from .settings import Settings
+
+log = logging.getLogger("dsmloc")
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        store = SceneStore(settings.data_dir, settings.index_spec)
+        models = load_models(threads=settings.onnx_threads)
+        if settings.demo_scene:
+            ensure_demo_scene(store, models.backbone)
+        jobs = ImportJobs(store, models.backbone, settings)
+        app.state.runtime = Runtime(settings, store, models, jobs,
+                                    Gate(settings.localize_concurrency, settings.localize_queue))
+        log.info("serving %d scene(s) from %s", len(store.list_scenes()), settings.data_dir)
+        yield
+        jobs.shutdown()
+
+    app = FastAPI(title="dsmloc", version="1.0.0", lifespan=lifespan,
+                  description="Camera localization by dense scene matching (DSM, CVPR 2021): register a scene "
+                              "from posed RGB-D frames, then POST a photo to get its 6-DoF camera pose. Poses are "
+                              "camera-to-world 4x4, metres, OpenCV axes (x right, y down, z forward).")
+    app.add_middleware(BodyLimit, limit=settings.max_upload_bytes, archive_limit=settings.max_archive_bytes)
+    errors.install(app)
+    app.include_router(health.router)
+    app.include_router(scenes.router)
+    app.include_router(localize.router)
+    return app

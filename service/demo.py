@@ -1,0 +1,49 @@
+"""The built-in demo scene: a procedurally generated room (``scenegen``), so a fresh server answers
+at once and nothing non-commercial ships. Even frames are registered; odd frames are never stored,
+so they serve as honest query photos (``dsmloc demo-image``)."""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from pipeline.camera import Intrinsics
+from pipeline.frames import RGBDFrame
+from pipeline.register import register
+from scene_store.store import SceneStore
+
+DEMO_SEED = 7
+DEMO_FRAMES = 48
+DEMO_NAME = "demo"
+log = logging.getLogger("dsmloc.demo")
+
+
+def demo_scene():
+    from scenegen import generate_scene
+
+    return generate_scene(DEMO_SEED, n_frames=DEMO_FRAMES, kinect_noise=True)
+
+
+def ensure_demo_scene(store: SceneStore, backbone) -> str | None:
+    """Register the demo scene once per data dir (a marker file remembers it, so a user who deletes
+    the demo scene does not get it back on the next start)."""
+    marker = store.root / "demo-registered"
+    if marker.exists():
+        return None
+    scene = demo_scene()
+    k = Intrinsics(*scene.intrinsics)
+    info = store.create_scene(DEMO_NAME)
+    for i, f in enumerate(scene.frames[::2]):
+        register(store, backbone, info.id, RGBDFrame(f.rgb, f.depth_m, f.pose, k, f"demo-{2 * i:03d}"))
+    marker.write_text(info.id)
+    log.info("registered demo scene %s (%d frames)", info.id, len(scene.frames[::2]))
+    return info.id
+
+
+def demo_query(index: int = 17) -> tuple[np.ndarray, Intrinsics, np.ndarray]:
+    """An unregistered (odd) frame of the demo room: RGB, intrinsics and its true camera-to-world."""
+    if index % 2 == 0:
+        raise ValueError("even demo frames are registered; pick an odd index for an honest query")
+    scene = demo_scene()
+    f = scene.frames[index]
+    return f.rgb, Intrinsics(*scene.intrinsics), f.pose

@@ -1,0 +1,26 @@
+"""Shared resources, handed to routes as FastAPI dependencies."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from fastapi import Request
+
+from pipeline.models import Models
+from scene_store.store import SceneStore
+
+from .jobs import ImportJobs
+from .limits import Gate
+from .settings import Settings
+
+
+@dataclass
+class Runtime:
+    settings: Settings
+    store: SceneStore
+    models: Models
+    jobs: ImportJobs
+    gate: Gate
+
+
+def runtime(request: Request) -> Runtime:
+    return request.app.state.runtime

@@ -1,0 +1,82 @@
+"""Request-size limit and localize back-pressure."""
+from __future__ import annotations
+
+import threading
+
+from starlette.exceptions import HTTPException
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from .errors import Busy
+
+
+class BodyLimit:
+    """ASGI middleware: refuse bodies over ``limit`` bytes with 413, by header or while streaming,
+    before anything is parsed or written. Import uploads get their own, larger limit."""
+
+    def __init__(self, app: ASGIApp, limit: int, archive_limit: int):
+        self.app, self.limit, self.archive_limit = app, limit, archive_limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        limit = self.archive_limit if scope["path"].endswith("/import") else self.limit
+        for k, v in scope.get("headers", []):
+            if k == b"content-length" and v.isdigit() and int(v) > limit:
+                return await _too_large(send, limit)
+        seen = 0
+        started = False
+
+        async def limited_receive():
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > limit:
+                    raise _TooLarge(limit)
+            return msg
+
+        async def tracking_send(msg):
+            nonlocal started
+            if msg["type"] == "http.response.start":
+                started = True
+            await send(msg)
+
+        try:
+            await self.app(scope, limited_receive, tracking_send)
+        except _TooLarge:
+            if not started:
+                await _too_large(send, limit)
+
+
+class _TooLarge(HTTPException):
+    """An HTTPException so that FastAPI's body parsing re-raises it as a 413 (it turns any other
+    exception raised while reading the form into a 400)."""
+
+    def __init__(self, limit: int = 0):
+        super().__init__(413, f"request body too large: the limit is {limit} bytes")
+
+
+async def _too_large(send: Send, limit: int):
+    body = ('{"detail":"request body too large: the limit is %d bytes"}' % limit).encode()
+    await send({"type": "http.response.start", "status": 413,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})
+
+
+class Gate:
+    """At most ``concurrency`` localize computations at once and ``queue`` more waiting; beyond that,
+    :class:`Busy` (503 + Retry-After) instead of an unbounded pile of decoded images in memory."""
+
+    def __init__(self, concurrency: int, queue: int):
+        self._run = threading.BoundedSemaphore(concurrency)
+        self._slots = threading.BoundedSemaphore(concurrency + queue)
+
+    def __enter__(self):
+        if not self._slots.acquire(blocking=False):
+            raise Busy()
+        self._run.acquire()
+        return self
+
+    def __exit__(self, *exc):
+        self._run.release()
+        self._slots.release()

@@ -1,0 +1,69 @@
+"""Localize a photo: in a named scene, or wherever retrieval finds it."""
+from __future__ import annotations
+
+import base64
+
+import numpy as np
+from fastapi import APIRouter, Depends, File, Form, UploadFile
+
+from pipeline.camera import invert_pose, quaternion_wxyz
+from pipeline.frames import decode_image
+from pipeline.localize import LocalizeResult, localize
+
+from ..deps import Runtime, runtime
+from ..forms import intrinsics_field
+from ..schemas import DenseMap, LocalizeResponse, Pose, RetrievedFrame
+
+router = APIRouter(tags=["localize"])
+
+_IMAGE = File(description="the query photo, PNG or JPEG")
+_INTRINSICS = Form(description='JSON {"fx","fy","cx","cy"} of the photo, pixels')
+_RETURN = Form(False, description="also return the dense scene-coordinate map and its confidence")
+_METHOD = Form("dsm", description="dsm (learned heads, default) or top1 (best-correlated candidate, no heads)")
+
+
+def _b64(a: np.ndarray) -> str:
+    return base64.b64encode(np.ascontiguousarray(a, "<f2").tobytes()).decode()
+
+
+def response(r: LocalizeResult, with_coords: bool) -> LocalizeResponse:
+    pose = None
+    if r.localized:
+        c2w = r.pose_c2w
+        pose = Pose(camera_to_world=c2w.tolist(), world_to_camera=invert_pose(c2w).tolist(),
+                    quaternion_wxyz=quaternion_wxyz(c2w[:3, :3]), translation=c2w[:3, 3].tolist())
+    coords = None
+    if with_coords and r.dense is not None:
+        coords = DenseMap(shape=list(r.dense.coords_world.shape), coordinates=_b64(r.dense.coords_world),
+                          confidence=_b64(r.dense.confidence))
+    return LocalizeResponse(
+        localized=r.localized, scene_id=r.scene_id, method=r.method, pose=pose, inliers=r.inliers,
+        confidence=round(r.confidence, 4),
+        retrieved_frames=[RetrievedFrame(frame_id=f, score=round(s, 4)) for f, s in r.retrieved],
+        timings_ms={k: round(v, 2) for k, v in r.timings_ms.items()}, reason=r.reason or None, coordinates=coords)
+
+
+def _run(rt: Runtime, scene_id, image, intrinsics, method, return_coordinates) -> LocalizeResponse:
+    k = intrinsics_field(intrinsics)
+    if scene_id is not None:
+        rt.store.get_scene(scene_id)
+    rgb = decode_image(image.file.read(), "image", rt.settings.max_image_pixels)
+    with rt.gate:
+        result = localize(rgb, k, rt.store, scene_id, rt.models, method)
+    return response(result, return_coordinates)
+
+
+@router.post("/v1/scenes/{scene_id}/localize", response_model=LocalizeResponse, response_model_exclude_none=True,
+             summary="Localize a photo in a scene")
+def localize_in_scene(scene_id: str, image: UploadFile = _IMAGE, intrinsics: str = _INTRINSICS,
+                      return_coordinates: bool = _RETURN, method: str = _METHOD, rt: Runtime = Depends(runtime)):
+    """A photo whose pose cannot be found is a 200 with ``localized: false`` and a ``reason``."""
+    return _run(rt, scene_id, image, intrinsics, method, return_coordinates)
+
+
+@router.post("/localize", response_model=LocalizeResponse, response_model_exclude_none=True,
+             summary="Localize a photo; without scene_id, retrieval picks the scene")
+def localize_anywhere(image: UploadFile = _IMAGE, intrinsics: str = _INTRINSICS,
+                      scene_id: str | None = Form(None, description="omit to search every scene"),
+                      return_coordinates: bool = _RETURN, method: str = _METHOD, rt: Runtime = Depends(runtime)):
+    return _run(rt, scene_id, image, intrinsics, method, return_coordinates)

@@ -1,0 +1,88 @@
+"""Request and response models: the API's documentation (see /docs)."""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+
+class SceneCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=200, examples=["office-2nd-floor"])
+
+
+class Scene(BaseModel):
+    id: str
+    name: str
+    frames: int
+    created_at: float = Field(description="Unix time, seconds")
+    damaged: str | None = Field(None, description="why the scene cannot serve, when its files are damaged")
+
+
+class Frame(BaseModel):
+    id: int
+    scene_id: str
+    name: str | None
+    created_at: float
+    camera_to_world: list[list[float]]
+    intrinsics: dict = Field(description="fx, fy, cx, cy of the frame at the backbone resolution (640x480)")
+    width: int
+    height: int
+
+
+class FrameCreated(BaseModel):
+    id: int
+    scene_id: str
+    timings_ms: dict[str, float]
+
+
+class Job(BaseModel):
+    id: str
+    scene_id: str
+    status: Literal["queued", "running", "done", "failed", "interrupted"]
+    done: int = Field(description="frames processed so far (registered or failed)")
+    total: int
+    registered: int
+    frame_ids: list[int]
+    errors: list[dict] = Field(description='per-frame problems: [{"frame": name, "error": message}]')
+
+
+class Pose(BaseModel):
+    camera_to_world: list[list[float]] = Field(description="4x4, row-major, metres, OpenCV camera axes")
+    world_to_camera: list[list[float]]
+    quaternion_wxyz: list[float] = Field(description="rotation of camera_to_world, (w, x, y, z), w >= 0")
+    translation: list[float] = Field(description="camera centre in world coordinates, metres")
+
+
+class RetrievedFrame(BaseModel):
+    frame_id: int
+    score: float = Field(description="cosine similarity of the global descriptors")
+
+
+class DenseMap(BaseModel):
+    """Finest-level scene coordinates: ``shape`` = (rows, cols, 3), little-endian float16, base64.
+
+    Cell (r, c) covers the 8x8 block of the image resized to 640x480 whose centre is pixel
+    (8c + 3.5, 8r + 3.5) there, i.e. ((8c + 4) * W / 640 - 0.5, (8r + 4) * H / 480 - 0.5) in the uploaded
+    W x H image. NaN marks cells without an estimate."""
+
+    encoding: Literal["base64-float16-le"] = "base64-float16-le"
+    shape: list[int]
+    coordinates: str = Field(description="world x, y, z in metres per cell")
+    confidence: str = Field(description="(rows, cols) in [0, 1], same encoding")
+
+
+class LocalizeResponse(BaseModel):
+    localized: bool
+    scene_id: str
+    method: str
+    pose: Pose | None
+    inliers: int
+    confidence: float = Field(description="share of PnP inliers among the cells used")
+    retrieved_frames: list[RetrievedFrame]
+    timings_ms: dict[str, float]
+    reason: str | None = Field(None, description="why no pose was found, when localized is false")
+    coordinates: DenseMap | None = None
+
+
+class Health(BaseModel):
+    status: str
