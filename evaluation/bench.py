@@ -1,0 +1,288 @@
+"""The localization benchmark: register a scene's map frames, localize its queries, score every method.
+
+Usage (the kitchen-revisit protocol of ``shared/data/README.md``)::
+
+    python -m evaluation.bench ../shared/data/7scenes_redkitchen \\
+        --rgb-intrinsics 525,525,320,240 --depth-intrinsics 585,585,320,240 \\
+        --methods top1,dsm --json bench-out/kitchen.json
+
+* The folder is read with :func:`scene_store.layouts.read_layout` (7-Scenes or TUM layout) and split by
+  ``split.json`` (``map`` and ``query`` lists of frame names, e.g. ``"frame-000012"``).
+* Map frames go through the service's own registration path (``make_frame`` -> ``frame_record`` ->
+  ``SceneStore.add_frame``) into a fresh scene, in a temporary store unless ``--store-dir`` is given;
+  each frame is timed end to end (decode + validate, backbone + coordinates, fsynced write + index).
+* Each query is localized from its colour image and the RGB intrinsics only, once per method, in the
+  same run; its depth and pose are used only for scoring. Latency = wall time of the ``localize`` call.
+* Intrinsics: ``--rgb-intrinsics`` are the image camera's; ``--depth-intrinsics`` (if given) mean the
+  depth is not registered and is reprojected (7-Scenes: RGB 525, depth 585; ``camera-intrinsics.txt``
+  there is the *depth* camera's). Without ``--rgb-intrinsics`` the folder's intrinsics file is taken as
+  the image camera's, with registered depth (ICL-NUIM, TUM).
+* Deterministic: nothing here draws random numbers; PnP-RANSAC runs with its fixed seed (0) and FAISS
+  is exact (Flat). Latencies of course vary with the machine's load.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.camera import Intrinsics, pose_errors
+from pipeline.errors import DsmlocError, InputError
+from pipeline.frames import decode_image, make_frame
+from pipeline.localize import METHODS, localize, method_config
+from pipeline.models import Models, load_models
+from pipeline.register import frame_record
+from pipeline.scene_coords import coordinate_pyramid
+from scene_store.layouts import read_layout
+from scene_store.store import SceneStore
+
+from .metrics import COORD_THRESHOLDS_M, coord_key, coordinate_accuracy, format_table, share_within, summarize
+
+DEFAULT_METHODS = ("top1", "dsm")
+
+
+def parse_intrinsics(text: str | None, field: str) -> Intrinsics | None:
+    """``"fx,fy,cx,cy"`` (pixels) -> :class:`Intrinsics`; None stays None."""
+    if text is None:
+        return None
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise InputError(field, f"expected fx,fy,cx,cy (four numbers in pixels), got {text!r}") from None
+    if len(values) != 4:
+        raise InputError(field, f"expected fx,fy,cx,cy (four numbers in pixels), got {text!r}")
+    return Intrinsics.parse(values, field)
+
+
+def load_split(path: Path) -> tuple[list[str], list[str]]:
+    """``split.json`` -> (map frame names, query frame names)."""
+    data = json.loads(Path(path).read_text())
+    if not isinstance(data, dict) or not all(isinstance(data.get(k), list) for k in ("map", "query")):
+        raise ValueError(f"{path}: expected an object with 'map' and 'query' lists of frame names")
+    return [str(n) for n in data["map"]], [str(n) for n in data["query"]]
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _finite_or_none(x):
+    """JSON has no infinity: non-finite floats are written as null (the failure count says why)."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite_or_none(v) for v in x]
+    if isinstance(x, np.generic):
+        return _finite_or_none(x.item())
+    return x
+
+
+def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS, *,
+                  rgb_intrinsics: Intrinsics | None = None, depth_intrinsics: Intrinsics | None = None,
+                  depth_scale: float | None = None, split: Path | str | None = None,
+                  limit_queries: int | None = None, every: int = 1, store_dir: Path | str | None = None,
+                  models: Models | None = None, threads: int = 2,
+                  log: Callable[[str], None] | None = None) -> dict:
+    """Register ``data_dir``'s map frames, localize its queries with every method, return all numbers.
+
+    ``methods``: names from :data:`pipeline.localize.METHODS`; one the installation cannot run (``dsm``
+    without trained heads) is reported under ``summary[m]["skipped"]``, an unknown name is a
+    ``ValueError`` (raised before any work). ``rgb_intrinsics`` / ``depth_intrinsics``: see the module
+    docstring. ``depth_scale``: depth units per metre (default: the layout's, 1000 for 7-Scenes).
+    ``split``: default ``data_dir/split.json``. Queries are subsampled with stride ``every``, then cut to
+    the first ``limit_queries``. ``models``: preloaded models (else ``load_models(threads=threads)``).
+    ``log``: progress lines (e.g. ``print``), or None for silence.
+
+    Returns ``{"config", "registration", "summary": {method: summarize(...) | {"skipped": why}},
+    "queries": [per-query dicts]}``; translation in metres inside ``queries`` (``t_m``), cm in summaries.
+    """
+    say = log or (lambda _msg: None)
+    data_dir = Path(data_dir)
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
+    if every < 1:
+        raise ValueError("every must be >= 1")
+    layout = read_layout(data_dir)
+    image_k = rgb_intrinsics or layout.intrinsics
+    if image_k is None:
+        raise ValueError(f"{data_dir}: no intrinsics file; give --rgb-intrinsics fx,fy,cx,cy")
+    scale = depth_scale if depth_scale is not None else (layout.depth_scale or 1000.0)
+    split_path = Path(split) if split is not None else data_dir / "split.json"
+    map_names, query_names = load_split(split_path)
+    query_names = query_names[::every][:limit_queries]
+    index = {name: i for i, name in enumerate(layout.frames.names)}
+    missing = [n for n in map_names + query_names if n not in index]
+    if missing:
+        raise ValueError(f"{len(missing)} split frame(s) not usable in {data_dir} (first: {missing[0]}); "
+                         f"layout errors: {dict(layout.errors).get(missing[0], 'not found')}")
+
+    models = models or load_models(threads=threads)
+    runnable, summary = [], {}
+    for m in methods:
+        try:
+            method_config(m, models)
+            runnable.append(m)
+        except DsmlocError as e:
+            summary[m] = {"skipped": str(e)}
+            say(f"skipping {m}: {e}")
+
+    with tempfile.TemporaryDirectory(prefix="dsmloc-bench-") as tmp:
+        store = SceneStore(Path(store_dir) if store_dir is not None else Path(tmp))
+        scene = store.create_scene(f"bench {data_dir.name}")
+        registration = _register(store, scene.id, layout, map_names, index, image_k, depth_intrinsics, scale,
+                                 models, say)
+        per_query = []
+        acc = {m: {"errors": [], "lat": [], "coord": []} for m in runnable}
+        for qi, name in enumerate(query_names):
+            lf = layout.frames[index[name]]
+            truth = make_frame(lf.image, lf.depth, lf.pose, image_k, depth_intrinsics, scale, name=name)
+            true_xyz = coordinate_pyramid(truth.depth_m, truth.intrinsics, truth.pose)[-1]
+            true_pose = np.asarray(lf.pose, np.float64)  # pose.txt as written is the truth
+            rgb = decode_image(lf.image)  # RGB only: the localizer never sees the query's depth or pose
+            row = {"name": name, "methods": {}}
+            for m in runnable:
+                row["methods"][m] = rec = _localize_one(rgb, image_k, store, scene.id, models, m, true_pose,
+                                                        true_xyz, acc[m])
+            per_query.append(row)
+            say(f"[{qi + 1}/{len(query_names)}] {name}  " + "  ".join(
+                f"{m}: " + (f"{100 * r['t_m']:.1f}cm {r['r_deg']:.2f}° {r['latency_ms']:.0f}ms"
+                            if r["localized"] else f"failed ({r['reason']})")
+                for m, r in row["methods"].items()))
+    for m in runnable:
+        summary[m] = summarize(acc[m]["errors"], acc[m]["lat"], acc[m]["coord"])
+    summary = {m: summary[m] for m in methods}  # the order asked for
+    config = {"data_dir": str(data_dir), "split": str(split_path), "methods": list(methods),
+              "rgb_intrinsics": image_k.as_dict(),
+              "depth_intrinsics": depth_intrinsics.as_dict() if depth_intrinsics else None,
+              "depth_scale": scale, "every": every, "limit_queries": limit_queries, "n_map": len(map_names),
+              "n_queries": len(query_names), "threads": threads, "models_manifest": models.manifest,
+              "git_commit": _git_commit()}
+    return {"config": config, "registration": registration, "summary": summary, "queries": per_query}
+
+
+def _register(store: SceneStore, scene_id: str, layout, names: list[str], index: dict, image_k: Intrinsics,
+              depth_k: Intrinsics | None, scale: float, models: Models, say) -> dict:
+    """The service's registration path, frame by frame, timed (seconds) per stage and end to end."""
+    t_frame, t_make, t_record, t_store = [], [], [], []
+    for i, name in enumerate(names):
+        lf = layout.frames[index[name]]  # reading the files is not registration: outside the timing
+        t0 = time.perf_counter()
+        frame = make_frame(lf.image, lf.depth, lf.pose, image_k, depth_k, scale, name=name)
+        t1 = time.perf_counter()
+        rec = frame_record(frame, models.backbone)
+        t2 = time.perf_counter()
+        store.add_frame(scene_id, rec)
+        t3 = time.perf_counter()
+        t_make.append(t1 - t0)
+        t_record.append(t2 - t1)
+        t_store.append(t3 - t2)
+        t_frame.append(t3 - t0)
+        if (i + 1) % 25 == 0 or i + 1 == len(names):
+            say(f"registered {i + 1}/{len(names)} map frames ({(i + 1) / sum(t_frame):.2f} frames/s)")
+    total = float(sum(t_frame))
+    return {"frames": len(names), "total_s": total, "frames_per_s": len(names) / total if total else None,
+            "mean_ms": {"make_frame": 1e3 * float(np.mean(t_make)), "frame_record": 1e3 * float(np.mean(t_record)),
+                        "add_frame": 1e3 * float(np.mean(t_store)), "total": 1e3 * float(np.mean(t_frame))}
+            if names else {}}
+
+
+def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true_xyz, acc) -> dict:
+    """Localize one query with ``method``, score it, append to ``acc``; returns the per-query record."""
+    t0 = time.perf_counter()
+    try:
+        res = localize(rgb, image_k, store, scene_id, models, method=method)
+        error = None
+    except DsmlocError as e:  # a user-facing refusal (e.g. damaged scene): a failed query, not a crash
+        res, error = None, f"{type(e).__name__}: {e}"
+    latency = time.perf_counter() - t0
+    pose = res.pose_c2w if res is not None and res.localized else None
+    t_m, r_deg = pose_errors(pose, true_pose)
+    if res is not None and res.dense is not None:
+        cerr = coordinate_accuracy(res.dense.coords_world, true_xyz)
+    else:  # nothing predicted: every cell with known truth is a miss
+        cerr = np.full(int(np.isfinite(true_xyz).all(axis=-1).sum()), math.inf)
+    acc["errors"].append((t_m, r_deg))
+    acc["lat"].append(latency)
+    acc["coord"].append(cerr)
+    rec = {"localized": pose is not None, "t_m": t_m, "r_deg": r_deg, "latency_ms": 1e3 * latency,
+           "reason": error or (res.reason if res is not None else ""),
+           "inliers": res.inliers if res is not None else 0,
+           "retrieved": [int(fid) for fid, _ in res.retrieved] if res is not None else [],
+           "timings_ms": res.timings_ms if res is not None else {}, "n_coord_cells": int(cerr.size)}
+    for thr in COORD_THRESHOLDS_M:
+        rec[coord_key(thr)] = share_within(cerr, thr)
+    return rec
+
+
+def report(result: dict) -> str:
+    """The printed summary: the method table and the registration rate."""
+    reg, cfg = result["registration"], result["config"]
+    lines = [f"{cfg['data_dir']}: {cfg['n_map']} map frames, {cfg['n_queries']} queries", "",
+             format_table(result["summary"]), ""]
+    if reg.get("frames"):
+        ms = reg["mean_ms"]
+        lines.append(f"registration: {reg['frames_per_s']:.2f} frames/s ({reg['frames']} frames in "
+                     f"{reg['total_s']:.1f} s; per frame {ms['make_frame']:.0f} ms make_frame + "
+                     f"{ms['frame_record']:.0f} ms frame_record + {ms['add_frame']:.0f} ms add_frame)")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m evaluation.bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("data_dir", type=Path, help="scene folder in 7-Scenes (or TUM) layout with split.json")
+    p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                   help=f"comma-separated, from {', '.join(METHODS)} (default: %(default)s)")
+    p.add_argument("--rgb-intrinsics", metavar="FX,FY,CX,CY",
+                   help="image camera, pixels (default: the folder's intrinsics file, depth registered)")
+    p.add_argument("--depth-intrinsics", metavar="FX,FY,CX,CY",
+                   help="depth camera, pixels, if the depth is not registered to the image")
+    p.add_argument("--depth-scale", type=float, help="depth units per metre (default: the layout's, 1000)")
+    p.add_argument("--split", type=Path, help="split file (default: DATA_DIR/split.json)")
+    p.add_argument("--limit-queries", type=int, metavar="N", help="use only the first N queries (after --every)")
+    p.add_argument("--every", type=int, default=1, metavar="K", help="use every K-th query (default: all)")
+    p.add_argument("--store-dir", type=Path, help="register into this store instead of a temporary one")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: %(default)s)")
+    p.add_argument("--json", type=Path, metavar="OUT.json", help="write every number, per query too")
+    p.add_argument("--quiet", action="store_true", help="no per-frame progress on stderr")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    try:
+        rgb_k = parse_intrinsics(args.rgb_intrinsics, "--rgb-intrinsics")
+        depth_k = parse_intrinsics(args.depth_intrinsics, "--depth-intrinsics")
+        result = run_benchmark(
+            args.data_dir, methods, rgb_intrinsics=rgb_k, depth_intrinsics=depth_k, depth_scale=args.depth_scale,
+            split=args.split, limit_queries=args.limit_queries, every=args.every, store_dir=args.store_dir,
+            threads=args.threads, log=None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
+    except (ValueError, OSError, DsmlocError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(report(result))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(_finite_or_none(result), indent=1, allow_nan=False))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

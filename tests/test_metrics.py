@@ -1,0 +1,81 @@
+"""evaluation.metrics: the scoring on hand-made cases whose answers are worked out by hand."""
+import math
+
+import numpy as np
+import pytest
+
+from evaluation.metrics import coordinate_accuracy, format_table, share_within, summarize
+
+INF = math.inf
+
+
+def test_summarize_known_answer_with_failures_as_infinite():
+    # (metres, degrees); two failures, one of them half-finite (still no usable pose)
+    errors = [(0.01, 1.0), (0.03, 3.0), (0.04, 6.0), (0.08, 8.0), (INF, INF), (0.5, math.nan)]
+    latencies = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]
+    s = summarize(errors, latencies)
+    assert s["n_queries"] == 6 and s["n_localized"] == 4 and s["failures"] == 2
+    # sorted t (cm): 1, 3, 4, 8, inf, inf -> median (4 + 8) / 2; sorted r: 1, 3, 6, 8, inf, inf -> 7
+    assert s["median_t_cm"] == pytest.approx(6.0)
+    assert s["median_r_deg"] == pytest.approx(7.0)
+    # means over the 4 localized queries only
+    assert s["mean_t_cm"] == pytest.approx(4.0)
+    assert s["mean_r_deg"] == pytest.approx(4.5)
+    # shares over all 6: (5cm,5°) -> q0, q1; (2cm,2°) -> q0; (10cm,10°) -> q0..q3
+    assert s["pct_5cm_5deg"] == pytest.approx(100 * 2 / 6)
+    assert s["pct_2cm_2deg"] == pytest.approx(100 * 1 / 6)
+    assert s["pct_10cm_10deg"] == pytest.approx(100 * 4 / 6)
+    # numpy linear percentiles of 100..600 ms: p50 = 350, p90 = 550
+    assert s["latency_p50_ms"] == pytest.approx(350.0)
+    assert s["latency_p90_ms"] == pytest.approx(550.0)
+    assert "coord_pct_5cm" not in s
+
+
+def test_summarize_thresholds_are_strict_and_both_must_hold():
+    s = summarize([(0.05, 1.0), (0.01, 5.0), (0.0499, 4.99)], [])
+    assert s["pct_5cm_5deg"] == pytest.approx(100 / 3)
+    assert s["latency_p50_ms"] is None
+
+
+def test_summarize_mostly_failures_and_empty():
+    s = summarize([(0.01, 1.0), (INF, INF), (INF, INF)], [1.0, 1.0, 1.0])
+    assert s["median_t_cm"] == INF and s["median_r_deg"] == INF
+    assert s["mean_t_cm"] == pytest.approx(1.0) and s["failures"] == 2
+    none = summarize([(INF, INF)], [0.5])
+    assert none["mean_t_cm"] is None and none["pct_10cm_10deg"] == 0.0
+    empty = summarize([], [])
+    assert empty["n_queries"] == 0 and empty["median_t_cm"] is None and empty["pct_5cm_5deg"] is None
+    with pytest.raises(ValueError):
+        summarize([(0.01, 1.0)], [0.1, 0.2])
+
+
+def test_coordinate_accuracy_and_pooled_shares():
+    true = np.full((2, 3, 3), np.nan, np.float32)
+    true[0, 0] = [0, 0, 1]
+    true[0, 1] = [1, 0, 0]
+    true[1, 2] = [0, 2, 0]
+    true[1, 1] = [0, np.nan, 0]   # partly unknown truth: not scored
+    pred = np.zeros((2, 3, 3), np.float32)
+    pred[0, 0] = [0.03, 0, 1]     # 3 cm
+    pred[0, 1] = [1, 0.08, 0]     # 8 cm
+    pred[1, 2] = np.nan           # no prediction where truth is known: a miss
+    err = coordinate_accuracy(pred, true)
+    np.testing.assert_allclose(err, [0.03, 0.08, INF], rtol=1e-5)
+    assert share_within(err, 0.05) == pytest.approx(100 / 3)
+    assert share_within(err, 0.10) == pytest.approx(200 / 3)
+    # pooled over queries: cells, not queries, are the unit
+    s = summarize([(0.01, 1.0), (0.01, 1.0)], [], coord_errors=[err, np.array([0.01])])
+    assert s["n_coord_cells"] == 4
+    assert s["coord_pct_5cm"] == pytest.approx(50.0) and s["coord_pct_10cm"] == pytest.approx(75.0)
+    with pytest.raises(ValueError):
+        coordinate_accuracy(pred[:1], true)
+
+
+def test_format_table_rows_and_skipped():
+    s = summarize([(0.01, 1.0), (INF, INF), (INF, INF)], [0.1, 0.2, 0.3], coord_errors=np.array([0.01]))
+    text = format_table({"top1": s, "dsm": {"skipped": "no heads"}})
+    lines = text.splitlines()
+    assert lines[0].startswith("| method") and "% (5cm,5°)" in lines[0] and "coords <10cm %" in lines[0]
+    assert lines[2].startswith("| top1") and "inf" in lines[2] and "33.3" in lines[2]
+    assert lines[-1] == "skipped dsm: no heads"
+    assert len({len(line) for line in lines[:3]}) == 1  # aligned columns
