@@ -254,11 +254,25 @@ class SceneStore:
                      np.ascontiguousarray(rec.descriptor, np.float32).tobytes()))
                 frame_id = int(cur.lastrowid)
                 db.execute("UPDATE scenes SET version = version + 1 WHERE id = ?", (scene_id,))
+                version = db.execute("SELECT version FROM scenes WHERE id = ?", (scene_id,)).fetchone()["version"]
         except BaseException:
             shutil.rmtree(fdir / uid, ignore_errors=True)
             raise
-        self._refresh_index(scene_id)
+        self._append_to_index(scene_id, frame_id, rec.descriptor, version)
         return frame_id
+
+    def _append_to_index(self, scene_id: str, frame_id: int, descriptor: np.ndarray, version: int) -> None:
+        """Add one frame to the cached index when it is exactly one version behind (the common case
+        of a single writer); otherwise rebuild from the database. Keeps imports O(n), not O(n^2)."""
+        with self._lock:
+            cached = self._indexes.get(scene_id)
+            if cached is not None and cached[0] == version - 1 and cached[1].is_trained:
+                index = cached[1]
+                index.add_with_ids(np.ascontiguousarray(descriptor[None], np.float32), np.array([frame_id], np.int64))
+                save_index(index, self.scene_dir(scene_id) / "index.faiss")
+                self._indexes[scene_id] = (version, index)
+                return
+        self._refresh_index(scene_id)
 
     def delete_frame(self, scene_id: str, frame_id: int) -> None:
         info = self.get_frame(scene_id, frame_id)

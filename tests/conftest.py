@@ -143,8 +143,6 @@ class Api:
             data["method"] = method
         data.update({k: (json.dumps(v) if isinstance(v, bool) else v) for k, v in fields.items()})
         url = "/localize" if sid is None else f"/v1/scenes/{sid}/localize"
-        if sid is None:
-            data.pop("scene_id", None)
         return self.c.post(url, data=data, files={"image": ("q.jpg", image, "image/jpeg")})
 
     def wait_job(self, job_id: str, timeout_s: float = 240) -> dict:

@@ -1,0 +1,73 @@
+"""The scene store on disk: atomic frames, the persisted index checked against the database."""
+import numpy as np
+import pytest
+
+from pipeline.camera import Intrinsics
+from pipeline.errors import ConflictError, NotFoundError
+from scene_store.index import index_ids
+from scene_store.store import FrameRecord, SceneStore
+
+
+def record(rng, name):
+    feats = [rng.standard_normal((h, w, 64)).astype(np.float32) for h, w in ((15, 20), (30, 40), (60, 80))]
+    xyz = [rng.standard_normal((h, w, 3)).astype(np.float32) for h, w in ((15, 20), (30, 40), (60, 80))]
+    xyz[2][0, 0] = np.nan
+    d = rng.standard_normal(4096).astype(np.float32)
+    return FrameRecord(feats, xyz, d / np.linalg.norm(d), np.eye(4), Intrinsics(500, 500, 319.5, 239.5), 640, 480,
+                       name)
+
+
+def test_frames_round_trip_and_index_survives_restart(tmp_path):
+    rng = np.random.default_rng(0)
+    store = SceneStore(tmp_path)
+    scene = store.create_scene("a")
+    recs = [record(rng, f"f{i}") for i in range(5)]
+    ids = [store.add_frame(scene.id, r) for r in recs]
+    assert store.get_scene(scene.id).frames == 5
+    view = store.load_views(scene.id, [ids[2]])[0]
+    assert np.allclose(view.feats[1], recs[2].feats[1], atol=2e-3)          # float16 on disk
+    assert np.array_equal(view.xyz[2], recs[2].xyz[2], equal_nan=True)
+    hits = store.search(scene.id, recs[3].descriptor, 2)
+    assert hits[0][0] == ids[3] and hits[0][1] == pytest.approx(1.0, abs=1e-5)
+
+    again = SceneStore(tmp_path)                                            # a restarted server
+    assert sorted(index_ids(again.index(scene.id)).tolist()) == ids
+    assert again.search(scene.id, recs[3].descriptor, 2) == hits
+
+
+def test_index_rebuilt_when_file_is_corrupt_or_stale(tmp_path):
+    rng = np.random.default_rng(1)
+    store = SceneStore(tmp_path)
+    scene = store.create_scene("a")
+    recs = [record(rng, None) for _ in range(3)]
+    ids = [store.add_frame(scene.id, r) for r in recs]
+    (tmp_path / "scenes" / scene.id / "index.faiss").write_bytes(b"garbage")
+    fresh = SceneStore(tmp_path)
+    assert fresh.search(scene.id, recs[1].descriptor, 1)[0][0] == ids[1]
+    store.delete_frame(scene.id, ids[1])
+    assert ids[1] not in [f for f, _ in fresh.search(scene.id, recs[1].descriptor, 3)]
+
+
+def test_sweep_removes_half_written_frames(tmp_path):
+    store = SceneStore(tmp_path)
+    scene = store.create_scene("a")
+    frames = tmp_path / "scenes" / scene.id / "frames"
+    (frames / ".deadbeef.tmp").mkdir()                   # a crash while writing files
+    (frames / "0123abcd").mkdir()                         # a crash after rename, before the row
+    SceneStore(tmp_path)
+    assert list(frames.iterdir()) == []
+    assert store.get_scene(scene.id).frames == 0
+
+
+def test_errors(tmp_path):
+    store = SceneStore(tmp_path)
+    scene = store.create_scene("empty")
+    with pytest.raises(ConflictError, match="no frames"):
+        store.search(scene.id, np.zeros(4096, np.float32), 5)
+    for bad in ("../etc", "A" * 300, "", "x/y"):
+        with pytest.raises(NotFoundError):
+            store.get_scene(bad)
+    store.delete_scene(scene.id)
+    with pytest.raises(NotFoundError):
+        store.get_scene(scene.id)
+    assert not (tmp_path / "scenes" / scene.id).exists()
