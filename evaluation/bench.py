@@ -113,7 +113,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
     """
     say = log or (lambda _msg: None)
     data_dir = Path(data_dir)
-    unknown = [m for m in methods if m not in METHODS]
+    unknown = [m for m in methods if m.split("+")[0] not in METHODS]
     if unknown:
         raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
     if every < 1:
@@ -206,7 +206,8 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
     """Localize one query with ``method``, score it, append to ``acc``; returns the per-query record."""
     t0 = time.perf_counter()
     try:
-        res = localize(rgb, image_k, store, scene_id, models, method=method)
+        res = localize(rgb, image_k, store, scene_id, models, method=method.split("+")[0],
+                       conf=method_config(method, models))
         error = None
     except DsmlocError as e:  # a user-facing refusal (e.g. damaged scene): a failed query, not a crash
         res, error = None, f"{type(e).__name__}: {e}"

@@ -6,7 +6,7 @@ retrieval (FAISS over VLAD) -> backbone pyramid -> coarse-to-fine correlation / 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -58,10 +58,36 @@ def cell_centres(h: int, w: int) -> np.ndarray:
     return np.stack([u, v], axis=-1).astype(np.float64)
 
 
+def parse_method(spec: str) -> MethodConfig:
+    """A method name with optional overrides, e.g. ``top1+pnp_solver=opencv+retrieve=3`` or
+    ``dsm+sort=false``: variants for benchmarks and ablations, as data rather than code paths.
+    Keys are fields of :class:`MethodConfig` or :class:`DenseConfig`."""
+    name, *overrides = spec.split("+")
+    if name not in METHODS:
+        raise ConflictError(f"unknown method {name!r}; choose one of {', '.join(METHODS)}")
+    conf = METHODS[name]
+    dense = {}
+    top = {}
+    for item in overrides:
+        key, _, text = item.partition("=")
+        target = top if key in MethodConfig.__dataclass_fields__ else dense
+        fields = MethodConfig.__dataclass_fields__ if target is top else DenseConfig.__dataclass_fields__
+        if key not in fields or key == "dense":
+            raise ConflictError(f"unknown method option {key!r} in {spec!r}")
+        default = getattr(conf if target is top else conf.dense, key)
+        if isinstance(default, bool):
+            value = text.lower() in ("1", "true", "yes")
+        else:
+            try:
+                value = type(default)(text)
+            except ValueError:
+                raise ConflictError(f"method option {key}={text!r} is not a {type(default).__name__}") from None
+        target[key] = value
+    return replace(conf, dense=replace(conf.dense, **dense), **top)
+
+
 def method_config(method: str, models: Models) -> MethodConfig:
-    if method not in METHODS:
-        raise ConflictError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    conf = METHODS[method]
+    conf = parse_method(method)
     if conf.dense.learned and models.heads is None:
         raise ConflictError("method 'dsm' needs the trained heads, which this installation lacks; use 'top1'")
     return conf

@@ -133,8 +133,11 @@ def test_localize_coordinates_match_truth(top1_results, icl):
     """The dense map, decoded, against the truth from the query's own depth and pose.
 
     Truth per cell: mean world point of the valid pixels of its 8x8 block (cells with full depth only,
-    so depth edges do not count). Measured: median 0.5 cm, 90th percentile about 2 cm, ~96 % within
-    5 cm; a wrong cell convention (a half-cell shift) or wrong axes would put the median at several cm."""
+    so depth edges do not count). Measured on the four queries: every cell has an estimate, median
+    error 1.1-1.2 cm, 90th percentile 3-5 cm, 90-95 % of cells within 5 cm. That is what top1 can do: it
+    copies the coordinate of the best-matching scene cell, and one 8-pixel cell spans about 3 cm at the
+    room's 2 m. Thresholds: median < 2.5 cm, > 80 % within 5 cm; a map in the wrong frame, with
+    swapped axes or misregistered cells is off by decimetres and fails both."""
     q = ICL_QUERIES[0]
     m = top1_results[q]["coordinates"]
     assert m["encoding"] == "base64-float16-le" and m["shape"] == [60, 80, 3]
@@ -155,7 +158,7 @@ def test_localize_coordinates_match_truth(top1_results, icl):
     both = est & valid
     assert both.mean() > 0.5, f"only {both.mean():.0%} of cells have both an estimate and full depth"
     err = np.linalg.norm(xyz[both] - truth[both], axis=-1)
-    assert np.median(err) < 0.02, np.median(err)
+    assert np.median(err) < 0.025, np.median(err)
     assert np.mean(err < 0.05) > 0.8, np.mean(err < 0.05)
 
 

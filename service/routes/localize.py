@@ -8,7 +8,8 @@ from fastapi import APIRouter, Depends, File, Form, UploadFile
 
 from pipeline.camera import invert_pose, quaternion_wxyz
 from pipeline.frames import decode_image
-from pipeline.localize import LocalizeResult, localize
+from pipeline.errors import InputError
+from pipeline.localize import METHODS, LocalizeResult, localize
 
 from ..deps import Runtime, runtime
 from ..forms import intrinsics_field
@@ -44,6 +45,8 @@ def response(r: LocalizeResult, with_coords: bool) -> LocalizeResponse:
 
 
 def _run(rt: Runtime, scene_id, image, intrinsics, method, return_coordinates) -> LocalizeResponse:
+    if method not in METHODS:  # plain names only over HTTP; variants are for benchmarks
+        raise InputError("method", f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     k = intrinsics_field(intrinsics)
     if scene_id is not None:
         rt.store.get_scene(scene_id)
