@@ -15,7 +15,7 @@ COPY evaluation ./evaluation
 RUN pip install .
 
 FROM python:3.11-slim
-RUN useradd --create-home --uid 10001 dsmloc \
+RUN useradd --create-home --uid 10001 --user-group dsmloc \
     && mkdir -p /data && chown dsmloc:dsmloc /data
 COPY --from=build /opt/venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH \
@@ -23,7 +23,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     DSMLOC_HOST=0.0.0.0 \
     DSMLOC_PORT=8000 \
     PYTHONUNBUFFERED=1
-USER dsmloc
+USER 10001:10001
 VOLUME ["/data"]
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
