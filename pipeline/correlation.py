@@ -40,6 +40,8 @@ class SceneView:
     pose: np.ndarray            # (4, 4) camera-to-world
     intrinsics: Intrinsics      # at the backbone resolution
     frame_id: int = -1
+    kp_xyz: np.ndarray | None = None    # (n, 3) world points of the sparse keypoints (method=sparse)
+    kp_desc: np.ndarray | None = None   # (n, 128) uint8 RootSIFT
 
 
 @dataclass

@@ -12,6 +12,7 @@ import numpy as np
 
 from scene_store.store import SceneStore
 
+from . import sparse
 from .camera import Intrinsics
 from .dense import DenseConfig, DenseResult, regress
 from .errors import ConflictError
@@ -28,11 +29,13 @@ class MethodConfig:
     pnp_solver: str = "poselib"
     min_confidence: float = 0.0     # cells below this confidence are left out of PnP
     min_inliers: int = 20
+    matcher: str = "dense"          # "dense" (coarse-to-fine correlation) or "sparse" (SIFT, mutual NN)
 
 
 METHODS: dict[str, MethodConfig] = {
     "dsm": MethodConfig(DenseConfig(learned=True), min_confidence=0.3),
     "top1": MethodConfig(DenseConfig(learned=False)),
+    "sparse": MethodConfig(DenseConfig(learned=False), matcher="sparse", pnp_threshold_px=8.0),
 }
 
 
@@ -110,19 +113,37 @@ def localize(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_i
     views = store.load_views(scene_id, [fid for fid, _ in retrieved])
     t2 = time.perf_counter()
     timings["retrieval"] = 1e3 * (t2 - t1)
-    dense = regress(pyr, views, conf.dense, models.heads)
-    timings.update(dense.timings_ms)
+    if conf.matcher == "sparse":
+        dense = None
+        pix, pts = sparse_correspondences(rgb, intrinsics, views)
+        timings["matching"] = 1e3 * (time.perf_counter() - t2)
+    else:
+        dense = regress(pyr, views, conf.dense, models.heads)
+        timings.update(dense.timings_ms)
+        h, w = dense.coords_world.shape[:2]
+        use = dense.support & np.isfinite(dense.coords_world[..., 0]) & (dense.confidence >= conf.min_confidence)
+        pix, pts = cell_centres(h, w)[use], dense.coords_world[use]
     t3 = time.perf_counter()
-    h, w = dense.coords_world.shape[:2]
-    use = dense.support & np.isfinite(dense.coords_world[..., 0]) & (dense.confidence >= conf.min_confidence)
-    pix = cell_centres(h, w)[use]
-    pnp = solve_pnp(pix, dense.coords_world[use], pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver,
-                    min_inliers=conf.min_inliers)
+    pnp = solve_pnp(pix, pts, pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver, min_inliers=conf.min_inliers)
     timings["pnp"] = 1e3 * (time.perf_counter() - t3)
     timings["total"] = 1e3 * (time.perf_counter() - t0)
     n_in = int(pnp.inliers.sum())
-    return LocalizeResult(pnp.ok, pnp.pose_c2w, n_in, n_in / max(int(use.sum()), 1), retrieved, timings,
+    return LocalizeResult(pnp.ok, pnp.pose_c2w, n_in, n_in / max(len(pix), 1), retrieved, timings,
                           pnp.reason, dense, scene_id, method)
+
+
+def sparse_correspondences(rgb: np.ndarray, intrinsics: Intrinsics, views) -> tuple[np.ndarray, np.ndarray]:
+    """Query keypoints matched mutually to each retrieved frame's keypoints -> (pixels, world points)."""
+    kp, _ = sparse.extract(rgb, intrinsics)
+    pix, pts = [], []
+    for v in views:
+        if v.kp_desc is None:
+            raise ConflictError("this scene was registered without sparse keypoints; re-register it for "
+                                "method 'sparse'")
+        m = sparse.mutual_matches(kp.desc, np.asarray(v.kp_desc))
+        pix.append(kp.xy[m[:, 0]])
+        pts.append(np.asarray(v.kp_xyz)[m[:, 1]])
+    return np.concatenate(pix).astype(np.float64), np.concatenate(pts).astype(np.float64)
 
 
 def _best_scene(store: SceneStore, descriptor: np.ndarray, n: int) -> tuple[str, list]:

@@ -6,6 +6,7 @@ import time
 from scene_store.layouts import SceneLayout
 from scene_store.store import FrameRecord, JobInfo, SceneStore
 
+from . import sparse
 from .camera import Intrinsics
 from .errors import DsmlocError, NotFoundError
 from .features import Backbone
@@ -16,8 +17,11 @@ from .scene_coords import coordinate_pyramid
 def frame_record(frame: RGBDFrame, backbone: Backbone) -> FrameRecord:
     pyr = backbone(frame.rgb, frame.intrinsics)
     xyz = coordinate_pyramid(frame.depth_m, frame.intrinsics, frame.pose)
+    kp, k_model = sparse.extract(frame.rgb, frame.intrinsics)
+    kp_xyz, kp_desc = sparse.lift(kp, frame.depth_m, k_model, frame.pose)
     h, w = frame.rgb.shape[:2]
-    return FrameRecord(pyr.feats, xyz, pyr.descriptor, frame.pose, pyr.intrinsics, w, h, frame.name)
+    return FrameRecord(pyr.feats, xyz, pyr.descriptor, frame.pose, pyr.intrinsics, w, h, frame.name,
+                       kp_xyz, kp_desc)
 
 
 def register(store: SceneStore, backbone: Backbone, scene_id: str, frame: RGBDFrame) -> tuple[int, dict]:

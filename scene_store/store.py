@@ -90,6 +90,8 @@ class FrameRecord:
     width: int
     height: int
     name: str | None = None
+    kp_xyz: np.ndarray | None = None   # (n, 3) float32 world points of sparse keypoints
+    kp_desc: np.ndarray | None = None  # (n, 128) uint8
 
 
 @dataclass
@@ -110,6 +112,29 @@ def _fsync_write(path: Path, array: np.ndarray) -> None:
         np.save(f, array)
         f.flush()
         os.fsync(f.fileno())
+
+
+def _npy_problem(path: Path, shape: tuple[int, int]) -> str | None:
+    """Why ``path`` is not a complete .npy array of ``shape`` (reads the header only), or None."""
+    try:
+        with open(path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            read_header = {(1, 0): np.lib.format.read_array_header_1_0,
+                           (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+            if read_header is None:
+                return f"has an unsupported .npy version {version}"
+            found, _, dtype = read_header(f)
+            expected = f.tell() + int(np.prod(found)) * dtype.itemsize
+            size = os.fstat(f.fileno()).st_size
+    except FileNotFoundError:
+        return "is missing"
+    except (OSError, ValueError, EOFError):  # numpy raises ValueError/EOFError for bad or short headers
+        return "is unreadable (not an .npy array)"
+    if tuple(found) != tuple(shape):
+        return f"holds an array of shape {list(found)}, expected {list(shape)}"
+    if size != expected:
+        return f"is truncated or padded ({size} bytes, expected {expected})"
+    return None
 
 
 def check_id(value: str, what: str = "scene id") -> str:
@@ -215,15 +240,18 @@ class SceneStore:
         shutil.rmtree(self.scene_dir(scene_id), ignore_errors=True)
 
     def damage(self, scene_id: str) -> str | None:
-        """Cheap integrity check (files present, sizes plausible); None when the scene is healthy."""
+        """Cheap integrity check (each array file present, its .npy header readable and its size
+        exactly what the header and the frame's shapes say); None when the scene is healthy."""
         sdir = self.scene_dir(scene_id)
         with self._db() as db:
-            rows = db.execute("SELECT id, uid FROM frames WHERE scene_id = ?", (scene_id,)).fetchall()
+            rows = db.execute("SELECT id, uid, shapes FROM frames WHERE scene_id = ?", (scene_id,)).fetchall()
         for r in rows:
-            for name in ("feats.npy", "xyz.npy"):
-                p = sdir / "frames" / r["uid"] / name
-                if not p.is_file() or p.stat().st_size < 128:
-                    return f"frame {r['id']}: {name} is missing or truncated"
+            shapes = json.loads(r["shapes"])
+            n = sum(h * w for h, w, _ in shapes)
+            for name, cols in (("feats.npy", shapes[0][2]), ("xyz.npy", 3)):
+                problem = _npy_problem(sdir / "frames" / r["uid"] / name, (n, cols))
+                if problem:
+                    return f"frame {r['id']}: {name} {problem}"
         return None
 
     # -- frames -----------------------------------------------------------------------------
@@ -238,6 +266,9 @@ class SceneStore:
             shapes = [list(f.shape) for f in rec.feats]
             _fsync_write(tmp / "feats.npy", np.concatenate([f.reshape(-1, f.shape[-1]) for f in rec.feats]).astype(np.float16))
             _fsync_write(tmp / "xyz.npy", np.concatenate([x.reshape(-1, 3) for x in rec.xyz]).astype(np.float32))
+            if rec.kp_xyz is not None:
+                _fsync_write(tmp / "kp_xyz.npy", np.asarray(rec.kp_xyz, np.float32).reshape(-1, 3))
+                _fsync_write(tmp / "kp_desc.npy", np.asarray(rec.kp_desc, np.uint8).reshape(-1, 128))
             os.replace(tmp, fdir / uid)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -324,10 +355,14 @@ class SceneStore:
                     o += h * w
                 if o != len(feats) or o != len(xyz):
                     raise ValueError("array sizes do not match the frame's shapes")
-            except (OSError, ValueError) as e:
+            except (OSError, ValueError, EOFError) as e:  # np.load raises EOFError on an empty file
                 raise DamagedSceneError(f"scene {scene_id}: frame {fid} is unreadable ({e})") from e
+            kp_xyz = kp_desc = None
+            if (fdir / "kp_xyz.npy").exists():
+                kp_xyz = np.load(fdir / "kp_xyz.npy", mmap_mode="r")
+                kp_desc = np.load(fdir / "kp_desc.npy", mmap_mode="r")
             views.append(SceneView(f_levels, x_levels, np.array(json.loads(r["pose"])),
-                                   Intrinsics(**json.loads(r["intrinsics"])), fid))
+                                   Intrinsics(**json.loads(r["intrinsics"])), fid, kp_xyz, kp_desc))
         return views
 
     # -- retrieval --------------------------------------------------------------------------

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, File, Form, UploadFile
 
 from pipeline.camera import invert_pose, quaternion_wxyz
 from pipeline.frames import decode_image
-from pipeline.errors import InputError
+from pipeline.errors import DamagedSceneError, InputError
 from pipeline.localize import METHODS, LocalizeResult, localize
 
 from ..deps import Runtime, runtime
@@ -49,7 +49,9 @@ def _run(rt: Runtime, scene_id, image, intrinsics, method, return_coordinates) -
         raise InputError("method", f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     k = intrinsics_field(intrinsics)
     if scene_id is not None:
-        rt.store.get_scene(scene_id)
+        damaged = rt.store.get_scene(scene_id).damaged
+        if damaged:  # fenced off as a whole, whether or not retrieval would touch the damaged frame
+            raise DamagedSceneError(f"scene {scene_id}: {damaged}")
     rgb = decode_image(image.file.read(), "image", rt.settings.max_image_pixels)
     with rt.gate:
         result = localize(rgb, k, rt.store, scene_id, rt.models, method)
