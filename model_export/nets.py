@@ -1,7 +1,8 @@
 """Net_coords and Net_conf (DSM, CVPR 2021, supplementary + reference-code notes), sized for a CPU.
 
 Net_coords (one per pyramid level): a per-cell residual MLP (1x1 convolutions with bottlenecks) over
-the sorted cost-coordinate volume predicts a first coordinate; a small dense block of 3x3
+the sorted cost-coordinate volume predicts a first coordinate as a residual on the best-ranked
+candidate (zero-initialised, so an untrained head equals top-1); a small dense block of 3x3
 convolutions over [reduced query feature, MLP feature, previous estimate, first prediction] adds
 spatial context and predicts a correction. Widths are smaller than the paper's (128 instead of 256
 hidden, growth 16) so a 60x80 level costs ~0.7 GMAC and a query stays under 0.5 s on two cores.
@@ -40,6 +41,7 @@ class CoordHead(nn.Module):
         super().__init__()
         self.mlp = nn.Sequential(nn.Conv2d(4 * k, hidden, 1), nn.ReLU(inplace=True),
                                  *[Bottleneck(hidden, hidden // 2) for _ in range(blocks)])
+        self.k = k
         self.mlp_out = nn.Conv2d(hidden, 3, 1)
         self.reduce_mlp = nn.Conv2d(hidden, 32, 1)
         self.reduce_query = nn.Conv2d(FEAT, 32, 1)
@@ -49,10 +51,15 @@ class CoordHead(nn.Module):
             self.dense.append(nn.Sequential(nn.Conv2d(ch, growth, 3, padding=1), nn.ReLU(inplace=True)))
             ch += growth
         self.out = nn.Conv2d(ch, 3, 1)
+        for last in (self.mlp_out, self.out):
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
 
     def forward(self, volume, query, prev):
         h = self.mlp(volume)
-        first = self.mlp_out(h)
+        # residual on the best-ranked candidate (channels K..K+2 of the volume): at initialisation the
+        # head *is* top-1, so training can only learn to do better than the sorted cost volume's peak
+        first = volume[:, self.k:self.k + 3] + self.mlp_out(h)
         x = torch.cat([torch.relu(self.reduce_query(query)), torch.relu(self.reduce_mlp(h)), prev, first], 1)
         for layer in self.dense:
             x = torch.cat([x, layer(x)], 1)

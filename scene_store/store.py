@@ -190,6 +190,7 @@ class SceneStore:
             uids = {(r["scene_id"], r["uid"]) for r in db.execute("SELECT scene_id, uid FROM frames")}
             db.execute("UPDATE jobs SET status='interrupted', updated_at=? WHERE status IN ('queued','running')",
                        (time.time(),))
+        shutil.rmtree(self.root / "tmp", ignore_errors=True)  # uploads unpacked for imports a crash interrupted
         for sdir in (self.root / "scenes").iterdir():
             if sdir.name not in known:
                 shutil.rmtree(sdir, ignore_errors=True)

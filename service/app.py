@@ -14,6 +14,7 @@ from .demo import ensure_demo_scene
 from .deps import Runtime
 from .jobs import ImportJobs
 from .limits import BodyLimit, Gate
+from .observability import Metrics, RequestContext
 from .routes import health, localize, scenes
 from .settings import Settings
 
@@ -30,8 +31,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if settings.demo_scene:
             ensure_demo_scene(store, models.backbone)
         jobs = ImportJobs(store, models.backbone, settings)
+        app.state.metrics = Metrics(store)
         app.state.runtime = Runtime(settings, store, models, jobs,
-                                    Gate(settings.localize_concurrency, settings.localize_queue))
+                                    Gate(settings.localize_concurrency, settings.localize_queue), app.state.metrics)
         log.info("serving %d scene(s) from %s", len(store.list_scenes()), settings.data_dir)
         yield
         jobs.shutdown()
@@ -41,6 +43,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                               "from posed RGB-D frames, then POST a photo to get its 6-DoF camera pose. Poses are "
                               "camera-to-world 4x4, metres, OpenCV axes (x right, y down, z forward).")
     app.add_middleware(BodyLimit, limit=settings.max_upload_bytes, archive_limit=settings.max_archive_bytes)
+    app.add_middleware(RequestContext, metrics_getter=lambda: getattr(app.state, "metrics", None))
     errors.install(app)
     app.include_router(health.router)
     app.include_router(scenes.router)

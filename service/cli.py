@@ -11,6 +11,7 @@ def serve(args) -> None:
     import uvicorn
 
     from .app import create_app
+    from .observability import configure_logging
     from .settings import Settings
 
     overrides = {k: v for k, v in {"host": args.host, "port": args.port, "data_dir": args.data_dir}.items()
@@ -18,6 +19,7 @@ def serve(args) -> None:
     if args.no_demo:
         overrides["demo_scene"] = False
     settings = Settings(**overrides)
+    configure_logging(settings.log_level)
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
                 log_level=settings.log_level, timeout_graceful_shutdown=30)
 

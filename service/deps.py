@@ -10,6 +10,7 @@ from scene_store.store import SceneStore
 
 from .jobs import ImportJobs
 from .limits import Gate
+from .observability import Metrics
 from .settings import Settings
 
 
@@ -20,6 +21,7 @@ class Runtime:
     models: Models
     jobs: ImportJobs
     gate: Gate
+    metrics: Metrics
 
 
 def runtime(request: Request) -> Runtime:

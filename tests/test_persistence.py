@@ -5,11 +5,16 @@ import shutil
 import threading
 import time
 
+from pathlib import Path
+from types import SimpleNamespace
+
 import httpx
 import numpy as np
 import pytest
 
 from conftest import TUM_DIR, Api, make_client, tum_archive
+from pipeline.errors import DamagedSceneError
+from scene_store.store import SceneStore
 
 A_FRAMES = [0, 12, 24, 36, 48, 60, 72]     # scene A: 7 frames, so a query retrieves 5 of them
 B_FRAMES = [120, 132, 144]                 # scene B: another part of the same room
@@ -21,65 +26,61 @@ def _snapshot(a: Api, sids, icl) -> dict:
     out = {"scenes": a.c.get("/v1/scenes").json(), "frames": {}, "localize": {}}
     for sid in sids:
         out["frames"][sid] = a.c.get(f"/v1/scenes/{sid}/frames").json()
-    for q in (A_QUERY, 30):
-        r = a.localize(sids[0], icl.image(q), icl.K, return_coordinates=True)
+    for key, sid, q in (("A", sids[0], A_QUERY), ("anywhere", None, B_QUERY)):
+        r = a.localize(sid, icl.image(q), icl.K, return_coordinates=True)
         assert r.status_code == 200, r.text
         body = r.json()
         assert body["localized"], body
         body.pop("timings_ms")
-        out["localize"][q] = body
-    r = a.localize(None, icl.image(B_QUERY), icl.K)
-    body = r.json()
-    body.pop("timings_ms")
-    out["localize"]["anywhere"] = body
+        out["localize"][key] = body
     return out
 
 
-def test_restart_gives_identical_scenes_frames_and_poses(tmp_path, icl):
-    data = tmp_path / "store"
-    client, _ = make_client(data)
-    with client:
-        a = Api(client, data)
-        sids = [a.create_scene("a"), a.create_scene("b"), a.create_scene("empty")]
-        for i in A_FRAMES[:5]:
-            a.add_icl(sids[0], icl, i)
-        for i in B_FRAMES:
-            a.add_icl(sids[1], icl, i)
-        before = _snapshot(a, sids, icl)
-    assert before["localize"]["anywhere"]["scene_id"] == sids[1]
-
-    for damage_index in (None, "delete", "garbage"):   # the index is derived data: rebuilt when lost
-        index = data / "scenes" / sids[0] / "index.faiss"
-        if damage_index == "delete":
-            index.unlink()
-        elif damage_index == "garbage":
-            index.write_bytes(b"not a faiss index")
-        client, _ = make_client(data)
-        with client:
-            after = _snapshot(Api(client, data), sids, icl)
-        assert after == before, f"answers changed after a restart (index: {damage_index})"
-        assert index.is_file()
-
-
-# ---------------------------------------------------------------------------------------- damage
 @pytest.fixture(scope="module")
 def two_scenes(tmp_path_factory, icl):
-    """A closed data dir holding scenes A and B; tests corrupt copies of it."""
+    """A closed data dir holding scenes A and B (and an empty one), and what the app that registered
+    them answered before it shut down. Tests work on copies of the folder."""
+    import sqlite3
+
     data = tmp_path_factory.mktemp("two-scenes") / "store"
     client, _ = make_client(data)
     with client:
         a = Api(client, data)
-        ids = {"A": a.create_scene("A"), "B": a.create_scene("B")}
+        ids = {"A": a.create_scene("A"), "B": a.create_scene("B"), "empty": a.create_scene("empty")}
         frames = {"A": {i: a.add_icl(ids["A"], icl, i) for i in A_FRAMES},
                   "B": {i: a.add_icl(ids["B"], icl, i) for i in B_FRAMES}}
-        uids = {}
-    import sqlite3
-
+        snapshot = _snapshot(a, [ids["A"], ids["B"], ids["empty"]], icl)
+    assert snapshot["localize"]["anywhere"]["scene_id"] == ids["B"]
     with sqlite3.connect(data / "dsmloc.sqlite") as db:
         uids = dict(db.execute("SELECT id, uid FROM frames").fetchall())
-    return data, ids, frames, uids
+    return SimpleNamespace(data=data, ids=ids, frames=frames, uids=uids, snapshot=snapshot)
 
 
+def _copy(two_scenes, tmp_path) -> Path:
+    data = tmp_path / "store"
+    shutil.copytree(two_scenes.data, data)
+    return data
+
+
+@pytest.mark.parametrize("index_damage", [None, "deleted", "garbage"])
+def test_restart_gives_identical_scenes_frames_and_poses(two_scenes, tmp_path, icl, index_damage):
+    """A new app on the same data dir answers exactly as the one that registered the frames; the
+    FAISS index is derived data, rebuilt from SQLite when it is lost or unreadable."""
+    data = _copy(two_scenes, tmp_path)
+    ids = two_scenes.ids
+    index = data / "scenes" / ids["A"] / "index.faiss"
+    if index_damage == "deleted":
+        index.unlink()
+    elif index_damage == "garbage":
+        index.write_bytes(b"not a faiss index")
+    client, _ = make_client(data)
+    with client:
+        after = _snapshot(Api(client, data), [ids["A"], ids["B"], ids["empty"]], icl)
+    assert after == two_scenes.snapshot
+    assert index.is_file() and index.stat().st_size > 1000
+
+
+# ---------------------------------------------------------------------------------------- damage
 def _truncate(p, size):
     with open(p, "r+b") as f:
         f.truncate(size)
@@ -95,48 +96,71 @@ CORRUPTIONS = {
 }
 
 
-@pytest.mark.parametrize("corruption", list(CORRUPTIONS))
-@pytest.mark.parametrize("which", ["retrieved", "not retrieved"])
-def test_damaged_scene_is_reported_and_fenced_off(two_scenes, tmp_path, icl, corruption, which):
-    """One frame file of scene A is damaged: A says so (GET), refuses to localize (409), and can be
-    repaired by deleting the frame; scene B keeps serving, also through /localize without scene_id. ``which`` picks a frame
-    that the query retrieves (0) or one it does not (72, the far end of A): either way A is fenced off,
-    as the store promises ("a scene whose files are damaged ... refuses to localize")."""
-    src, ids, frames, uids = two_scenes
-    data = tmp_path / "store"
-    shutil.copytree(src, data)
-    fid = frames["A"][0 if which == "retrieved" else 72]
-    CORRUPTIONS[corruption](data / "scenes" / ids["A"] / "frames" / uids[fid])
+def _corrupt(two_scenes, data, corruption, icl_index) -> int:
+    fid = two_scenes.frames["A"][icl_index]
+    CORRUPTIONS[corruption](data / "scenes" / two_scenes.ids["A"] / "frames" / two_scenes.uids[fid])
+    return fid
 
+
+@pytest.mark.parametrize("corruption", list(CORRUPTIONS))
+def test_damaged_frame_is_reported(two_scenes, tmp_path, icl, corruption):
+    """One frame file of scene A is damaged: GET says so (naming the frame), A's localize is a 409,
+    B is not affected, and the server is ready."""
+    data = _copy(two_scenes, tmp_path)
+    fid = _corrupt(two_scenes, data, corruption, 0)
+    ids = two_scenes.ids
     client, _ = make_client(data)
     with client:
         a = Api(client, data)
         assert client.get("/readyz").json()["status"] == "ready"
-        scene_a, scene_b = a.scene(ids["A"]), a.scene(ids["B"])
+        scene_a = a.scene(ids["A"])
         assert scene_a["damaged"] and f"frame {fid}" in scene_a["damaged"], scene_a
-        assert scene_b["damaged"] is None
-        listed = {s["id"]: s for s in client.get("/v1/scenes").json()}
-        assert listed[ids["A"]]["damaged"] == scene_a["damaged"] and listed[ids["B"]]["damaged"] is None
-
+        assert a.scene(ids["B"])["damaged"] is None
+        listed = {s["id"]: s["damaged"] for s in client.get("/v1/scenes").json()}
+        assert listed == {ids["A"]: scene_a["damaged"], ids["B"]: None, ids["empty"]: None}
         r = a.localize(ids["A"], icl.image(A_QUERY), icl.K)
         assert r.status_code == 409, r.text
-        assert "damaged" in r.json()["detail"]
+        assert "damaged" in r.json()["detail"] and f"frame {fid}" in r.json()["detail"]
 
+
+def test_damaged_scene_is_fenced_off_and_others_serve(two_scenes, tmp_path, icl):
+    """The damaged frame is one the query would not retrieve (72, the far end of A): A still refuses
+    to localize, as the store promises ("a scene whose files are damaged ... refuses to localize"),
+    rather than answer from a scene it knows is broken. B keeps serving, also through /localize
+    without scene_id; deleting the bad frame repairs A."""
+    data = _copy(two_scenes, tmp_path)
+    fid = _corrupt(two_scenes, data, "xyz truncated to half", 72)
+    ids = two_scenes.ids
+    client, _ = make_client(data)
+    with client:
+        a = Api(client, data)
+        r = a.localize(ids["A"], icl.image(A_QUERY), icl.K)
+        assert r.status_code == 409 and "damaged" in r.json()["detail"], r.text
         r = a.localize(ids["B"], icl.image(B_QUERY), icl.K)
         assert r.status_code == 200 and r.json()["localized"], r.text
         for q in (A_QUERY, B_QUERY):   # the damaged scene is never the answer of a scene search
             r = a.localize(None, icl.image(q), icl.K)
             assert r.status_code == 200 and r.json()["scene_id"] == ids["B"], r.text
-
         a.add_icl(ids["B"], icl, 150)                  # B still takes frames
         assert a.frames(ids["B"]) == len(B_FRAMES) + 1
-        # recovery: remove the damaged frame and A serves again; or drop A altogether
+
         assert client.delete(f"/v1/scenes/{ids['A']}/frames/{fid}").status_code == 204
         assert a.scene(ids["A"])["damaged"] is None
         r = a.localize(ids["A"], icl.image(A_QUERY), icl.K)
         assert r.status_code == 200 and r.json()["localized"], r.text
         assert client.delete(f"/v1/scenes/{ids['A']}").status_code == 204
         assert client.get(f"/v1/scenes/{ids['A']}").status_code == 404
+
+
+@pytest.mark.parametrize("corruption", ["feats truncated to 0", "feats header overwritten", "xyz truncated to half"])
+def test_store_load_views_raises_damaged_not_a_crash(two_scenes, tmp_path, corruption):
+    """Below the HTTP fence: reading a damaged frame is a DamagedSceneError (409), never a bare
+    EOFError/ValueError (500)."""
+    data = _copy(two_scenes, tmp_path)
+    fid = _corrupt(two_scenes, data, corruption, 0)
+    store = SceneStore(data)
+    with pytest.raises(DamagedSceneError, match=f"frame {fid}"):
+        store.load_views(two_scenes.ids["A"], [fid])
 
 
 # ---------------------------------------------------------------------------------------- kill -9
@@ -182,11 +206,11 @@ def test_kill9_while_uploading_loses_at_most_the_frame_in_flight(server_factory,
         assert up.progress.wait_for(lambda: len(up.created) >= 6 or up.errors, timeout=180), "uploads too slow"
     assert not up.errors, up.errors
     time.sleep(0.15)            # the next upload is now being decoded, featurised or written
-    in_flight = up.in_flight
     server.kill9()
     up.join(timeout=60)
-    created = list(up.created)
-    assert up.errors, "the upload in flight should have died with the server"
+    assert not up.is_alive()
+    created, in_flight = list(up.created), up.in_flight   # in_flight: the upload that got no answer
+    assert up.errors and in_flight is not None, "the upload in flight should have died with the server"
 
     server = server_factory(data)
     with httpx.Client(base_url=server.url, timeout=120) as c:
@@ -235,7 +259,8 @@ def test_kill9_during_import_marks_the_job_interrupted(server_factory, tmp_path)
         # the job's record lags the frames by at most the one registered just before the kill
         assert scene["frames"] - job["registered"] in (0, 1), (scene, job)
         assert 5 <= scene["frames"] < 58
-        assert not any((data / "tmp").iterdir())           # the unpacked archive was swept
+        tmp = data / "tmp"                                    # the unpacked archive was swept
+        assert not tmp.exists() or not any(tmp.iterdir()), list(tmp.iterdir())
         rgb = sorted((TUM_DIR / "rgb").iterdir())[0]
         r = a.localize(sid, rgb.read_bytes(), {"fx": 535.4, "fy": 539.2, "cx": 320.1, "cy": 247.6})
         assert r.status_code == 200, r.text

@@ -1,5 +1,6 @@
 from fastapi import APIRouter, Depends
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from ..deps import Runtime, runtime
 from ..schemas import Health
@@ -19,3 +20,8 @@ def readyz(rt: Runtime = Depends(runtime)):
     except Exception as e:  # the store is unreadable: not ready, but still answering
         return JSONResponse({"status": f"store unreadable: {type(e).__name__}"}, status_code=503)
     return Health(status="ready" if rt.models.backbone is not None else "loading")
+
+
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response)
+def metrics(rt: Runtime = Depends(runtime)):
+    return Response(generate_latest(rt.metrics.registry), media_type=CONTENT_TYPE_LATEST)

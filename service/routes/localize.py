@@ -55,6 +55,7 @@ def _run(rt: Runtime, scene_id, image, intrinsics, method, return_coordinates) -
     rgb = decode_image(image.file.read(), "image", rt.settings.max_image_pixels)
     with rt.gate:
         result = localize(rgb, k, rt.store, scene_id, rt.models, method)
+    rt.metrics.observe_localize(method, result.localized, result.reason, result.timings_ms)
     return response(result, return_coordinates)
 
 

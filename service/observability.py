@@ -1,0 +1,122 @@
+"""Prometheus metrics, a request id on every response, and structured JSON logs.
+
+Metrics (``GET /metrics``, Prometheus text format):
+* ``dsmloc_http_requests_total{route, method, status}`` and ``dsmloc_http_request_seconds{route, method}``
+  — per endpoint, labelled by the route *template* (``/v1/scenes/{scene_id}/localize``) so ids don't
+  explode cardinality;
+* ``dsmloc_stage_seconds{stage}`` — backbone, retrieval, correlation, heads, matching, pnp, total;
+* ``dsmloc_localize_total{method, outcome}`` with outcome ``localized`` or the failure reason class;
+* ``dsmloc_scenes`` / ``dsmloc_frames`` — what the store holds, read at scrape time.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import re
+import time
+import uuid
+
+from prometheus_client import CollectorRegistry, Counter, Histogram
+from prometheus_client.core import GaugeMetricFamily
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
+
+
+class Metrics:
+    def __init__(self, store):
+        self.registry = CollectorRegistry()
+        self.requests = Counter("dsmloc_http_requests", "HTTP requests", ["route", "method", "status"],
+                                registry=self.registry)
+        self.latency = Histogram("dsmloc_http_request_seconds", "HTTP request latency", ["route", "method"],
+                                 buckets=_BUCKETS, registry=self.registry)
+        self.stages = Histogram("dsmloc_stage_seconds", "localization time per pipeline stage", ["stage"],
+                                buckets=_BUCKETS, registry=self.registry)
+        self.outcomes = Counter("dsmloc_localize", "localize results", ["method", "outcome"],
+                                registry=self.registry)
+        self.registry.register(_StoreCollector(store))
+
+    def observe_localize(self, method: str, localized: bool, reason: str, timings_ms: dict) -> None:
+        for stage, ms in timings_ms.items():
+            self.stages.labels(stage).observe(ms / 1e3)
+        self.outcomes.labels(method, "localized" if localized else _reason_class(reason)).inc()
+
+
+def _reason_class(reason: str) -> str:
+    """Bounded label values: the reason's leading words without numbers ("only N inliers" -> "only_inliers")."""
+    words = re.sub(r"[^a-z ]", " ", (reason or "unknown").lower()).split()[:3]
+    return "_".join(words) or "unknown"
+
+
+class _StoreCollector:
+    def __init__(self, store):
+        self.store = store
+
+    def collect(self):
+        scenes = self.store.list_scenes()
+        yield GaugeMetricFamily("dsmloc_scenes", "scenes stored", value=len(scenes))
+        yield GaugeMetricFamily("dsmloc_frames", "frames stored", value=sum(s.frames for s in scenes))
+        yield GaugeMetricFamily("dsmloc_damaged_scenes", "scenes whose files are damaged",
+                                value=sum(1 for s in scenes if s.damaged))
+
+
+class RequestContext:
+    """ASGI middleware: a request id (the client's ``X-Request-ID`` if sane, else a new one) echoed in
+    the response header, one JSON log line per request, and the per-route metrics."""
+
+    def __init__(self, app: ASGIApp, metrics_getter):
+        self.app = app
+        self.metrics_getter = metrics_getter
+        self.log = logging.getLogger("dsmloc.access")
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        given = dict(scope.get("headers", [])).get(b"x-request-id", b"").decode("latin-1")
+        rid = given if re.fullmatch(r"[A-Za-z0-9._-]{1,64}", given) else uuid.uuid4().hex
+        scope.setdefault("state", {})["request_id"] = rid
+        status = 500
+        t0 = time.perf_counter()
+
+        async def send_with_id(msg):
+            nonlocal status
+            if msg["type"] == "http.response.start":
+                status = msg["status"]
+                msg = {**msg, "headers": [*msg.get("headers", []), (b"x-request-id", rid.encode())]}
+            await send(msg)
+
+        try:
+            await self.app(scope, receive, send_with_id)
+        finally:
+            dt = time.perf_counter() - t0
+            route = scope.get("route")
+            path = getattr(route, "path", None) or "unmatched"
+            metrics = self.metrics_getter()
+            if metrics is not None:
+                metrics.requests.labels(path, scope["method"], str(status)).inc()
+                metrics.latency.labels(path, scope["method"]).observe(dt)
+            self.log.info("request", extra={"request_id": rid, "method": scope["method"], "path": scope["path"],
+                                            "route": path, "status": status, "ms": round(1e3 * dt, 1)})
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object per line: time, level, logger, message and any structured extras."""
+
+    _skip = set(logging.makeLogRecord({}).__dict__) | {"message", "asctime"}
+
+    def format(self, record: logging.LogRecord) -> str:
+        out = {"time": round(record.created, 3), "level": record.levelname.lower(), "logger": record.name,
+               "message": record.getMessage()}
+        out.update({k: v for k, v in record.__dict__.items() if k not in self._skip})
+        if record.exc_info:
+            out["exception"] = self.formatException(record.exc_info)
+        return json.dumps(out, default=str)
+
+
+def configure_logging(level: str) -> None:
+    handler = logging.StreamHandler()
+    handler.setFormatter(JsonFormatter())
+    root = logging.getLogger("dsmloc")
+    root.handlers[:] = [handler]
+    root.setLevel(level.upper())
+    root.propagate = False
