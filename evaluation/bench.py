@@ -19,6 +19,10 @@ Usage (the kitchen-revisit protocol of ``shared/data/README.md``)::
   the image camera's, with registered depth (ICL-NUIM, TUM).
 * Deterministic: nothing here draws random numbers; PnP-RANSAC runs with its fixed seed (0) and FAISS
   is exact (Flat). Latencies of course vary with the machine's load.
+* ``--plots DIR`` (needs matplotlib) writes ``coordinate_cdf.png`` (share of query cells within each
+  scene-coordinate error, one curve per method) and ``coordinate_map.png`` (one query's predicted finest
+  coordinate maps beside the truth; ``--plot-query NAME``, default the median query of the first dense
+  method); see :mod:`evaluation.plots`.
 """
 from __future__ import annotations
 
@@ -37,7 +41,8 @@ import numpy as np
 from pipeline.camera import Intrinsics, pose_errors
 from pipeline.errors import DsmlocError, InputError
 from pipeline.frames import decode_image, make_frame
-from pipeline.localize import METHODS, localize, method_config
+from pipeline.localize import METHODS, localize, localize_video, method_config
+from pipeline.sequences import Sequences
 from pipeline.models import Models, load_models
 from pipeline.register import frame_record
 from pipeline.scene_coords import coordinate_pyramid
@@ -96,7 +101,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
                   rgb_intrinsics: Intrinsics | None = None, depth_intrinsics: Intrinsics | None = None,
                   depth_scale: float | None = None, split: Path | str | None = None,
                   limit_queries: int | None = None, every: int = 1, store_dir: Path | str | None = None,
-                  models: Models | None = None, threads: int = 2,
+                  models: Models | None = None, threads: int = 2, keep_maps: bool | str = False,
                   log: Callable[[str], None] | None = None) -> dict:
     """Register ``data_dir``'s map frames, localize its queries with every method, return all numbers.
 
@@ -106,14 +111,21 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
     docstring. ``depth_scale``: depth units per metre (default: the layout's, 1000 for 7-Scenes).
     ``split``: default ``data_dir/split.json``. Queries are subsampled with stride ``every``, then cut to
     the first ``limit_queries``. ``models``: preloaded models (else ``load_models(threads=threads)``).
-    ``log``: progress lines (e.g. ``print``), or None for silence.
+    ``log``: progress lines (e.g. ``print``), or None for silence. ``keep_maps``: also keep the predicted
+    finest coordinate maps and the true ones (for :mod:`evaluation.plots`): True = of every query, a
+    query name = of that query only (a ``ValueError`` if it is not among the queries used).
 
     Returns ``{"config", "registration", "summary": {method: summarize(...) | {"skipped": why}},
-    "queries": [per-query dicts]}``; translation in metres inside ``queries`` (``t_m``), cm in summaries.
+    "queries": [per-query dicts], "_arrays": {...}}``; translation in metres inside ``queries`` (``t_m``),
+    cm in summaries. ``_arrays`` holds numpy arrays for plots, never written to JSON (:func:`json_ready`):
+    ``coord_errors`` ``{method: [per-query 1-D array of per-cell errors, metres, inf = miss]}`` (aligned
+    with ``queries``), and with ``keep_maps`` ``coord_maps`` ``{method: {query: (60, 80, 3) world
+    metres}}`` (dense methods, localize calls that returned) and ``true_coords`` ``{query: (60, 80, 3)}``.
     """
     say = log or (lambda _msg: None)
     data_dir = Path(data_dir)
-    unknown = [m for m in methods if m.split("+")[0] not in METHODS]
+    unknown = [m for m in methods if m.split("@")[0].split("+")[0] not in METHODS
+               or m.partition("@")[2] not in ("", "video", "video-both")]
     if unknown:
         raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
     if every < 1:
@@ -126,6 +138,9 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
     split_path = Path(split) if split is not None else data_dir / "split.json"
     map_names, query_names = load_split(split_path)
     query_names = query_names[::every][:limit_queries]
+    if isinstance(keep_maps, str) and keep_maps not in query_names:
+        raise ValueError(f"query {keep_maps!r} is not among the {len(query_names)} queries used "
+                         f"(after --every / --limit-queries); first ones: {', '.join(query_names[:3])}")
     index = {name: i for i, name in enumerate(layout.frames.names)}
     missing = [n for n in map_names + query_names if n not in index]
     if missing:
@@ -136,7 +151,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
     runnable, summary = [], {}
     for m in methods:
         try:
-            method_config(m, models)
+            method_config(m.split("@")[0], models)
             runnable.append(m)
         except DsmlocError as e:
             summary[m] = {"skipped": str(e)}
@@ -148,17 +163,24 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
         registration = _register(store, scene.id, layout, map_names, index, image_k, depth_intrinsics, scale,
                                  models, say)
         per_query = []
-        acc = {m: {"errors": [], "lat": [], "coord": []} for m in runnable}
+        acc = {m: {"errors": [], "lat": [], "coord": [], "maps": {}} for m in runnable}
+        true_maps = {}
+        # "<method>@video": the queries in frame order as one sequence, with temporal fusion
+        sequences = {m: Sequences(idle_s=1e9) for m in runnable if "@" in m}
         for qi, name in enumerate(query_names):
             lf = layout.frames[index[name]]
             truth = make_frame(lf.image, lf.depth, lf.pose, image_k, depth_intrinsics, scale, name=name)
             true_xyz = coordinate_pyramid(truth.depth_m, truth.intrinsics, truth.pose)[-1]
             true_pose = np.asarray(lf.pose, np.float64)  # pose.txt as written is the truth
             rgb = decode_image(lf.image)  # RGB only: the localizer never sees the query's depth or pose
+            keep = keep_maps is True or keep_maps == name
+            if keep:
+                true_maps[name] = true_xyz
             row = {"name": name, "methods": {}}
             for m in runnable:
                 row["methods"][m] = rec = _localize_one(rgb, image_k, store, scene.id, models, m, true_pose,
-                                                        true_xyz, acc[m])
+                                                        true_xyz, acc[m], sequences.get(m),
+                                                        keep_name=name if keep else None)
             per_query.append(row)
             say(f"[{qi + 1}/{len(query_names)}] {name}  " + "  ".join(
                 f"{m}: " + (f"{100 * r['t_m']:.1f}cm {r['r_deg']:.2f}° {r['latency_ms']:.0f}ms"
@@ -173,7 +195,18 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
               "depth_scale": scale, "every": every, "limit_queries": limit_queries, "n_map": len(map_names),
               "n_queries": len(query_names), "threads": threads, "models_manifest": models.manifest,
               "git_commit": _git_commit()}
-    return {"config": config, "registration": registration, "summary": summary, "queries": per_query}
+    arrays = {"coord_errors": {m: acc[m]["coord"] for m in runnable}}
+    if keep_maps:
+        arrays["coord_maps"] = {m: acc[m]["maps"] for m in runnable}
+        arrays["true_coords"] = true_maps
+    return {"config": config, "registration": registration, "summary": summary, "queries": per_query,
+            "_arrays": arrays}
+
+
+def json_ready(result: dict) -> dict:
+    """``result`` without its in-memory-only entries (keys starting with ``_``), non-finite floats as
+    None: what ``--json`` writes."""
+    return _finite_or_none({k: v for k, v in result.items() if not k.startswith("_")})
 
 
 def _register(store: SceneStore, scene_id: str, layout, names: list[str], index: dict, image_k: Intrinsics,
@@ -202,12 +235,19 @@ def _register(store: SceneStore, scene_id: str, layout, names: list[str], index:
             if names else {}}
 
 
-def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true_xyz, acc) -> dict:
-    """Localize one query with ``method``, score it, append to ``acc``; returns the per-query record."""
+def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true_xyz, acc,
+                  sequences: Sequences | None = None, keep_name: str | None = None) -> dict:
+    """Localize one query with ``method``, score it, append to ``acc`` (and its predicted coordinate map
+    to ``acc["maps"][keep_name]`` when ``keep_name`` is given); returns the per-query record."""
+    spec, _, mode = method.partition("@")
+    conf = method_config(spec, models)
     t0 = time.perf_counter()
     try:
-        res = localize(rgb, image_k, store, scene_id, models, method=method.split("+")[0],
-                       conf=method_config(method, models))
+        if sequences is not None:
+            res = localize_video(rgb, image_k, store, scene_id, models, sequences, "bench", None,
+                                 spec.split("+")[0], conf, policy="both" if mode == "video-both" else "fallback")
+        else:
+            res = localize(rgb, image_k, store, scene_id, models, method=spec.split("+")[0], conf=conf)
         error = None
     except DsmlocError as e:  # a user-facing refusal (e.g. damaged scene): a failed query, not a crash
         res, error = None, f"{type(e).__name__}: {e}"
@@ -216,6 +256,8 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
     t_m, r_deg = pose_errors(pose, true_pose)
     if res is not None and res.dense is not None:
         cerr = coordinate_accuracy(res.dense.coords_world, true_xyz)
+        if keep_name is not None:
+            acc["maps"][keep_name] = res.dense.coords_world
     else:  # nothing predicted: every cell with known truth is a miss
         cerr = np.full(int(np.isfinite(true_xyz).all(axis=-1).sum()), math.inf)
     acc["errors"].append((t_m, r_deg))
@@ -244,11 +286,15 @@ def report(result: dict) -> str:
     return "\n".join(lines)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m evaluation.bench", description=__doc__.split("\n\n")[0])
+def build_parser(prog: str = "python -m evaluation.bench", description: str | None = None,
+                 with_methods: bool = True) -> argparse.ArgumentParser:
+    """The benchmark's options; :mod:`evaluation.ablations` reuses them (``with_methods=False``: it
+    chooses the methods itself)."""
+    p = argparse.ArgumentParser(prog=prog, description=description or __doc__.split("\n\n")[0])
     p.add_argument("data_dir", type=Path, help="scene folder in 7-Scenes (or TUM) layout with split.json")
-    p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
-                   help=f"comma-separated, from {', '.join(METHODS)} (default: %(default)s)")
+    if with_methods:
+        p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                       help=f"comma-separated, from {', '.join(METHODS)} (default: %(default)s)")
     p.add_argument("--rgb-intrinsics", metavar="FX,FY,CX,CY",
                    help="image camera, pixels (default: the folder's intrinsics file, depth registered)")
     p.add_argument("--depth-intrinsics", metavar="FX,FY,CX,CY",
@@ -260,28 +306,64 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--store-dir", type=Path, help="register into this store instead of a temporary one")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: %(default)s)")
     p.add_argument("--json", type=Path, metavar="OUT.json", help="write every number, per query too")
+    p.add_argument("--plots", type=Path, metavar="DIR",
+                   help="write coordinate_cdf.png and coordinate_map.png into DIR (needs matplotlib)")
+    p.add_argument("--plot-query", metavar="NAME",
+                   help="query shown in coordinate_map.png (default: the median-error query of the first "
+                        "dense method)")
     p.add_argument("--quiet", action="store_true", help="no per-frame progress on stderr")
     return p
 
 
+def run_from_args(args: argparse.Namespace, methods: Sequence[str]) -> dict:
+    """:func:`run_benchmark` with the options of :func:`build_parser`. Raises ``ValueError``, ``OSError``,
+    :class:`DsmlocError`, or :class:`evaluation.plots.PlotsUnavailable` (``--plots`` without matplotlib:
+    checked before any work)."""
+    if args.plots is not None:
+        from .plots import require_matplotlib
+
+        require_matplotlib()
+    elif args.plot_query is not None:
+        raise ValueError("--plot-query needs --plots DIR")
+    rgb_k = parse_intrinsics(args.rgb_intrinsics, "--rgb-intrinsics")
+    depth_k = parse_intrinsics(args.depth_intrinsics, "--depth-intrinsics")
+    keep_maps: bool | str = False if args.plots is None else (args.plot_query or True)
+    return run_benchmark(
+        args.data_dir, methods, rgb_intrinsics=rgb_k, depth_intrinsics=depth_k, depth_scale=args.depth_scale,
+        split=args.split, limit_queries=args.limit_queries, every=args.every, store_dir=args.store_dir,
+        threads=args.threads, keep_maps=keep_maps,
+        log=None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
+
+
+def write_outputs(args: argparse.Namespace, result: dict) -> None:
+    """``--json`` and ``--plots``, each file announced on stdout."""
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(json_ready(result), indent=1, allow_nan=False))
+        print(f"wrote {args.json}")
+    if args.plots is not None:
+        from .plots import make_plots
+
+        for path in make_plots(result, args.plots, query=args.plot_query):
+            print(f"wrote {path}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    from .plots import PlotsUnavailable  # plots imports matplotlib only when it draws
+
     args = build_parser().parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     try:
-        rgb_k = parse_intrinsics(args.rgb_intrinsics, "--rgb-intrinsics")
-        depth_k = parse_intrinsics(args.depth_intrinsics, "--depth-intrinsics")
-        result = run_benchmark(
-            args.data_dir, methods, rgb_intrinsics=rgb_k, depth_intrinsics=depth_k, depth_scale=args.depth_scale,
-            split=args.split, limit_queries=args.limit_queries, every=args.every, store_dir=args.store_dir,
-            threads=args.threads, log=None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
-    except (ValueError, OSError, DsmlocError) as e:
+        result = run_from_args(args, methods)
+    except (ValueError, OSError, DsmlocError, PlotsUnavailable) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(report(result))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(_finite_or_none(result), indent=1, allow_nan=False))
-        print(f"wrote {args.json}")
+    try:
+        write_outputs(args, result)
+    except (OSError, PlotsUnavailable) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .camera import invert_pose, transform
-from .correlation import TOP_K, CostVolume, SceneView, coarse_volume, fine_volume, upsample
+from .correlation import TOP_K, CostVolume, SceneView, Temporal, coarse_volume, fine_volume, upsample
 from .features import Pyramid
 from .heads import Heads
 
@@ -40,8 +40,10 @@ def _top1_confidence(vol: CostVolume) -> np.ndarray:
     return np.clip(c[..., 0], 0, 1) * np.clip(1 - c[..., 1] / np.maximum(c[..., 0], 1e-6) + 0.5, 0, 1)
 
 
-def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Heads | None) -> DenseResult:
-    """Finest-level scene coordinates of every query cell, from the retrieved ``views``."""
+def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Heads | None,
+            temporal: Temporal | None = None) -> DenseResult:
+    """Finest-level scene coordinates of every query cell, from the retrieved ``views`` (and, for a
+    video frame, fused with the previous frame of its sequence)."""
     # float16 on disk; one conversion of the N views is far cheaper than converting gathered windows
     views = [replace(v, feats=[np.asarray(f, np.float32) for f in v.feats]) for v in views]
     world_to_ref = invert_pose(views[0].pose)
@@ -51,10 +53,10 @@ def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Head
     for level, query in enumerate(pyr.feats):
         t0 = time.perf_counter()
         if level == 0:
-            vol = coarse_volume(query, views, world_to_ref, conf.top_k, conf.sort)
+            vol = coarse_volume(query, views, world_to_ref, conf.top_k, conf.sort, temporal)
             prev_up = None
         else:
-            vol = fine_volume(query, views, world_to_ref, level, est, conf.window, conf.top_k, conf.sort)
+            vol = fine_volume(query, views, world_to_ref, level, est, conf.window, conf.top_k, conf.sort, temporal)
             prev_up = upsample(est)
         t1 = time.perf_counter()
         t_corr += t1 - t0

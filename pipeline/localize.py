@@ -14,11 +14,13 @@ from scene_store.store import SceneStore
 
 from . import sparse
 from .camera import Intrinsics
+from .correlation import Temporal
 from .dense import DenseConfig, DenseResult, regress
 from .errors import ConflictError
 from .features import STRIDES
 from .models import Models
 from .pnp import solve_pnp
+from .sequences import SequenceState, Sequences
 
 
 @dataclass(frozen=True)
@@ -96,40 +98,100 @@ def method_config(method: str, models: Models) -> MethodConfig:
     return conf
 
 
-def localize(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
-             method: str = "dsm", conf: MethodConfig | None = None) -> LocalizeResult:
-    """Localize one RGB image (any size; intrinsics of that image) in ``scene_id``, or, when
-    ``scene_id`` is None, in whichever scene retrieval finds best."""
-    conf = conf or method_config(method, models)
-    timings = {}
+@dataclass
+class Prepared:
+    """What every estimate of one query shares: its pyramid and the retrieved scene frames."""
+
+    rgb: np.ndarray
+    intrinsics: Intrinsics
+    pyr: object
+    scene_id: str
+    retrieved: list
+    views: list
+    timings: dict
+    t0: float
+
+
+def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
+            conf: MethodConfig) -> Prepared:
     t0 = time.perf_counter()
     pyr = models.backbone(rgb, intrinsics)
     t1 = time.perf_counter()
-    timings["backbone"] = 1e3 * (t1 - t0)
     if scene_id is None:
         scene_id, retrieved = _best_scene(store, pyr.descriptor, conf.retrieve)
     else:
         retrieved = store.search(scene_id, pyr.descriptor, conf.retrieve)
     views = store.load_views(scene_id, [fid for fid, _ in retrieved])
+    timings = {"backbone": 1e3 * (t1 - t0), "retrieval": 1e3 * (time.perf_counter() - t1)}
+    return Prepared(rgb, intrinsics, pyr, scene_id, retrieved, views, timings, t0)
+
+
+def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
+             temporal: Temporal | None = None) -> LocalizeResult:
+    """Correspondences (dense or sparse) -> PnP, for a prepared query."""
+    timings = dict(p.timings)
     t2 = time.perf_counter()
-    timings["retrieval"] = 1e3 * (t2 - t1)
     if conf.matcher == "sparse":
         dense = None
-        pix, pts = sparse_correspondences(rgb, intrinsics, views)
+        pix, pts = sparse_correspondences(p.rgb, p.intrinsics, p.views)
         timings["matching"] = 1e3 * (time.perf_counter() - t2)
     else:
-        dense = regress(pyr, views, conf.dense, models.heads)
+        dense = regress(p.pyr, p.views, conf.dense, models.heads, temporal)
         timings.update(dense.timings_ms)
         h, w = dense.coords_world.shape[:2]
         use = dense.support & np.isfinite(dense.coords_world[..., 0]) & (dense.confidence >= conf.min_confidence)
         pix, pts = cell_centres(h, w)[use], dense.coords_world[use]
     t3 = time.perf_counter()
-    pnp = solve_pnp(pix, pts, pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver, min_inliers=conf.min_inliers)
+    pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver, min_inliers=conf.min_inliers)
     timings["pnp"] = 1e3 * (time.perf_counter() - t3)
-    timings["total"] = 1e3 * (time.perf_counter() - t0)
+    timings["total"] = 1e3 * (time.perf_counter() - p.t0)
     n_in = int(pnp.inliers.sum())
-    return LocalizeResult(pnp.ok, pnp.pose_c2w, n_in, n_in / max(len(pix), 1), retrieved, timings,
-                          pnp.reason, dense, scene_id, method)
+    return LocalizeResult(pnp.ok, pnp.pose_c2w, n_in, n_in / max(len(pix), 1), p.retrieved, timings,
+                          pnp.reason, dense, p.scene_id, method)
+
+
+def localize(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
+             method: str = "dsm", conf: MethodConfig | None = None) -> LocalizeResult:
+    """Localize one RGB image (any size; intrinsics of that image) in ``scene_id``, or, when
+    ``scene_id`` is None, in whichever scene retrieval finds best."""
+    conf = conf or method_config(method, models)
+    return estimate(prepare(rgb, intrinsics, store, scene_id, models, conf), conf, models, method)
+
+
+def localize_video(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str, models: Models,
+                   sequences: Sequences, sequence_id: str, timestamp: float | None = None,
+                   method: str = "dsm", conf: MethodConfig | None = None, policy: str = "fallback") -> LocalizeResult:
+    """One frame of a video stream: DSM's temporal fusion with the sequence's previous frame.
+
+    ``policy="both"`` computes the single-frame and the fused estimate and keeps the one with more
+    PnP inliers, as the reference test script does; ``"fallback"`` computes the single-frame estimate
+    only when the fused one failed or kept a smaller inlier share than the previous frame had, which
+    keeps a video frame's latency close to a single frame's (docs/benchmarks.md measures both).
+    """
+    conf = conf or method_config(method, models)
+    if conf.matcher != "dense":
+        raise ConflictError(f"method {method!r} has no temporal fusion; use a dense method for sequences")
+    prev = sequences.previous(sequence_id, scene_id, timestamp)
+    p = prepare(rgb, intrinsics, store, scene_id, models, conf)
+    if prev is None:
+        result = estimate(p, conf, models, method)
+        result.extra["temporal"] = "none"
+    else:
+        result = estimate(p, conf, models, method, prev.temporal())
+        result.extra["temporal"] = "fused"
+        if policy == "both" or not result.localized or result.confidence < 0.8 * prev.inlier_ratio:
+            single = estimate(p, conf, models, method)
+            if single.inliers > result.inliers:
+                single.extra["temporal"] = "single"
+                result = single
+            result.timings_ms["total"] = 1e3 * (time.perf_counter() - p.t0)
+    state = None
+    if result.localized:
+        state = SequenceState(scene_id, [f.astype(np.float16) for f in p.pyr.feats], result.pose_c2w,
+                              p.pyr.intrinsics, float(np.mean(result.dense.confidence)), result.confidence,
+                              timestamp, time.monotonic())
+    sequences.update(sequence_id, state)
+    return result
 
 
 def sparse_correspondences(rgb: np.ndarray, intrinsics: Intrinsics, views) -> tuple[np.ndarray, np.ndarray]:

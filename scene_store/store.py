@@ -18,6 +18,8 @@ Crash safety, by construction rather than by recovery code:
 """
 from __future__ import annotations
 
+import functools
+import io
 import json
 import os
 import re
@@ -114,8 +116,25 @@ def _fsync_write(path: Path, array: np.ndarray) -> None:
         os.fsync(f.fileno())
 
 
-def _npy_problem(path: Path, shape: tuple[int, int]) -> str | None:
-    """Why ``path`` is not a complete .npy array of ``shape`` (reads the header only), or None."""
+@functools.lru_cache(maxsize=64)
+def _npy_size(descr: str, shape: tuple[int, ...]) -> int:
+    """Bytes of the file ``np.save`` writes for a C-order array (format 1.0 header + data)."""
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": descr, "fortran_order": False, "shape": shape})
+    return buf.tell() + int(np.prod(shape)) * np.dtype(descr).itemsize
+
+
+def _npy_problem(path: Path, shape: tuple[int, int], dtype) -> str | None:
+    """Why ``path`` is not a complete .npy array of ``shape``, or None. One stat when the size is
+    what this numpy writes; otherwise the header is read (files from another numpy version)."""
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        return "is missing"
+    except OSError as e:
+        return f"is unreadable ({e.strerror})"
+    if size == _npy_size(np.dtype(dtype).str, tuple(shape)):
+        return None
     try:
         with open(path, "rb") as f:
             version = np.lib.format.read_magic(f)
@@ -123,15 +142,12 @@ def _npy_problem(path: Path, shape: tuple[int, int]) -> str | None:
                            (2, 0): np.lib.format.read_array_header_2_0}.get(version)
             if read_header is None:
                 return f"has an unsupported .npy version {version}"
-            found, _, dtype = read_header(f)
-            expected = f.tell() + int(np.prod(found)) * dtype.itemsize
-            size = os.fstat(f.fileno()).st_size
-    except FileNotFoundError:
-        return "is missing"
+            found, _, found_dtype = read_header(f)
+            expected = f.tell() + int(np.prod(found)) * found_dtype.itemsize
     except (OSError, ValueError, EOFError):  # numpy raises ValueError/EOFError for bad or short headers
         return "is unreadable (not an .npy array)"
-    if tuple(found) != tuple(shape):
-        return f"holds an array of shape {list(found)}, expected {list(shape)}"
+    if tuple(found) != tuple(shape) or found_dtype != np.dtype(dtype):
+        return f"holds {found_dtype} {list(found)}, expected {np.dtype(dtype)} {list(shape)}"
     if size != expected:
         return f"is truncated or padded ({size} bytes, expected {expected})"
     return None
@@ -241,16 +257,17 @@ class SceneStore:
         shutil.rmtree(self.scene_dir(scene_id), ignore_errors=True)
 
     def damage(self, scene_id: str) -> str | None:
-        """Cheap integrity check (each array file present, its .npy header readable and its size
-        exactly what the header and the frame's shapes say); None when the scene is healthy."""
+        """Cheap integrity check from file sizes (each array file present and exactly as long as the
+        frame's shapes need; a header is read only when a size is off); None when the scene is
+        healthy. Contents are not read: damage inside the data shows when the frame is loaded."""
         sdir = self.scene_dir(scene_id)
         with self._db() as db:
             rows = db.execute("SELECT id, uid, shapes FROM frames WHERE scene_id = ?", (scene_id,)).fetchall()
         for r in rows:
             shapes = json.loads(r["shapes"])
             n = sum(h * w for h, w, _ in shapes)
-            for name, cols in (("feats.npy", shapes[0][2]), ("xyz.npy", 3)):
-                problem = _npy_problem(sdir / "frames" / r["uid"] / name, (n, cols))
+            for name, cols, dtype in (("feats.npy", shapes[0][2], np.float16), ("xyz.npy", 3, np.float32)):
+                problem = _npy_problem(sdir / "frames" / r["uid"] / name, (n, cols), dtype)
                 if problem:
                     return f"frame {r['id']}: {name} {problem}"
         return None

@@ -9,7 +9,6 @@ still failing on a wrong frame, a wrong axis convention or an inverted pose (tho
 import base64
 import io
 import json
-import tarfile
 import zipfile
 
 import numpy as np

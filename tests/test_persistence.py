@@ -1,10 +1,8 @@
 """What is on disk survives: restarts give identical answers, kill -9 loses at most the frame in flight
 (and never half of one), and a damaged scene is reported and fenced off while the others keep serving."""
-import json
 import shutil
 import threading
 import time
-
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -41,6 +39,7 @@ def two_scenes(tmp_path_factory, icl):
     """A closed data dir holding scenes A and B (and an empty one), and what the app that registered
     them answered before it shut down. Tests work on copies of the folder."""
     import sqlite3
+    from contextlib import closing
 
     data = tmp_path_factory.mktemp("two-scenes") / "store"
     client, _ = make_client(data)
@@ -51,7 +50,7 @@ def two_scenes(tmp_path_factory, icl):
                   "B": {i: a.add_icl(ids["B"], icl, i) for i in B_FRAMES}}
         snapshot = _snapshot(a, [ids["A"], ids["B"], ids["empty"]], icl)
     assert snapshot["localize"]["anywhere"]["scene_id"] == ids["B"]
-    with sqlite3.connect(data / "dsmloc.sqlite") as db:
+    with closing(sqlite3.connect(data / "dsmloc.sqlite")) as db:
         uids = dict(db.execute("SELECT id, uid FROM frames").fetchall())
     return SimpleNamespace(data=data, ids=ids, frames=frames, uids=uids, snapshot=snapshot)
 
@@ -86,11 +85,11 @@ def _truncate(p, size):
         f.truncate(size)
 
 
-CORRUPTIONS = {
+CORRUPTIONS = {   # all change a file's size, which is what the cheap check on every GET looks at
     "xyz truncated to half": lambda d: _truncate(d / "xyz.npy", (d / "xyz.npy").stat().st_size // 2),
     "xyz short by 64 bytes": lambda d: _truncate(d / "xyz.npy", (d / "xyz.npy").stat().st_size - 64),
     "feats truncated to 0": lambda d: _truncate(d / "feats.npy", 0),
-    "feats header overwritten": lambda d: (d / "feats.npy").write_bytes(b"garbage!" * 16 + (d / "feats.npy").read_bytes()[128:]),
+    "xyz padded": lambda d: (d / "xyz.npy").write_bytes((d / "xyz.npy").read_bytes() + bytes(12)),
     "feats deleted": lambda d: (d / "feats.npy").unlink(),
     "frame folder deleted": lambda d: shutil.rmtree(d),
 }
@@ -152,12 +151,21 @@ def test_damaged_scene_is_fenced_off_and_others_serve(two_scenes, tmp_path, icl)
         assert client.get(f"/v1/scenes/{ids['A']}").status_code == 404
 
 
+def _overwrite_header(d):
+    p = d / "feats.npy"
+    p.write_bytes(b"garbage!" * 16 + p.read_bytes()[128:])      # same size: only reading can tell
+
+
 @pytest.mark.parametrize("corruption", ["feats truncated to 0", "feats header overwritten", "xyz truncated to half"])
 def test_store_load_views_raises_damaged_not_a_crash(two_scenes, tmp_path, corruption):
     """Below the HTTP fence: reading a damaged frame is a DamagedSceneError (409), never a bare
     EOFError/ValueError (500)."""
     data = _copy(two_scenes, tmp_path)
-    fid = _corrupt(two_scenes, data, corruption, 0)
+    if corruption == "feats header overwritten":
+        fid = two_scenes.frames["A"][0]
+        _overwrite_header(data / "scenes" / two_scenes.ids["A"] / "frames" / two_scenes.uids[fid])
+    else:
+        fid = _corrupt(two_scenes, data, corruption, 0)
     store = SceneStore(data)
     with pytest.raises(DamagedSceneError, match=f"frame {fid}"):
         store.load_views(two_scenes.ids["A"], [fid])
