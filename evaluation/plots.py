@@ -19,6 +19,7 @@ here and only when drawing (Agg canvas, no pyplot state); without it :class:`Plo
 from __future__ import annotations
 
 import math
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -26,6 +27,7 @@ import numpy as np
 
 CDF_MAX_CM = 30.0
 COLOR_PERCENTILES = (1.0, 99.0)
+MAP_METHODS_PER_ROW = 4
 
 
 class PlotsUnavailable(RuntimeError):
@@ -218,7 +220,7 @@ def plot_coordinate_map(result: dict, path: Path | str, query: str | None = None
         query, by = choose_query(result)
         how = f"median-error query of {by}"
     else:
-        how = "chosen query"
+        how = "chosen by name"
     if query not in truths:
         raise ValueError(f"no coordinate maps kept for query {query!r}")
     truth = np.asarray(truths[query], np.float64)
@@ -233,53 +235,51 @@ def plot_coordinate_map(result: dict, path: Path | str, query: str | None = None
     import matplotlib
 
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad="black", over="white")
-    ncols = 2 + len(methods)
-    fig = _figure(figsize=(3.1 * ncols + 0.8, 5.6), dpi=120, layout="constrained")
-    axes = fig.subplots(2, ncols, squeeze=False)
+    per_row = max(1, min(len(methods), MAP_METHODS_PER_ROW))
+    chunks = max(1, math.ceil(len(methods) / per_row))
+    fig = _figure(figsize=(3.1 * (1 + per_row) + 0.9, 2.7 * 2 * chunks + 0.9), dpi=120, layout="constrained")
+    axes = fig.subplots(2 * chunks, 1 + per_row, squeeze=False)
     for ax in axes.ravel():
         ax.set_xticks([])
         ax.set_yticks([])
     ax = axes[0, 0]
     if image is not None:
         ax.imshow(image)
-        ax.set_title(f"query {query}", fontsize=10)
     else:
         ax.text(0.5, 0.5, "image not available", ha="center", va="center", transform=ax.transAxes)
-        ax.set_title(f"query {query}", fontsize=10)
+    ax.set_title(f"query {query}", fontsize=10)
     known = np.isfinite(truth).all(axis=-1)
-    axes[0, 1].imshow(xyz_to_rgb(truth, lo, hi), interpolation="nearest")
-    axes[0, 1].set_title(f"truth (depth + pose)\n{int(known.sum())} of {known.size} cells known", fontsize=10)
-    im = None
+    axes[1, 0].imshow(xyz_to_rgb(truth, lo, hi), interpolation="nearest")
+    axes[1, 0].set_title(f"truth (depth + pose)\n{int(known.sum())} of {known.size} cells known", fontsize=10)
+    for r in range(2, 2 * chunks):
+        axes[r, 0].remove()
+    err_axes, im = [], None
     for j, (m, pred) in enumerate(zip(methods, preds)):
-        axes[0, 2 + j].imshow(xyz_to_rgb(pred, lo, hi), interpolation="nearest")
-        axes[0, 2 + j].set_title(f"{m}: predicted\n{_pose_text(row['methods'].get(m))}", fontsize=10)
+        r, c = 2 * (j // per_row), 1 + j % per_row
+        axes[r, c].imshow(xyz_to_rgb(pred, lo, hi), interpolation="nearest")
+        axes[r, c].set_title(f"{m}: predicted\n{_pose_text(row['methods'].get(m))}", fontsize=10)
         err = _error_map_cm(pred, truth)
         cell_err = np.asarray(arrays["coord_errors"][m][qi], np.float64)
         med = _median_error(cell_err)
         pct5 = 100 * coordinate_cdf(cell_err, [5.0])[0]
-        im = axes[1, 2 + j].imshow(np.where(np.isinf(err), 1e9, err), cmap=cmap, vmin=0, vmax=CDF_MAX_CM,
+        im = axes[r + 1, c].imshow(np.where(np.isinf(err), 1e9, err), cmap=cmap, vmin=0, vmax=CDF_MAX_CM,
                                    interpolation="nearest")
         med_text = f"{100 * med:.1f} cm" if math.isfinite(med) else "inf"
-        axes[1, 2 + j].set_title(f"{m}: error, median {med_text}\n{pct5:.0f} % of cells < 5 cm", fontsize=10)
+        axes[r + 1, c].set_title(f"{m}: error, median {med_text}\n{pct5:.0f} % of cells < 5 cm", fontsize=10)
+        err_axes.append(axes[r + 1, c])
+    for j in range(len(methods), per_row * chunks):  # the unused places of the last row of methods
+        axes[2 * (j // per_row), 1 + j % per_row].remove()
+        axes[2 * (j // per_row) + 1, 1 + j % per_row].remove()
     if im is not None:
-        cb = fig.colorbar(im, ax=list(axes[1, 2:]), extend="max", shrink=0.9)
+        cb = fig.colorbar(im, ax=err_axes, extend="max", shrink=0.9 if chunks == 1 else 0.5)
         cb.set_label("scene-coordinate error (cm)")
-    # the legend of the colours, under the image and the truth
-    note = fig.add_subplot(axes[1, 0].get_gridspec()[1, 0:2])
-    axes[1, 0].remove()
-    axes[1, 1].remove()
-    note.axis("off")
-    note.text(0.02, 0.95, "\n".join([
-        "Finest-level scene coordinates (world xyz, m)",
-        "as colour: x → red, y → green, z → blue,",
-        "one normalisation for all panels",
-        f"(truth's {COLOR_PERCENTILES[0]:g}-{COLOR_PERCENTILES[1]:g} % range per axis):",
-        "  " + "  ".join(f"{a} {_m(lo[i])}…{_m(hi[i])}" for i, a in enumerate("xyz")),
-        "black: unknown (no depth / no prediction).",
-        "",
-        "Error maps: black = truth unknown,",
-        f"white = ≥ {CDF_MAX_CM:g} cm or no prediction.",
-    ]), ha="left", va="top", fontsize=9, transform=note.transAxes)
+    ranges = ", ".join(f"{a} {_m(lo[i])} to {_m(hi[i])}" for i, a in enumerate("xyz"))
+    note = (f"Coordinate maps (finest level, {truth.shape[0]}×{truth.shape[1]} cells): world xyz as colour, "
+            "x → red, y → green, z → blue, one normalisation for all panels (the truth's "
+            f"{COLOR_PERCENTILES[0]:g}-{COLOR_PERCENTILES[1]:g} % range per axis: {ranges} m); black = unknown "
+            f"(no depth / no prediction). Error maps: black = truth unknown, white = ≥ {CDF_MAX_CM:g} cm or "
+            "no prediction.")
+    fig.supxlabel(textwrap.fill(note, width=int(15 * fig.get_figwidth())), fontsize=9)
     fig.suptitle(f"Scene coordinates of one query ({how}) — {_scene_label(result)}", fontsize=11)
     path = Path(path)
     fig.savefig(path)

@@ -248,7 +248,7 @@ class SceneStore:
         return self._scene_info(row)
 
     def delete_scene(self, scene_id: str) -> None:
-        self.get_scene(scene_id)
+        self._require_scene(scene_id)
         with self._tx() as db:
             db.execute("DELETE FROM frames WHERE scene_id = ?", (scene_id,))
             db.execute("DELETE FROM jobs WHERE scene_id = ?", (scene_id,))
@@ -273,8 +273,15 @@ class SceneStore:
         return None
 
     # -- frames -----------------------------------------------------------------------------
+    def _require_scene(self, scene_id: str) -> None:
+        """Existence only (no integrity scan): what writers need, O(1)."""
+        check_id(scene_id)
+        with self._db() as db:
+            if db.execute("SELECT 1 FROM scenes WHERE id = ?", (scene_id,)).fetchone() is None:
+                raise NotFoundError(f"unknown scene id {scene_id!r}")
+
     def add_frame(self, scene_id: str, rec: FrameRecord) -> int:
-        self.get_scene(scene_id)
+        self._require_scene(scene_id)
         uid = uuid.uuid4().hex
         fdir = self.scene_dir(scene_id) / "frames"
         fdir.mkdir(parents=True, exist_ok=True)
@@ -337,13 +344,13 @@ class SceneStore:
                          json.loads(r["intrinsics"]), r["width"], r["height"])
 
     def list_frames(self, scene_id: str) -> list[FrameInfo]:
-        self.get_scene(scene_id)
+        self._require_scene(scene_id)
         with self._db() as db:
             rows = db.execute("SELECT * FROM frames WHERE scene_id = ? ORDER BY id", (scene_id,)).fetchall()
         return [self._frame_info(r) for r in rows]
 
     def get_frame(self, scene_id: str, frame_id: int) -> FrameInfo:
-        self.get_scene(scene_id)
+        self._require_scene(scene_id)
         with self._db() as db:
             r = db.execute("SELECT * FROM frames WHERE scene_id = ? AND id = ?", (scene_id, int(frame_id))).fetchone()
         if r is None:
@@ -377,8 +384,13 @@ class SceneStore:
                 raise DamagedSceneError(f"scene {scene_id}: frame {fid} is unreadable ({e})") from e
             kp_xyz = kp_desc = None
             if (fdir / "kp_xyz.npy").exists():
-                kp_xyz = np.load(fdir / "kp_xyz.npy", mmap_mode="r")
-                kp_desc = np.load(fdir / "kp_desc.npy", mmap_mode="r")
+                try:
+                    kp_xyz = np.load(fdir / "kp_xyz.npy", mmap_mode="r")
+                    kp_desc = np.load(fdir / "kp_desc.npy", mmap_mode="r")
+                    if kp_xyz.shape[1:] != (3,) or kp_desc.shape != (len(kp_xyz), 128):
+                        raise ValueError("keypoint arrays do not match")
+                except (OSError, ValueError, EOFError) as e:
+                    raise DamagedSceneError(f"scene {scene_id}: frame {fid} keypoints are unreadable ({e})") from e
             views.append(SceneView(f_levels, x_levels, np.array(json.loads(r["pose"])),
                                    Intrinsics(**json.loads(r["intrinsics"])), fid, kp_xyz, kp_desc))
         return views
@@ -435,7 +447,7 @@ class SceneStore:
 
     # -- import jobs ------------------------------------------------------------------------
     def create_job(self, scene_id: str, total: int) -> JobInfo:
-        self.get_scene(scene_id)
+        self._require_scene(scene_id)
         now = time.time()
         job = JobInfo(uuid.uuid4().hex[:16], scene_id, "queued", 0, total, [], [], now, now)
         with self._tx() as db:

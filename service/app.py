@@ -7,6 +7,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from pipeline.models import load_models
+from pipeline.sequences import Sequences
 from scene_store.store import SceneStore
 
 from . import errors
@@ -33,7 +34,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         jobs = ImportJobs(store, models.backbone, settings)
         app.state.metrics = Metrics(store)
         app.state.runtime = Runtime(settings, store, models, jobs,
-                                    Gate(settings.localize_concurrency, settings.localize_queue), app.state.metrics)
+                                    Gate(settings.localize_concurrency, settings.localize_queue), app.state.metrics,
+                                    Sequences(settings.max_sequences_per_scene, settings.sequence_idle_s,
+                                              settings.sequence_max_gap_s))
         log.info("serving %d scene(s) from %s", len(store.list_scenes()), settings.data_dir)
         yield
         jobs.shutdown()

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from fastapi import Request
 
 from pipeline.models import Models
+from pipeline.sequences import Sequences
 from scene_store.store import SceneStore
 
 from .jobs import ImportJobs
@@ -22,6 +23,7 @@ class Runtime:
     jobs: ImportJobs
     gate: Gate
     metrics: Metrics
+    sequences: Sequences
 
 
 def runtime(request: Request) -> Runtime:

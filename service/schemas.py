@@ -82,6 +82,9 @@ class LocalizeResponse(BaseModel):
     timings_ms: dict[str, float]
     reason: str | None = Field(None, description="why no pose was found, when localized is false")
     coordinates: DenseMap | None = None
+    temporal: Literal["none", "fused", "single"] | None = Field(
+        None, description="with sequence_id: none (first frame or reset), fused, or single (the single-frame "
+                          "estimate had more inliers)")
 
 
 class Health(BaseModel):

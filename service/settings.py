@@ -15,6 +15,9 @@
 | DSMLOC_LOCALIZE_CONCURRENCY | 2 | localize requests computed at once |
 | DSMLOC_LOCALIZE_QUEUE | 8 | localize requests allowed to wait; more get 503 + Retry-After |
 | DSMLOC_LOG_LEVEL | info | log level |
+| DSMLOC_MAX_SEQUENCES_PER_SCENE | 64 | live video sequences per scene (least recently used evicted) |
+| DSMLOC_SEQUENCE_IDLE_S | 60 | a sequence without frames for this long is forgotten |
+| DSMLOC_SEQUENCE_MAX_GAP_S | 2 | a larger gap between a sequence's timestamps resets it |
 """
 from __future__ import annotations
 
@@ -45,3 +48,6 @@ class Settings(BaseSettings):
     localize_concurrency: int = 2
     localize_queue: int = 8
     log_level: str = "info"
+    max_sequences_per_scene: int = 64
+    sequence_idle_s: float = 60.0
+    sequence_max_gap_s: float = 2.0

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import base64
+import math
 
 import numpy as np
 from fastapi import APIRouter, Depends, File, Form, UploadFile
@@ -9,7 +10,7 @@ from fastapi import APIRouter, Depends, File, Form, UploadFile
 from pipeline.camera import invert_pose, quaternion_wxyz
 from pipeline.frames import decode_image
 from pipeline.errors import DamagedSceneError, InputError
-from pipeline.localize import METHODS, LocalizeResult, localize
+from pipeline.localize import METHODS, LocalizeResult, localize, localize_video
 
 from ..deps import Runtime, runtime
 from ..forms import intrinsics_field
@@ -20,7 +21,10 @@ router = APIRouter(tags=["localize"])
 _IMAGE = File(description="the query photo, PNG or JPEG")
 _INTRINSICS = Form(description='JSON {"fx","fy","cx","cy"} of the photo, pixels')
 _RETURN = Form(False, description="also return the dense scene-coordinate map and its confidence")
-_METHOD = Form("dsm", description="dsm (learned heads, default) or top1 (best-correlated candidate, no heads)")
+_METHOD = Form("dsm", description="dsm (learned heads, default), top1 (best-correlated candidate, no heads) "
+                                  "or sparse (SIFT matching)")
+_SEQUENCE = Form(None, description="a video stream's id: frames of one sequence are fused with the previous one")
+_TIMESTAMP = Form(None, description="the frame's time in seconds; a gap of more than 2 s resets the sequence")
 
 
 def _b64(a: np.ndarray) -> str:
@@ -41,20 +45,32 @@ def response(r: LocalizeResult, with_coords: bool) -> LocalizeResponse:
         localized=r.localized, scene_id=r.scene_id, method=r.method, pose=pose, inliers=r.inliers,
         confidence=round(r.confidence, 4),
         retrieved_frames=[RetrievedFrame(frame_id=f, score=round(s, 4)) for f, s in r.retrieved],
-        timings_ms={k: round(v, 2) for k, v in r.timings_ms.items()}, reason=r.reason or None, coordinates=coords)
+        timings_ms={k: round(v, 2) for k, v in r.timings_ms.items()}, reason=r.reason or None, coordinates=coords,
+        temporal=r.extra.get("temporal"))
 
 
-def _run(rt: Runtime, scene_id, image, intrinsics, method, return_coordinates) -> LocalizeResponse:
+def _run(rt: Runtime, scene_id, image, intrinsics, method, return_coordinates, sequence_id=None,
+         timestamp=None) -> LocalizeResponse:
     if method not in METHODS:  # plain names only over HTTP; variants are for benchmarks
         raise InputError("method", f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if sequence_id is not None and not (0 < len(sequence_id) <= 128):
+        raise InputError("sequence_id", "must be 1 to 128 characters")
+    if timestamp is not None and not math.isfinite(timestamp):
+        raise InputError("timestamp", "must be a finite number of seconds")
     k = intrinsics_field(intrinsics)
     if scene_id is not None:
         damaged = rt.store.get_scene(scene_id).damaged
         if damaged:  # fenced off as a whole, whether or not retrieval would touch the damaged frame
             raise DamagedSceneError(f"scene {scene_id}: {damaged}")
+    elif sequence_id is not None:
+        raise InputError("sequence_id", "a sequence needs a scene_id (retrieval over all scenes is per photo)")
     rgb = decode_image(image.file.read(), "image", rt.settings.max_image_pixels)
     with rt.gate:
-        result = localize(rgb, k, rt.store, scene_id, rt.models, method)
+        if sequence_id is None:
+            result = localize(rgb, k, rt.store, scene_id, rt.models, method)
+        else:
+            result = localize_video(rgb, k, rt.store, scene_id, rt.models, rt.sequences, sequence_id, timestamp,
+                                    method)
     rt.metrics.observe_localize(method, result.localized, result.reason, result.timings_ms)
     return response(result, return_coordinates)
 
@@ -62,14 +78,20 @@ def _run(rt: Runtime, scene_id, image, intrinsics, method, return_coordinates) -
 @router.post("/v1/scenes/{scene_id}/localize", response_model=LocalizeResponse, response_model_exclude_none=True,
              summary="Localize a photo in a scene")
 def localize_in_scene(scene_id: str, image: UploadFile = _IMAGE, intrinsics: str = _INTRINSICS,
-                      return_coordinates: bool = _RETURN, method: str = _METHOD, rt: Runtime = Depends(runtime)):
-    """A photo whose pose cannot be found is a 200 with ``localized: false`` and a ``reason``."""
-    return _run(rt, scene_id, image, intrinsics, method, return_coordinates)
+                      return_coordinates: bool = _RETURN, method: str = _METHOD,
+                      sequence_id: str | None = _SEQUENCE, timestamp: float | None = _TIMESTAMP,
+                      rt: Runtime = Depends(runtime)):
+    """A photo whose pose cannot be found is a 200 with ``localized: false`` and a ``reason``.
+    With ``sequence_id`` the frame is fused with the previous well-localized frame of that sequence
+    (DSM's temporal correlation); ``temporal`` in the answer says whether it was."""
+    return _run(rt, scene_id, image, intrinsics, method, return_coordinates, sequence_id, timestamp)
 
 
 @router.post("/localize", response_model=LocalizeResponse, response_model_exclude_none=True,
              summary="Localize a photo; without scene_id, retrieval picks the scene")
 def localize_anywhere(image: UploadFile = _IMAGE, intrinsics: str = _INTRINSICS,
                       scene_id: str | None = Form(None, description="omit to search every scene"),
-                      return_coordinates: bool = _RETURN, method: str = _METHOD, rt: Runtime = Depends(runtime)):
-    return _run(rt, scene_id, image, intrinsics, method, return_coordinates)
+                      return_coordinates: bool = _RETURN, method: str = _METHOD,
+                      sequence_id: str | None = _SEQUENCE, timestamp: float | None = _TIMESTAMP,
+                      rt: Runtime = Depends(runtime)):
+    return _run(rt, scene_id, image, intrinsics, method, return_coordinates, sequence_id, timestamp)

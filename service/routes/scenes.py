@@ -49,6 +49,7 @@ def get_scene(scene_id: str, rt: Runtime = Depends(runtime)):
 @router.delete("/scenes/{scene_id}", status_code=204, summary="Delete a scene and all its frames")
 def delete_scene(scene_id: str, rt: Runtime = Depends(runtime)):
     rt.store.delete_scene(scene_id)
+    rt.sequences.forget_scene(scene_id)
     return Response(status_code=204)
 
 
