@@ -15,6 +15,8 @@
 | DSMLOC_LOCALIZE_CONCURRENCY | 2 | localize requests computed at once |
 | DSMLOC_LOCALIZE_QUEUE | 8 | localize requests allowed to wait; more get 503 + Retry-After |
 | DSMLOC_LOG_LEVEL | info | log level |
+| DSMLOC_READ_KEYS | (empty) | comma-separated bearer tokens that may localize and read |
+| DSMLOC_ADMIN_KEYS | (empty) | comma-separated bearer tokens that may also create, upload, import, delete |
 | DSMLOC_MAX_SEQUENCES_PER_SCENE | 64 | live video sequences per scene (least recently used evicted) |
 | DSMLOC_SEQUENCE_IDLE_S | 60 | a sequence without frames for this long is forgotten |
 | DSMLOC_SEQUENCE_MAX_GAP_S | 2 | a larger gap between a sequence's timestamps resets it |
@@ -48,6 +50,14 @@ class Settings(BaseSettings):
     localize_concurrency: int = 2
     localize_queue: int = 8
     log_level: str = "info"
+    read_keys: str = ""
+    admin_keys: str = ""
     max_sequences_per_scene: int = 64
     sequence_idle_s: float = 60.0
     sequence_max_gap_s: float = 2.0
+
+    def read_key_list(self) -> list[str]:
+        return [k.strip() for k in self.read_keys.split(",") if k.strip()]
+
+    def admin_key_list(self) -> list[str]:
+        return [k.strip() for k in self.admin_keys.split(",") if k.strip()]

@@ -12,6 +12,7 @@ from pipeline.frames import decode_image
 from pipeline.errors import DamagedSceneError, InputError
 from pipeline.localize import METHODS, LocalizeResult, localize, localize_video
 
+from ..auth import require_read
 from ..deps import Runtime, runtime
 from ..forms import intrinsics_field
 from ..schemas import DenseMap, LocalizeResponse, Pose, RetrievedFrame
@@ -76,7 +77,7 @@ def _run(rt: Runtime, scene_id, image, intrinsics, method, return_coordinates, s
 
 
 @router.post("/v1/scenes/{scene_id}/localize", response_model=LocalizeResponse, response_model_exclude_none=True,
-             summary="Localize a photo in a scene")
+             summary="Localize a photo in a scene", dependencies=[Depends(require_read)])
 def localize_in_scene(scene_id: str, image: UploadFile = _IMAGE, intrinsics: str = _INTRINSICS,
                       return_coordinates: bool = _RETURN, method: str = _METHOD,
                       sequence_id: str | None = _SEQUENCE, timestamp: float | None = _TIMESTAMP,
@@ -88,7 +89,8 @@ def localize_in_scene(scene_id: str, image: UploadFile = _IMAGE, intrinsics: str
 
 
 @router.post("/localize", response_model=LocalizeResponse, response_model_exclude_none=True,
-             summary="Localize a photo; without scene_id, retrieval picks the scene")
+             summary="Localize a photo; without scene_id, retrieval picks the scene",
+             dependencies=[Depends(require_read)])
 def localize_anywhere(image: UploadFile = _IMAGE, intrinsics: str = _INTRINSICS,
                       scene_id: str | None = Form(None, description="omit to search every scene"),
                       return_coordinates: bool = _RETURN, method: str = _METHOD,

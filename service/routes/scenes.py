@@ -10,6 +10,7 @@ from pipeline.frames import make_frame
 from pipeline.register import register
 from scene_store.store import FrameInfo, JobInfo, SceneInfo
 
+from ..auth import require_admin, require_read
 from ..deps import Runtime, runtime
 from ..forms import intrinsics_field, json_field
 from ..schemas import Frame, FrameCreated, Job, Scene, SceneCreate
@@ -31,22 +32,25 @@ def job_out(j: JobInfo) -> Job:
                registered=len(j.frame_ids), frame_ids=j.frame_ids, errors=j.errors)
 
 
-@router.post("/scenes", response_model=Scene, status_code=201, summary="Create an empty scene")
+@router.post("/scenes", response_model=Scene, status_code=201, summary="Create an empty scene",
+             dependencies=[Depends(require_admin)])
 def create_scene(body: SceneCreate, rt: Runtime = Depends(runtime)):
     return scene_out(rt.store.create_scene(body.name))
 
 
-@router.get("/scenes", response_model=list[Scene], summary="List scenes")
+@router.get("/scenes", response_model=list[Scene], summary="List scenes", dependencies=[Depends(require_read)])
 def list_scenes(rt: Runtime = Depends(runtime)):
     return [scene_out(s) for s in rt.store.list_scenes()]
 
 
-@router.get("/scenes/{scene_id}", response_model=Scene, summary="Inspect a scene")
+@router.get("/scenes/{scene_id}", response_model=Scene, summary="Inspect a scene",
+            dependencies=[Depends(require_read)])
 def get_scene(scene_id: str, rt: Runtime = Depends(runtime)):
     return scene_out(rt.store.get_scene(scene_id))
 
 
-@router.delete("/scenes/{scene_id}", status_code=204, summary="Delete a scene and all its frames")
+@router.delete("/scenes/{scene_id}", status_code=204, summary="Delete a scene and all its frames",
+               dependencies=[Depends(require_admin)])
 def delete_scene(scene_id: str, rt: Runtime = Depends(runtime)):
     rt.store.delete_scene(scene_id)
     rt.sequences.forget_scene(scene_id)
@@ -54,7 +58,7 @@ def delete_scene(scene_id: str, rt: Runtime = Depends(runtime)):
 
 
 @router.post("/scenes/{scene_id}/frames", response_model=FrameCreated, status_code=201,
-             summary="Register one posed RGB-D frame")
+             summary="Register one posed RGB-D frame", dependencies=[Depends(require_admin)])
 def add_frame(scene_id: str,
               image: UploadFile = File(description="PNG or JPEG"),
               depth: UploadFile = File(description="16-bit single-channel PNG"),
@@ -73,24 +77,28 @@ def add_frame(scene_id: str,
     return FrameCreated(id=frame_id, scene_id=scene_id, timings_ms=timings)
 
 
-@router.get("/scenes/{scene_id}/frames", response_model=list[Frame], summary="List a scene's frames")
+@router.get("/scenes/{scene_id}/frames", response_model=list[Frame], summary="List a scene's frames",
+            dependencies=[Depends(require_read)])
 def list_frames(scene_id: str, rt: Runtime = Depends(runtime)):
     return [frame_out(f) for f in rt.store.list_frames(scene_id)]
 
 
-@router.get("/scenes/{scene_id}/frames/{frame_id}", response_model=Frame, summary="Inspect one frame")
+@router.get("/scenes/{scene_id}/frames/{frame_id}", response_model=Frame, summary="Inspect one frame",
+            dependencies=[Depends(require_read)])
 def get_frame(scene_id: str, frame_id: int, rt: Runtime = Depends(runtime)):
     return frame_out(rt.store.get_frame(scene_id, frame_id))
 
 
-@router.delete("/scenes/{scene_id}/frames/{frame_id}", status_code=204, summary="Remove one frame")
+@router.delete("/scenes/{scene_id}/frames/{frame_id}", status_code=204, summary="Remove one frame",
+               dependencies=[Depends(require_admin)])
 def delete_frame(scene_id: str, frame_id: int, rt: Runtime = Depends(runtime)):
     rt.store.delete_frame(scene_id, frame_id)
     return Response(status_code=204)
 
 
 @router.post("/scenes/{scene_id}/import", response_model=Job, status_code=202,
-             summary="Import an archive (zip/tar) in 7-Scenes or TUM layout, in the background")
+             summary="Import an archive (zip/tar) in 7-Scenes or TUM layout, in the background",
+             dependencies=[Depends(require_admin)])
 def import_archive(scene_id: str,
                    archive: UploadFile = File(description="zip or tar(.gz/.bz2/.xz)"),
                    intrinsics: str | None = Form(None, description="JSON image intrinsics; overrides the archive's"),
@@ -117,6 +125,7 @@ def import_archive(scene_id: str,
     return job_out(rt.jobs.submit(scene_id, path, work, k, dk, depth_scale))
 
 
-@router.get("/jobs/{job_id}", response_model=Job, summary="Progress and per-frame errors of an import")
+@router.get("/jobs/{job_id}", response_model=Job, summary="Progress and per-frame errors of an import",
+            dependencies=[Depends(require_read)])
 def get_job(job_id: str, rt: Runtime = Depends(runtime)):
     return job_out(rt.store.get_job(job_id))
