@@ -47,7 +47,7 @@ def describe(spec: str, base: str) -> str:
     if conf.dense.sort != ref.dense.sort:
         parts.append(f"{'sorted' if conf.dense.sort else 'unsorted (first-K)'} candidates"
                      + ("" if conf.dense.learned or conf.dense.sort else
-                        " (without Net_coords the 'top-1' is then an arbitrary candidate)"))
+                        " (without Net_coords the 'top-1' is then the first existing candidate, not the best)"))
     if conf.retrieve != ref.retrieve:
         parts.append(f"{conf.retrieve} retrieved frame{'s' if conf.retrieve != 1 else ''}")
     if conf == ref:

@@ -146,8 +146,8 @@ def select_top_k(corr: np.ndarray, keys: np.ndarray, k: int = TOP_K, sort: bool 
     """Indices (P, k) of the k best distinct candidates per row of ``corr`` (P, M), best first, and
     their validity. ``corr`` is -inf where a candidate does not exist; ``keys`` is (M,) or (P, M).
 
-    With ``sort=False`` (the paper's ablation) the first k existing candidates are kept in their
-    natural order instead."""
+    With ``sort=False`` (the paper's ablation) the same k candidates are returned in their storage
+    order (scene frame, then pixel) instead of best first."""
     p, m = corr.shape
     if keys.ndim == 1:
         keys = np.broadcast_to(keys, (p, m))
@@ -156,10 +156,6 @@ def select_top_k(corr: np.ndarray, keys: np.ndarray, k: int = TOP_K, sort: bool 
         keys = np.concatenate([keys, -10 ** 15 - np.arange(k - m) - np.zeros((p, 1), np.int64)], axis=1)
         m = k
     t = min(m, _PRESELECT * k)
-    if not sort:
-        exists = np.isfinite(corr)
-        order = np.argsort(~exists, axis=1, kind="stable")[:, :k]
-        return order, np.take_along_axis(exists, order, axis=1)
     idx = np.argpartition(-corr, t - 1, axis=1)[:, :t] if t < m else np.broadcast_to(np.arange(m), (p, m))
     c = np.take_along_axis(corr, idx, axis=1)
     order = np.argsort(-c, axis=1, kind="stable")
@@ -169,7 +165,11 @@ def select_top_k(corr: np.ndarray, keys: np.ndarray, k: int = TOP_K, sort: bool 
     earlier = np.tri(t, t, -1, dtype=bool)          # earlier[j, i] = i < j
     dup = ((kk[:, :, None] == kk[:, None, :]) & earlier).any(axis=2) | ~np.isfinite(c)
     keep = np.argsort(dup, axis=1, kind="stable")[:, :k]
-    return np.take_along_axis(idx, keep, axis=1), ~np.take_along_axis(dup, keep, axis=1)
+    sel, valid = np.take_along_axis(idx, keep, axis=1), ~np.take_along_axis(dup, keep, axis=1)
+    if not sort:  # the same K candidates, in storage order: what the sorting contributes, isolated
+        order = np.argsort(np.where(valid, sel, np.iinfo(np.int64).max), axis=1, kind="stable")
+        sel, valid = np.take_along_axis(sel, order, axis=1), np.take_along_axis(valid, order, axis=1)
+    return sel, valid
 
 
 def _gather(corr, cand_corr_idx, cand_xyz, valid, shape, k):

@@ -13,10 +13,10 @@ def test_top_k_sorts_and_drops_duplicates():
     assert valid[0].tolist() == [True, True, True, True, False]
 
 
-def test_top_k_unsorted_ablation_keeps_natural_order():
-    corr = np.array([[0.1, 0.9, -np.inf, 0.8]], np.float32)
-    idx, valid = select_top_k(corr, np.arange(4), k=3, sort=False)
-    assert idx[0].tolist() == [0, 1, 3] and valid[0].all()
+def test_top_k_unsorted_ablation_keeps_the_same_set_in_storage_order():
+    corr = np.array([[0.1, 0.9, -np.inf, 0.8, 0.5]], np.float32)
+    idx, valid = select_top_k(corr, np.arange(5), k=3, sort=False)
+    assert idx[0].tolist() == [1, 3, 4] and valid[0].all()
 
 
 def test_top_k_pads_tiny_scenes():
