@@ -23,9 +23,17 @@ def ap_loss(score: torch.Tensor, label: torch.Tensor, bins: int = 25) -> torch.T
     return 1 - (prec * rec).sum()
 
 
-def masked_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Mean L1 over cells whose target is known (finite); (B, 3, h, w) tensors."""
+def masked_l1(pred: torch.Tensor, target: torch.Tensor, cap: float | None = None) -> torch.Tensor:
+    """Mean L1 over cells whose target is known (finite); (B, 3, h, w) tensors.
+
+    ``cap`` truncates each element's error (our deviation from the paper's plain L1): a cell whose
+    coordinate is off by more than ``cap`` normalised units (about 1 m at the coarsest level, 25 cm at
+    the finest) was matched to the wrong surface and no head can mend it from the volume; letting its
+    gradient vanish keeps the head's capacity for the cells it can refine."""
     ok = torch.isfinite(target).all(1, keepdim=True).expand_as(target)
     if ok.sum() == 0:
         return pred.sum() * 0.0
-    return torch.abs(pred[ok] - target[ok]).mean()
+    err = torch.abs(pred[ok] - target[ok])
+    if cap is not None:
+        err = torch.clamp(err, max=cap)
+    return err.mean()

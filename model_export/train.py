@@ -34,6 +34,7 @@ from .losses import ap_loss, masked_l1
 from .nets import Heads
 
 LEVEL_WEIGHTS = (0.9, 1.0, 1.1)
+L1_CAP = 1.0            # normalised units; see losses.masked_l1
 TRAIN_SEEDS = range(1, 1000)
 VAL_SEEDS = (100_001, 100_002, 100_003)
 
@@ -84,7 +85,7 @@ def forward_sample(heads: Heads, sample, window: int = 7, train: bool = True):
         volume = torch.cat([corr, coords.reshape(h, w, -1)], -1).permute(2, 0, 1)[None]
         pred, first = heads.coords[level](volume, nchw(feats), nchw(prev_abs))
         tgt = nchw(target)
-        losses.append(LEVEL_WEIGHTS[level] * (masked_l1(pred, tgt) + 0.5 * masked_l1(first, tgt)))
+        losses.append(LEVEL_WEIGHTS[level] * (masked_l1(pred, tgt, L1_CAP) + 0.5 * masked_l1(first, tgt, L1_CAP)))
         p = pred.detach()[0].permute(1, 2, 0).numpy()
         est = (norm.mean + norm.scale * p if prev_up is None else prev_up + norm.rel_scale * p).astype(np.float32)
         top1 = coords[..., 0, :].numpy()
