@@ -16,7 +16,7 @@ from .deps import Runtime
 from .jobs import ImportJobs
 from .limits import BodyLimit, Gate
 from .observability import Metrics, RequestContext
-from .routes import health, localize, scenes
+from .routes import health, localize, scenes, stream
 from .settings import Settings
 
 log = logging.getLogger("dsmloc")
@@ -51,4 +51,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(scenes.router)
     app.include_router(localize.router)
+    app.include_router(stream.router)
     return app

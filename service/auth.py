@@ -17,7 +17,7 @@ from fastapi import Depends, HTTPException, Request
 from .deps import Runtime, runtime
 
 
-def _match(token: str, keys: list[str]) -> bool:
+def key_matches(token: str, keys: list[str]) -> bool:
     return any(hmac.compare_digest(token.encode(), k.encode()) for k in keys)
 
 
@@ -31,9 +31,9 @@ def _role(request: Request, rt: Runtime) -> str:
     if scheme.lower() != "bearer" or not token:
         raise HTTPException(401, "missing API key: send 'Authorization: Bearer <key>'",
                             headers={"WWW-Authenticate": "Bearer"})
-    if _match(token.strip(), admin):
+    if key_matches(token.strip(), admin):
         return "admin"
-    if _match(token.strip(), read):
+    if key_matches(token.strip(), read):
         return "read"
     raise HTTPException(401, "invalid API key", headers={"WWW-Authenticate": "Bearer"})
 

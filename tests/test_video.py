@@ -95,3 +95,35 @@ def test_concurrent_sequences_do_not_mix():
     seqs.update("two", b)
     assert seqs.previous("one", "a", None).pose[0, 3] == 0.0
     assert seqs.previous("two", "a", None).pose[0, 3] == 5.0
+
+
+def test_websocket_stream_fuses_frames_and_survives_bad_ones(tmp_path):
+    """One connection = one sequence: the second good frame is fused with the first; a bad frame is
+    answered with a 4xx-style error and the stream goes on."""
+    import json
+
+    import cv2
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.demo import demo_query
+    from service.settings import Settings
+
+    with TestClient(create_app(Settings(data_dir=tmp_path, demo_scene=True))) as c:
+        sid = c.get("/v1/scenes").json()[0]["id"]
+        with c.websocket_connect(f"/v1/scenes/{sid}/stream") as ws:
+            answers = []
+            for i in (15, 17):
+                rgb, k, _ = demo_query(i)
+                ws.send_text(json.dumps({"intrinsics": k.as_dict(), "method": "top1", "timestamp": 0.1 * i}))
+                ws.send_bytes(cv2.imencode(".png", rgb[:, :, ::-1])[1].tobytes())
+                answers.append(json.loads(ws.receive_text()))
+            ws.send_text(json.dumps({"intrinsics": {"fx": -1, "fy": 1, "cx": 0, "cy": 0}}))
+            ws.send_bytes(b"not an image")
+            bad = json.loads(ws.receive_text())
+        assert [a["temporal"] for a in answers] == ["none", "fused"] and all(a["localized"] for a in answers)
+        assert bad["status"] == 422 and bad["field"] == "intrinsics"
+        r = c.post(f"/v1/scenes/{sid}/localize", data={"intrinsics": json.dumps(k.as_dict()), "method": "sparse",
+                                                        "sequence_id": "s1"},
+                   files={"image": ("q.png", cv2.imencode(".png", rgb[:, :, ::-1])[1].tobytes(), "image/png")})
+        assert r.status_code == 409 and "temporal" in r.json()["detail"]

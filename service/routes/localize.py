@@ -50,7 +50,7 @@ def response(r: LocalizeResult, with_coords: bool) -> LocalizeResponse:
         temporal=r.extra.get("temporal"))
 
 
-def _run(rt: Runtime, scene_id, image, intrinsics, method, return_coordinates, sequence_id=None,
+def localize_request(rt: Runtime, scene_id, image, intrinsics, method, return_coordinates, sequence_id=None,
          timestamp=None) -> LocalizeResponse:
     if method not in METHODS:  # plain names only over HTTP; variants are for benchmarks
         raise InputError("method", f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
@@ -85,7 +85,7 @@ def localize_in_scene(scene_id: str, image: UploadFile = _IMAGE, intrinsics: str
     """A photo whose pose cannot be found is a 200 with ``localized: false`` and a ``reason``.
     With ``sequence_id`` the frame is fused with the previous well-localized frame of that sequence
     (DSM's temporal correlation); ``temporal`` in the answer says whether it was."""
-    return _run(rt, scene_id, image, intrinsics, method, return_coordinates, sequence_id, timestamp)
+    return localize_request(rt, scene_id, image, intrinsics, method, return_coordinates, sequence_id, timestamp)
 
 
 @router.post("/localize", response_model=LocalizeResponse, response_model_exclude_none=True,
@@ -96,4 +96,4 @@ def localize_anywhere(image: UploadFile = _IMAGE, intrinsics: str = _INTRINSICS,
                       return_coordinates: bool = _RETURN, method: str = _METHOD,
                       sequence_id: str | None = _SEQUENCE, timestamp: float | None = _TIMESTAMP,
                       rt: Runtime = Depends(runtime)):
-    return _run(rt, scene_id, image, intrinsics, method, return_coordinates, sequence_id, timestamp)
+    return localize_request(rt, scene_id, image, intrinsics, method, return_coordinates, sequence_id, timestamp)
