@@ -34,7 +34,7 @@ from .losses import ap_loss, masked_l1
 from .nets import Heads
 
 LEVEL_WEIGHTS = (0.9, 1.0, 1.1)
-L1_CAP = 1.0            # normalised units; see losses.masked_l1
+L1_CAP = None           # normalised units, or None for the paper's plain L1 (see losses.masked_l1, --l1-cap)
 TRAIN_SEEDS = range(1, 1000)
 VAL_SEEDS = (100_001, 100_002, 100_003)
 
@@ -155,7 +155,10 @@ def main(argv=None):
     ap.add_argument("--val-every", type=int, default=500)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--l1-cap", type=float, default=None, help="truncate the L1 loss (normalised units)")
     args = ap.parse_args(argv)
+    global L1_CAP
+    L1_CAP = args.l1_cap
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
