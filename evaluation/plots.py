@@ -40,7 +40,7 @@ def require_matplotlib() -> None:
         import matplotlib  # noqa: F401
     except ImportError as e:
         raise PlotsUnavailable("--plots needs matplotlib, which is not installed here: "
-                               "pip install "dsmloc[plots]" (or matplotlib)") from e
+                               "pip install 'dsmloc[plots]' (or matplotlib)") from e
 
 
 def _figure(**kwargs):

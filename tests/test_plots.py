@@ -78,5 +78,5 @@ def test_json_leaves_the_arrays_out():
 
 def test_missing_matplotlib_is_a_clear_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ImportError
-    with pytest.raises(PlotsUnavailable, match="pip install matplotlib"):
+    with pytest.raises(PlotsUnavailable, match=r"pip install .dsmloc\[plots\]."):
         require_matplotlib()
