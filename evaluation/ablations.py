@@ -14,7 +14,6 @@ settings from them (tune on ``evaluation.synthetic`` rooms).
 """
 from __future__ import annotations
 
-import math
 import shlex
 import sys
 from collections.abc import Sequence
@@ -25,7 +24,7 @@ from pipeline.errors import DsmlocError
 from pipeline.localize import parse_method
 
 from . import bench
-from .metrics import coord_key, pose_key
+from .metrics import coord_key, format_cell, pose_key
 from .plots import PlotsUnavailable
 
 BASES = ("dsm", "top1")
@@ -61,19 +60,11 @@ COLUMNS = (("median cm", "median_t_cm", ".2f"), ("median °", "median_r_deg", ".
            ("p50 ms", "latency_p50_ms", ".0f"))
 
 
-def _cell(value, fmt: str) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, float) and math.isinf(value):
-        return "inf"
-    return format(value, fmt)
-
-
 def markdown(result: dict, base: str, command: str) -> str:
     """The ablation report: reproducing command, what was run, the table, skipped variants."""
     cfg, summary = result["config"], result["summary"]
     header = ["variant", "what changes", *(c[0] for c in COLUMNS)]
-    rows = [[f"`{m}`", describe(m, base), *(_cell(s.get(key), fmt) for _, key, fmt in COLUMNS)]
+    rows = [[f"`{m}`", describe(m, base), *(format_cell(s.get(key), fmt) for _, key, fmt in COLUMNS)]
             for m, s in summary.items() if "skipped" not in s]
     lines = [f"# Ablations of `{base}` on {Path(cfg['data_dir']).name}", "",
              "Reproduce (from the repository root):", "", "```", command, "```", "",

@@ -139,7 +139,8 @@ def _columns() -> list[tuple[str, str, str]]:
     return cols
 
 
-def _cell(value, fmt: str) -> str:
+def formatformat_cell(value, fmt: str) -> str:
+    """One table cell: '-' for missing, 'inf' for a failed median, else the format."""
     if value is None:
         return "-"
     if isinstance(value, float) and math.isinf(value):
@@ -157,7 +158,7 @@ def format_table(rows: dict[str, dict]) -> str:
     cols = _columns()
     scored = {m: r for m, r in rows.items() if "skipped" not in r}
     header = ["method", *[c[0] for c in cols]]
-    body = [[m, *[_cell(r.get(key), fmt) for _, key, fmt in cols]] for m, r in scored.items()]
+    body = [[m, *[format_cell(r.get(key), fmt) for _, key, fmt in cols]] for m, r in scored.items()]
     widths = [max(len(row[i]) for row in [header, *body]) for i in range(len(header))]
 
     def line(cells):
