@@ -139,7 +139,7 @@ def _columns() -> list[tuple[str, str, str]]:
     return cols
 
 
-def formatformat_cell(value, fmt: str) -> str:
+def format_cell(value, fmt: str) -> str:
     """One table cell: '-' for missing, 'inf' for a failed median, else the format."""
     if value is None:
         return "-"
