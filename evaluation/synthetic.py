@@ -17,14 +17,17 @@ from pathlib import Path
 import numpy as np
 
 
-def revisit_split(poses: list[np.ndarray], n_map: int, max_dist: float = 0.5, max_deg: float = 30.0) -> dict:
+def revisit_split(poses: list[np.ndarray], n_map: int, max_dist: float = 0.5, max_deg: float = 30.0,
+                  map_every: int = 1) -> dict:
     from pipeline.camera import pose_errors
 
     names = [f"frame-{i:06d}" for i in range(len(poses))]
+    map_idx = list(range(0, n_map, map_every))
     queries = [names[j] for j in range(n_map, len(poses))
-               if any((e := pose_errors(poses[i], poses[j]))[0] < max_dist and e[1] < max_deg for i in range(n_map))]
-    return {"description": f"revisit: map = frames 0-{n_map - 1}, queries = later frames within {max_dist} m "
-                           f"and {max_deg} deg of some map frame", "map": names[:n_map], "query": queries}
+               if any((e := pose_errors(poses[i], poses[j]))[0] < max_dist and e[1] < max_deg for i in map_idx)]
+    return {"description": f"revisit: map = every {map_every} of frames 0-{n_map - 1}, queries = later frames "
+                           f"within {max_dist} m and {max_deg} deg of some map frame",
+            "map": [names[i] for i in map_idx], "query": queries}
 
 
 def main(argv=None):
@@ -34,12 +37,13 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=200001)
     ap.add_argument("--frames", type=int, default=160)
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--map-every", type=int, default=1, help="register every k-th frame of the first half")
     args = ap.parse_args(argv)
     if args.seed < 200000:
         ap.error("use seeds >= 200000: lower ones are training or validation rooms")
     scene = generate_scene(args.seed, n_frames=args.frames, kinect_noise=True)
     write_7scenes_layout(scene, args.out)
-    split = revisit_split([f.pose for f in scene.frames], args.frames // 2)
+    split = revisit_split([f.pose for f in scene.frames], args.frames // 2, map_every=args.map_every)
     (args.out / "split.json").write_text(json.dumps(split, indent=1))
     print(f"{args.out}: {len(split['map'])} map frames, {len(split['query'])} queries")
 
