@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import io
+import fcntl
 import json
 import os
 import re
@@ -198,9 +199,42 @@ class SceneStore:
     def scene_dir(self, scene_id: str) -> Path:
         return self.root / "scenes" / check_id(scene_id)
 
+    @contextmanager
+    def writer(self):
+        """Held (shared) by every write in progress, in every process using this data dir, so that a
+        starting process never sweeps away another's half-done work (see :meth:`sweep`)."""
+        with open(self.root / ".lock", "a+b") as f:
+            fcntl.flock(f, fcntl.LOCK_SH)
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+
+    @contextmanager
+    def exclusive(self, blocking: bool = True):
+        """Exclusive use of the data dir (no write in progress anywhere); yields False if not
+        ``blocking`` and another process is writing."""
+        with open(self.root / ".lock", "a+b") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+            except BlockingIOError:
+                yield False
+                return
+            try:
+                yield True
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+
     def sweep(self) -> None:
         """Remove what a crash may have left: temp folders, frame folders without a row, and the
-        folders of deleted scenes. Jobs that were running are marked interrupted."""
+        folders of deleted scenes; jobs that were running are marked interrupted. Only when no
+        process is writing: with several workers on one data dir, a busy sibling means nothing
+        crashed, and its temp files are work in progress."""
+        with self.exclusive(blocking=False) as alone:
+            if alone:
+                self._sweep()
+
+    def _sweep(self) -> None:
         with self._db() as db:
             known = {r["id"] for r in db.execute("SELECT id FROM scenes")}
             uids = {(r["scene_id"], r["uid"]) for r in db.execute("SELECT scene_id, uid FROM frames")}
@@ -281,6 +315,10 @@ class SceneStore:
                 raise NotFoundError(f"unknown scene id {scene_id!r}")
 
     def add_frame(self, scene_id: str, rec: FrameRecord) -> int:
+        with self.writer():
+            return self._add_frame(scene_id, rec)
+
+    def _add_frame(self, scene_id: str, rec: FrameRecord) -> int:
         self._require_scene(scene_id)
         uid = uuid.uuid4().hex
         fdir = self.scene_dir(scene_id) / "frames"

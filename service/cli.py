@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -14,14 +15,21 @@ def serve(args) -> None:
     from .observability import configure_logging
     from .settings import Settings
 
-    overrides = {k: v for k, v in {"host": args.host, "port": args.port, "data_dir": args.data_dir}.items()
-                 if v is not None}
+    overrides = {k: v for k, v in {"host": args.host, "port": args.port, "data_dir": args.data_dir,
+                                   "workers": args.workers}.items() if v is not None}
     if args.no_demo:
         overrides["demo_scene"] = False
     settings = Settings(**overrides)
     configure_logging(settings.log_level)
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
-                log_level=settings.log_level, timeout_graceful_shutdown=30)
+    if settings.workers > 1:
+        # worker processes build their own app from the environment: hand the overrides down that way
+        for key, value in overrides.items():
+            os.environ[f"DSMLOC_{key.upper()}"] = str(value).lower() if isinstance(value, bool) else str(value)
+        uvicorn.run("service.app:create_app", factory=True, host=settings.host, port=settings.port,
+                    workers=settings.workers, log_level=settings.log_level, timeout_graceful_shutdown=30)
+    else:
+        uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
+                    log_level=settings.log_level, timeout_graceful_shutdown=30)
 
 
 def demo_image(args) -> None:
@@ -43,6 +51,7 @@ def main(argv=None) -> None:
     s.add_argument("--data-dir", type=Path, help="scene store folder (default: DSMLOC_DATA_DIR or "
                                                  "~/.local/share/dsmloc; the demo scene is registered on first start)")
     s.add_argument("--no-demo", action="store_true", help="do not register the demo scene")
+    s.add_argument("--workers", type=int, help="worker processes sharing the data dir (default 1)")
     s.set_defaults(func=serve)
     d = sub.add_parser("demo-image", help="write an unregistered photo of the demo room and print its intrinsics")
     d.add_argument("out", type=Path, nargs="?", default=Path("demo-query.png"))

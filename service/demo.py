@@ -3,6 +3,7 @@ at once and nothing non-commercial ships. Even frames are registered; odd frames
 so they serve as honest query photos (``dsmloc demo-image``)."""
 from __future__ import annotations
 
+import fcntl
 import logging
 
 import numpy as np
@@ -30,6 +31,14 @@ def ensure_demo_scene(store: SceneStore, backbone) -> str | None:
     marker = store.root / "demo-registered"
     if marker.exists():
         return None
+    with open(store.root / ".demo.lock", "a+b") as lock:   # several workers starting together: once
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if marker.exists():
+            return None
+        return _register_demo(store, backbone, marker)
+
+
+def _register_demo(store: SceneStore, backbone, marker) -> str:
     scene = demo_scene()
     k = Intrinsics(*scene.intrinsics)
     info = store.create_scene(DEMO_NAME)

@@ -33,6 +33,10 @@ class ImportJobs:
     def submit(self, scene_id: str, archive: Path, work: Path, intrinsics: Intrinsics | None,
                depth_intrinsics: Intrinsics | None, depth_scale: float | None) -> JobInfo:
         """Unpack now (bad archives are the client's 4xx, answered at once), register later."""
+        with self.store.writer():   # the upload in tmp/ is work in progress for sibling processes
+            return self._submit(scene_id, archive, work, intrinsics, depth_intrinsics, depth_scale)
+
+    def _submit(self, scene_id, archive, work, intrinsics, depth_intrinsics, depth_scale) -> JobInfo:
         try:
             folder = extract_archive(archive, work / "x", self.settings.max_archive_members,
                                      self.settings.max_unpacked_bytes)
@@ -46,6 +50,10 @@ class ImportJobs:
         return job
 
     def _run(self, job, layout, work, intrinsics, depth_intrinsics, depth_scale):
+        with self.store.writer():
+            self._import(job, layout, work, intrinsics, depth_intrinsics, depth_scale)
+
+    def _import(self, job, layout, work, intrinsics, depth_intrinsics, depth_scale):
         try:
             import_layout(self.store, self.backbone, job, layout, intrinsics, depth_intrinsics, depth_scale,
                           self.settings.max_image_pixels)

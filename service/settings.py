@@ -4,6 +4,7 @@
 |---|---|---|
 | DSMLOC_DATA_DIR | ``~/.local/share/dsmloc`` | scene store folder (SQLite + arrays + indexes) |
 | DSMLOC_HOST / DSMLOC_PORT | 127.0.0.1 / 8000 | where ``dsmloc serve`` listens |
+| DSMLOC_WORKERS | 1 | worker processes sharing one data dir (SQLite WAL + file locks) |
 | DSMLOC_DEMO_SCENE | true | register the generated demo scene on first start |
 | DSMLOC_MAX_UPLOAD_BYTES | 64 MiB | largest request body (413 beyond) |
 | DSMLOC_MAX_ARCHIVE_BYTES | 2 GiB | largest import archive upload |
@@ -39,6 +40,7 @@ class Settings(BaseSettings):
     data_dir: Path = Field(default_factory=default_data_dir)
     host: str = "127.0.0.1"
     port: int = 8000
+    workers: int = 1
     demo_scene: bool = True
     max_upload_bytes: int = 64 * 2 ** 20
     max_archive_bytes: int = 2 * 2 ** 30

@@ -253,6 +253,7 @@ class Server:
     data_dir: Path
     log: Path
     port: int = 0
+    extra_args: tuple = ()
     proc: subprocess.Popen | None = None
     _logs: list = field(default_factory=list)
 
@@ -268,7 +269,8 @@ class Server:
         log = open(self.log, "ab")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
-             "--data-dir", str(self.data_dir), "--no-demo"], cwd=REPO, env=env, stdout=log, stderr=log)
+             "--data-dir", str(self.data_dir), "--no-demo", *self.extra_args], cwd=REPO, env=env, stdout=log,
+            stderr=log)
         log.close()
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -301,8 +303,8 @@ def server_factory(tmp_path):
     """``start(data_dir)`` -> a running :class:`Server`; every server still running is stopped at the end."""
     servers = []
 
-    def start(data_dir: Path) -> Server:
-        s = Server(data_dir, tmp_path / f"server-{len(servers)}.log")
+    def start(data_dir: Path, *extra_args: str) -> Server:
+        s = Server(data_dir, tmp_path / f"server-{len(servers)}.log", extra_args=extra_args)
         servers.append(s)
         return s.start()
 

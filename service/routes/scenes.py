@@ -112,7 +112,12 @@ def import_archive(scene_id: str,
     dk = intrinsics_field(depth_intrinsics, "depth_intrinsics", required=False)
     if depth_scale is not None and not (depth_scale > 0 and depth_scale < float("inf")):
         raise InputError("depth_scale", f"must be a positive number, got {depth_scale}")
-    work = rt.jobs.tmp_dir()
+    with rt.store.writer():
+        work = rt.jobs.tmp_dir()
+        return job_out(_receive_and_submit(rt, scene_id, archive, work, k, dk, depth_scale))
+
+
+def _receive_and_submit(rt: Runtime, scene_id, archive, work, k, dk, depth_scale):
     try:
         path = work / "upload"
         with open(path, "wb") as f:
@@ -122,7 +127,7 @@ def import_archive(scene_id: str,
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
-    return job_out(rt.jobs.submit(scene_id, path, work, k, dk, depth_scale))
+    return rt.jobs.submit(scene_id, path, work, k, dk, depth_scale)
 
 
 @router.get("/jobs/{job_id}", response_model=Job, summary="Progress and per-frame errors of an import",
