@@ -389,6 +389,8 @@ class SceneStore:
 
     def get_frame(self, scene_id: str, frame_id: int) -> FrameInfo:
         self._require_scene(scene_id)
+        if not 0 < int(frame_id) < 2 ** 63:   # SQLite integers are 64-bit signed
+            raise NotFoundError(f"unknown frame id {frame_id} in scene {scene_id!r}")
         with self._db() as db:
             r = db.execute("SELECT * FROM frames WHERE scene_id = ? AND id = ?", (scene_id, int(frame_id))).fetchone()
         if r is None:
