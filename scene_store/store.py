@@ -161,9 +161,10 @@ def check_id(value: str, what: str = "scene id") -> str:
 
 
 class SceneStore:
-    def __init__(self, root: Path | str, index_spec: str = "Flat"):
+    def __init__(self, root: Path | str, index_spec: str = "Flat", max_frames_per_scene: int = 10_000):
         self.root = Path(root)
         self.index_spec = index_spec
+        self.max_frames_per_scene = max_frames_per_scene
         (self.root / "scenes").mkdir(parents=True, exist_ok=True)
         self.db_path = self.root / "dsmloc.sqlite"
         self._indexes: dict[str, tuple[int, object]] = {}
@@ -340,6 +341,10 @@ class SceneStore:
             with self._tx() as db:
                 if db.execute("SELECT 1 FROM scenes WHERE id = ?", (scene_id,)).fetchone() is None:
                     raise NotFoundError(f"unknown scene id {scene_id!r}")  # deleted meanwhile
+                n = db.execute("SELECT COUNT(*) FROM frames WHERE scene_id = ?", (scene_id,)).fetchone()[0]
+                if n >= self.max_frames_per_scene:
+                    raise ConflictError(f"scene {scene_id!r} has reached its limit of {self.max_frames_per_scene} "
+                                        "frames (DSMLOC_MAX_FRAMES_PER_SCENE)")
                 cur = db.execute(
                     "INSERT INTO frames (scene_id, uid, name, created_at, pose, intrinsics, shapes, width, height,"
                     " descriptor) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",

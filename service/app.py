@@ -27,7 +27,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        store = SceneStore(settings.data_dir, settings.index_spec)
+        store = SceneStore(settings.data_dir, settings.index_spec, settings.max_frames_per_scene)
         models = load_models(threads=settings.onnx_threads)
         if settings.demo_scene:
             ensure_demo_scene(store, models.backbone)

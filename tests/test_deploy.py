@@ -28,3 +28,11 @@ def test_compose_file_declares_volume_port_healthcheck():
     text = (ROOT / "docker-compose.yml").read_text()
     for needle in ("dsmloc-data:/data", '"8000:8000"', "healthcheck:", "/healthz", "restart: unless-stopped"):
         assert needle in text, needle
+
+
+def test_every_setting_is_documented_in_one_table():
+    from service.settings import Settings
+
+    doc = (ROOT / "docs" / "operations.md").read_text()
+    for name in Settings.model_fields:
+        assert f"DSMLOC_{name.upper()}" in doc, f"DSMLOC_{name.upper()} missing from docs/operations.md"

@@ -71,3 +71,15 @@ def test_errors(tmp_path):
     with pytest.raises(NotFoundError):
         store.get_scene(scene.id)
     assert not (tmp_path / "scenes" / scene.id).exists()
+
+
+def test_frame_limit_per_scene(tmp_path):
+    rng = np.random.default_rng(2)
+    store = SceneStore(tmp_path, max_frames_per_scene=2)
+    scene = store.create_scene("small")
+    store.add_frame(scene.id, record(rng, None))
+    store.add_frame(scene.id, record(rng, None))
+    with pytest.raises(ConflictError, match="limit of 2 frames"):
+        store.add_frame(scene.id, record(rng, None))
+    assert store.get_scene(scene.id).frames == 2
+    assert len(list((tmp_path / "scenes" / scene.id / "frames").iterdir())) == 2   # nothing left behind
