@@ -45,3 +45,16 @@ def test_admin_key_does_everything(client):
     assert client.get(f"/v1/scenes/{sid}", headers=auth("r1")).status_code == 200
     assert client.delete(f"/v1/scenes/{sid}", headers=auth("r1")).status_code == 403
     assert client.delete(f"/v1/scenes/{sid}", headers=auth("a1")).status_code == 204
+
+
+def test_back_pressure_gate_sheds_load():
+    from service.errors import Busy
+    from service.limits import Gate
+
+    gate = Gate(concurrency=1, queue=0)
+    with gate:
+        with pytest.raises(Busy):
+            with gate:
+                pass
+    with gate:   # released again
+        pass

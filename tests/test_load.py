@@ -1,0 +1,25 @@
+"""Bounded load on loopback: concurrent clients, small queue -> only 200s and deliberate 503s."""
+import cv2
+import pytest
+
+from evaluation.load import run_load
+
+
+@pytest.mark.slow
+def test_concurrent_clients_get_answers_or_back_pressure(tmp_path, server_factory, shared_data):
+    from conftest import Api, IclData
+
+    icl = IclData(shared_data / "icl_livingroom1")
+    server = server_factory(tmp_path / "data", "--workers", "1")
+    import httpx
+
+    with httpx.Client(base_url=server.url, timeout=120) as c:
+        api = Api(c)
+        sid = api.create_scene("load")
+        for i in range(0, 48, 8):
+            api.add_icl(sid, icl, i)
+    image = cv2.imencode(".png", cv2.imread(str(icl.dir / "frame-000020.color.jpg")))[1].tobytes()
+    out = run_load(server.url, sid, image, icl.K, clients=6, requests=24, method="top1")
+    assert out["unexpected_5xx"] == 0, out
+    assert out["status"].get(200, 0) >= 6, out          # the server kept answering under load
+    assert set(out["status"]) <= {200, 503}, out
