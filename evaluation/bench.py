@@ -178,9 +178,9 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
                 true_maps[name] = true_xyz
             row = {"name": name, "methods": {}}
             for m in runnable:
-                row["methods"][m] = rec = _localize_one(rgb, image_k, store, scene.id, models, m, true_pose,
-                                                        true_xyz, acc[m], sequences.get(m),
-                                                        keep_name=name if keep else None)
+                row["methods"][m] = _localize_one(rgb, image_k, store, scene.id, models, m, true_pose,
+                                                    true_xyz, acc[m], sequences.get(m),
+                                                    keep_name=name if keep else None)
             per_query.append(row)
             say(f"[{qi + 1}/{len(query_names)}] {name}  " + "  ".join(
                 f"{m}: " + (f"{100 * r['t_m']:.1f}cm {r['r_deg']:.2f}° {r['latency_ms']:.0f}ms"

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 
 from pipeline.camera import invert_pose
-from pipeline.correlation import TOP_K, _PRESELECT, Normaliser, level_intrinsics, normaliser
+from pipeline.correlation import TOP_K, _PRESELECT, level_intrinsics, normaliser
 
 _BIG = 4_000_001
 _OFF = 2_000_000

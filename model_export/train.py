@@ -66,7 +66,7 @@ def forward_sample(heads: Heads, sample, window: int = 7, train: bool = True):
              for v in sample.views]
     w2r = invert_pose(views[0].pose)
     gt_world = q.view.xyz
-    losses, est, vol = [], None, None
+    losses, est = [], None
     for level, feats in enumerate(q.query_feats):
         if level == 0:
             corr, coords, valid, norm = ct.coarse_volume(feats, views, w2r)
@@ -195,7 +195,7 @@ def main(argv=None):
     weights = np.array([len(s.frames) ** 0.5 for s in train_scenes])
     weights /= weights.sum()
     t_end = time.time() + 60 * args.minutes
-    t_last, run_loss, run_ap, n_run = time.time(), 0.0, 0.0, 0
+    run_loss, run_ap, n_run = 0.0, 0.0, 0
     from tqdm import tqdm
 
     bar = tqdm(initial=step, desc="train", unit="sample", mininterval=10)

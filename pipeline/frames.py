@@ -112,7 +112,7 @@ def _image_size(data: bytes, field: str) -> tuple[int, int]:
         return png[0], png[1]
     if data[:4] == _PNG_SIGNATURE[:4]:
         raise InputError(field, "PNG header is truncated or damaged")
-    for sniff, label in ((_jpeg_size, "JPEG"), (_webp_size, "WebP"), (_bmp_size, "BMP")):
+    for sniff in (_jpeg_size, _webp_size, _bmp_size):
         size = sniff(data)
         if size is not None:
             return size

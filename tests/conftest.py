@@ -1,5 +1,14 @@
 """Shared test helpers: the real RGB-D data lives outside the repository (never copy it in)."""
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -50,18 +59,6 @@ def icl_views(icl_frames):
 # ------------------------------------------------------------------------------------------------
 # HTTP fixtures: the real app (TestClient, lifespan runs), the real store on disk, the real ONNX models
 # ------------------------------------------------------------------------------------------------
-import json
-import os
-import signal
-import socket
-import subprocess
-import sys
-import time
-from dataclasses import dataclass, field
-from types import SimpleNamespace
-
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 ICL_DIR = SHARED_DATA / "icl_livingroom1"
 TUM_DIR = SHARED_DATA / "tum_fr3_cabinet"
