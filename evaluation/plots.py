@@ -286,6 +286,34 @@ def plot_coordinate_map(result: dict, path: Path | str, query: str | None = None
     return path
 
 
+def plot_trajectories(result: dict, path: Path | str) -> Path:
+    """Top view (the two horizontal axes of largest spread) of the estimated camera centres of each
+    method against the truth, queries in order, as in the DSM paper's trajectory figure."""
+    from matplotlib.figure import Figure
+
+    queries = result["queries"]
+    truth = np.array([q["methods"][next(iter(q["methods"]))]["true_position"] for q in queries])
+    axes = np.argsort(-truth.std(axis=0))[:2]
+    methods = list(queries[0]["methods"]) if queries else []
+    fig = Figure(figsize=(6.5 * len(methods), 6), dpi=110)
+    for i, m in enumerate(methods):
+        ax = fig.add_subplot(1, len(methods), i + 1)
+        ax.plot(truth[:, axes[0]], truth[:, axes[1]], "-", color="0.3", lw=1.5, label="ground truth")
+        est = np.array([q["methods"][m]["position"] if q["methods"][m]["position"] is not None
+                        else [np.nan] * 3 for q in queries])
+        ax.plot(est[:, axes[0]], est[:, axes[1]], ".-", ms=3, lw=0.8, color="tab:red", label=m)
+        s = result["summary"].get(m, {})
+        ax.set_title(f"{m}: median {s.get('median_t_cm', float('nan')):.1f} cm, mean {s.get('mean_t_cm', float('nan')):.1f} cm, "
+                     f"{s.get('failures', 0)} failures", fontsize=9)
+        ax.set_xlabel(f"world {'xyz'[axes[0]]} (m)")
+        ax.set_ylabel(f"world {'xyz'[axes[1]]} (m)")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.legend(loc="best", fontsize=8)
+    fig.suptitle(f"Camera trajectories, {_scene_label(result)}", fontsize=11)
+    fig.savefig(path, bbox_inches="tight")
+    return Path(path)
+
+
 def make_plots(result: dict, out_dir: Path | str, query: str | None = None) -> list[Path]:
     """Both figures into ``out_dir`` (created); the map only if some dense method kept maps. Returns the
     paths written."""
@@ -295,4 +323,6 @@ def make_plots(result: dict, out_dir: Path | str, query: str | None = None) -> l
     written = [plot_coordinate_cdf(result, out / "coordinate_cdf.png")]
     if any((_arrays(result).get("coord_maps") or {}).values()):
         written.append(plot_coordinate_map(result, out / "coordinate_map.png", query=query))
+    if any("@video" in m for m in result["config"]["methods"]):
+        written.append(plot_trajectories(result, out / "trajectories.png"))
     return written
