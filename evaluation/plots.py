@@ -323,6 +323,6 @@ def make_plots(result: dict, out_dir: Path | str, query: str | None = None) -> l
     written = [plot_coordinate_cdf(result, out / "coordinate_cdf.png")]
     if any((_arrays(result).get("coord_maps") or {}).values()):
         written.append(plot_coordinate_map(result, out / "coordinate_map.png", query=query))
-    if any("@video" in m for m in result["config"]["methods"]):
+    if any("@video" in m for m in result.get("summary", {})):
         written.append(plot_trajectories(result, out / "trajectories.png"))
     return written
