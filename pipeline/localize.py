@@ -30,6 +30,7 @@ class MethodConfig:
     pnp_threshold_px: float = 6.0   # at the backbone resolution (480x640)
     pnp_solver: str = "poselib"
     min_confidence: float = 0.0     # cells below this confidence are left out of PnP
+    keep_best: float = 1.0          # then only this share of the cells, the most confident first
     min_inliers: int = 20
     matcher: str = "dense"          # "dense" (coarse-to-fine correlation) or "sparse" (SIFT, mutual NN)
 
@@ -140,6 +141,9 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
         timings.update(dense.timings_ms)
         h, w = dense.coords_world.shape[:2]
         use = dense.support & np.isfinite(dense.coords_world[..., 0]) & (dense.confidence >= conf.min_confidence)
+        if conf.keep_best < 1.0 and use.any():
+            cut = np.quantile(dense.confidence[use], 1.0 - conf.keep_best)
+            use &= dense.confidence >= cut
         pix, pts = cell_centres(h, w)[use], dense.coords_world[use]
     t3 = time.perf_counter()
     pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver, min_inliers=conf.min_inliers)
