@@ -20,6 +20,7 @@ from .heads import Heads
 @dataclass(frozen=True)
 class DenseConfig:
     learned: bool = True        # Net_coords (True) or top-1 candidate (False)
+    head_levels: int = 3        # with learned: Net_coords on the first (coarsest) this many levels, top-1 below
     top_k: int = TOP_K
     sort: bool = True           # sorted top-K (the paper) or unsorted first-K (ablation)
     window: int = 7             # d x d window at finer levels
@@ -61,7 +62,7 @@ def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Head
         t1 = time.perf_counter()
         t_corr += t1 - t0
         n = vol.norm
-        if conf.learned:
+        if conf.learned and level < conf.head_levels:
             prev_abs = np.zeros_like(query[..., :3]) if prev_up is None else (prev_up - n.mean) / n.scale
             pred = heads.coords(vol, query, prev_abs.astype(np.float32))
         else:
