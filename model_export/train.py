@@ -121,7 +121,7 @@ def top1_baseline(samples) -> dict:
 
     w5, w10 = [], []
     for s in samples:
-        pyr = Pyramid(s.query.query_feats, s.query.descriptor, None, s.query.intrinsics)
+        pyr = Pyramid(s.query.query_feats, s.query.descriptor, s.query.intrinsics)
         res = regress(pyr, s.views, DenseConfig(learned=False), None)
         err = np.linalg.norm(res.coords_world - s.query.view.xyz[-1], axis=-1)
         ok = np.isfinite(err)

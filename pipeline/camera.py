@@ -39,12 +39,29 @@ class Intrinsics:
         for name, v in zip(("fx", "fy", "cx", "cy"), values):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise InputError(field, f"{name} must be a number, got {v!r}")
+            try:
+                v = float(v)
+            except OverflowError:
+                raise InputError(field, f"{name} is too large") from None
             if not math.isfinite(v):
                 raise InputError(field, f"{name} must be finite, got {v!r}")
-            out.append(float(v))
+            out.append(v)
         if out[0] <= 0 or out[1] <= 0:
             raise InputError(field, f"fx and fy must be positive, got fx={out[0]}, fy={out[1]}")
         return cls(*out)
+
+    def check_plausible(self, width: int, height: int, field: str = "intrinsics") -> "Intrinsics":
+        """Reject intrinsics that cannot belong to a ``width`` x ``height`` image (focal lengths beyond
+        1e-3..1e3 times the image size, principal point more than 10 image sizes away): they would
+        only produce infinities downstream, never a pose."""
+        size = max(width, height)
+        for name, f in (("fx", self.fx), ("fy", self.fy)):
+            if not 1e-3 * size <= f <= 1e3 * size:
+                raise InputError(field, f"{name}={f:g} is implausible for a {width}x{height} image")
+        if abs(self.cx) > 10 * width or abs(self.cy) > 10 * height:
+            raise InputError(field, f"principal point ({self.cx:g}, {self.cy:g}) is far outside the "
+                                    f"{width}x{height} image")
+        return self
 
     def scaled(self, sx: float, sy: float | None = None) -> "Intrinsics":
         """Intrinsics of the same camera after resizing the image by ``sx`` (and ``sy``)."""
@@ -66,7 +83,7 @@ def parse_pose(obj, field: str = "pose", tol: float = 1e-3) -> np.ndarray:
     """
     try:
         m = np.asarray(obj, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InputError(field, "expected a 4x4 matrix of numbers (nested lists, row-major)") from None
     if m.shape != (4, 4):
         raise InputError(field, f"expected a 4x4 matrix, got shape {list(m.shape)}")

@@ -29,7 +29,6 @@ class Pyramid:
 
     feats: list[np.ndarray]
     descriptor: np.ndarray      # (D,) float32, L2-normalised VLAD
-    heatmap: np.ndarray         # (60, 80) XFeat keypoint reliability at 1/8
     intrinsics: Intrinsics      # of the image at INPUT_HW (after resizing)
 
 
@@ -40,7 +39,7 @@ def to_model_resolution(rgb: np.ndarray, k: Intrinsics) -> tuple[np.ndarray, Int
     th, tw = INPUT_HW
     if (h, w) == (th, tw):
         return rgb, k
-    interp = cv2.INTER_AREA if w > tw else cv2.INTER_LINEAR
+    interp = cv2.INTER_AREA if (w > tw or h > th) else cv2.INTER_LINEAR
     return cv2.resize(rgb, (tw, th), interpolation=interp), k.scaled(tw / w, th / h)
 
 
@@ -76,9 +75,9 @@ class Backbone:
     def __call__(self, rgb: np.ndarray, k: Intrinsics) -> Pyramid:
         rgb, k = to_model_resolution(rgb, k)
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
-        desc, heat = self.session.run(None, {"gray": gray[None, None]})
+        desc = self.session.run(["descriptors"], {"gray": gray[None, None]})[0]
         fine = np.ascontiguousarray(desc[0].transpose(1, 2, 0))       # (60, 80, 64)
         levels = [fine]
         for _ in STRIDES[:-1]:
             levels.insert(0, l2_normalise(pool2(levels[0])))
-        return Pyramid(levels, vlad(fine.reshape(-1, FEATURE_DIM), self.codebook), heat[0, 0], k)
+        return Pyramid(levels, vlad(fine.reshape(-1, FEATURE_DIM), self.codebook), k)

@@ -33,6 +33,9 @@ _PNG_COLOR_TYPES = {0: "grayscale", 2: "RGB", 3: "palette", 4: "grayscale+alpha"
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
+MIN_VALID_DEPTH = 0.01   # a frame whose depth covers less of the image has no geometry to offer
+
+
 @dataclass
 class RGBDFrame:
     rgb: np.ndarray  # (H, W, 3) uint8, RGB order
@@ -200,6 +203,8 @@ def _depth_scale(value) -> float:
     if not math.isfinite(value) or value <= 0:
         raise InputError("depth_scale", f"must be a positive finite number (depth units per metre), "
                                         f"got {value!r}")
+    if not 1e-3 <= value <= 1e7:   # 1 unit = 1 km ... 0.1 um: anything else is a unit mix-up
+        raise InputError("depth_scale", f"{value:g} units per metre is implausible (1000 = millimetres)")
     return value
 
 
@@ -311,6 +316,9 @@ def make_frame(image: bytes, depth: bytes, pose, intrinsics, depth_intrinsics=No
     rgb = decode_image(image, "image", max_pixels)
     raw = decode_depth(depth, "depth", max_pixels)
     h, w = rgb.shape[:2]
+    image_k.check_plausible(w, h, "intrinsics")
+    if depth_k is not None:
+        depth_k.check_plausible(raw.shape[1], raw.shape[0], "depth_intrinsics")
     if depth_k is None and raw.shape != (h, w):
         raise InputError("depth", f"depth is {raw.shape[1]}x{raw.shape[0]} but the image is {w}x{h}; "
                                   "a registered depth map must match the image size (give "
@@ -318,4 +326,7 @@ def make_frame(image: bytes, depth: bytes, pose, intrinsics, depth_intrinsics=No
     depth_m = depth_to_metres(raw, scale)
     if depth_k is not None and not (depth_k == image_k and raw.shape == (h, w)):
         depth_m = reproject_depth(depth_m, depth_k, image_k, (h, w))
+    if (depth_m > 0).mean() < MIN_VALID_DEPTH:
+        raise InputError("depth", f"only {100 * (depth_m > 0).mean():.2f} % of the pixels have depth "
+                                  f"(need {100 * MIN_VALID_DEPTH:g} %): check depth_scale and the depth map")
     return RGBDFrame(rgb=rgb, depth_m=depth_m, pose=pose, intrinsics=image_k, name=name)

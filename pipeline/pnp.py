@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from .camera import Intrinsics, invert_pose
+from .features import INPUT_HW
 
 
 @dataclass
@@ -35,7 +36,7 @@ def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px:
     if solver == "poselib":
         import poselib
 
-        camera = {"model": "PINHOLE", "width": int(2 * k.cx + 1), "height": int(2 * k.cy + 1),
+        camera = {"model": "PINHOLE", "width": INPUT_HW[1], "height": INPUT_HW[0],
                   "params": [k.fx, k.fy, k.cx, k.cy]}
         pose, info = poselib.estimate_absolute_pose(
             pts2d, pts3d, camera,

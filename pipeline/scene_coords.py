@@ -32,10 +32,10 @@ def coordinate_pyramid(depth_m: np.ndarray, k: Intrinsics, pose_c2w: np.ndarray)
     h, w = depth_m.shape
     th, tw = INPUT_HW
     if (h, w) != (th, tw):
-        depth_m = cv2.resize(depth_m, (tw, th), interpolation=cv2.INTER_NEAREST)
+        depth_m = cv2.resize(depth_m, (tw, th), interpolation=cv2.INTER_NEAREST_EXACT)  # centre-aligned
         k = k.scaled(tw / w, th / h)
     pts = backproject(depth_m, k)
-    valid = np.isfinite(pts[..., 2])
+    valid = np.isfinite(pts).all(axis=-1)
     s, c = _pool(np.where(valid[..., None], pts, 0.0), valid.astype(np.float32), STRIDES[-1])
     levels = []
     area = float(STRIDES[-1] ** 2)

@@ -16,10 +16,13 @@ import numpy as np
 
 def build_index(descriptors: np.ndarray, ids: np.ndarray, spec: str = "Flat") -> faiss.Index:
     d = descriptors.shape[1]
-    index = faiss.IndexIDMap2(faiss.index_factory(d, spec, faiss.METRIC_INNER_PRODUCT))
     x = np.ascontiguousarray(descriptors, np.float32)
+    index = faiss.IndexIDMap2(faiss.index_factory(d, spec, faiss.METRIC_INNER_PRODUCT))
     if not index.is_trained:
-        index.train(x)
+        try:
+            index.train(x)
+        except RuntimeError:   # too few frames to train e.g. IVF: exact search until there are enough
+            index = faiss.IndexIDMap2(faiss.index_factory(d, "Flat", faiss.METRIC_INNER_PRODUCT))
     if len(x):
         index.add_with_ids(x, np.ascontiguousarray(ids, np.int64))
     return index

@@ -33,6 +33,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+import faiss
 import numpy as np
 
 from pipeline.camera import Intrinsics
@@ -334,8 +335,10 @@ class SceneStore:
                 _fsync_write(tmp / "kp_xyz.npy", np.asarray(rec.kp_xyz, np.float32).reshape(-1, 3))
                 _fsync_write(tmp / "kp_desc.npy", np.asarray(rec.kp_desc, np.uint8).reshape(-1, 128))
             os.replace(tmp, fdir / uid)
-        except BaseException:
+        except BaseException as e:
             shutil.rmtree(tmp, ignore_errors=True)
+            if isinstance(e, OSError):   # the scene's folder vanished under us: it was deleted meanwhile
+                self._require_scene(scene_id)
             raise
         try:
             with self._tx() as db:
@@ -366,7 +369,9 @@ class SceneStore:
         with self._lock:
             cached = self._indexes.get(scene_id)
             if cached is not None and cached[0] == version - 1 and cached[1].is_trained:
-                index = cached[1]
+                # add to a copy and swap it in: searches running on the cached object are never
+                # disturbed (FAISS allows concurrent searches, not a search during an add)
+                index = faiss.clone_index(cached[1])
                 index.add_with_ids(np.ascontiguousarray(descriptor[None], np.float32), np.array([frame_id], np.int64))
                 save_index(index, self.scene_dir(scene_id) / "index.faiss")
                 self._indexes[scene_id] = (version, index)
@@ -376,7 +381,10 @@ class SceneStore:
     def delete_frame(self, scene_id: str, frame_id: int) -> None:
         info = self.get_frame(scene_id, frame_id)
         with self._tx() as db:
-            uid = db.execute("SELECT uid FROM frames WHERE id = ?", (info.id,)).fetchone()["uid"]
+            row = db.execute("SELECT uid FROM frames WHERE id = ?", (info.id,)).fetchone()
+            if row is None:   # deleted by a concurrent request
+                raise NotFoundError(f"unknown frame id {frame_id} in scene {scene_id!r}")
+            uid = row["uid"]
             db.execute("DELETE FROM frames WHERE id = ?", (info.id,))
             db.execute("UPDATE scenes SET version = version + 1 WHERE id = ?", (scene_id,))
         shutil.rmtree(self.scene_dir(scene_id) / "frames" / uid, ignore_errors=True)
@@ -442,9 +450,11 @@ class SceneStore:
 
     # -- retrieval --------------------------------------------------------------------------
     def _descriptors(self, scene_id: str):
-        with self._db() as db:
+        with self._db() as db:   # one read transaction: the rows and the version of the same snapshot
+            db.execute("BEGIN")
             rows = db.execute("SELECT id, descriptor FROM frames WHERE scene_id = ? ORDER BY id", (scene_id,)).fetchall()
             version = db.execute("SELECT version FROM scenes WHERE id = ?", (scene_id,)).fetchone()
+            db.execute("COMMIT")
         ids = np.array([r["id"] for r in rows], np.int64)
         desc = np.stack([np.frombuffer(r["descriptor"], np.float32) for r in rows]) if rows else None
         return ids, desc, (version["version"] if version else -1)
@@ -488,7 +498,10 @@ class SceneStore:
         index = self.index(scene_id)
         if index is None:
             raise ConflictError(f"scene {scene_id!r} has no frames yet: register frames before localizing")
-        return search(index, descriptor, n)
+        hits = search(index, descriptor, n)
+        if not hits:
+            raise ConflictError(f"retrieval found no frame of scene {scene_id!r} for this image")
+        return hits
 
     # -- import jobs ------------------------------------------------------------------------
     def create_job(self, scene_id: str, total: int) -> JobInfo:

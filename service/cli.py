@@ -64,7 +64,7 @@ def main(argv=None) -> None:
     if args.cmd == "bench":
         from evaluation.bench import main as bench_main
 
-        return bench_main(rest)
+        sys.exit(bench_main(rest))
     if rest:
         ap.error(f"unrecognized arguments: {' '.join(rest)}")
     args.func(args)

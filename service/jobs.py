@@ -5,8 +5,8 @@ from __future__ import annotations
 import logging
 import shutil
 import tempfile
-import threading
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack
 from pathlib import Path
 
 from pipeline.camera import Intrinsics
@@ -23,7 +23,6 @@ class ImportJobs:
         self.backbone = backbone
         self.settings = settings
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="import")
-        self._lock = threading.Lock()
 
     def tmp_dir(self) -> Path:
         d = self.store.root / "tmp"
@@ -46,11 +45,13 @@ class ImportJobs:
             shutil.rmtree(work, ignore_errors=True)
             raise
         job = self.store.create_job(scene_id, len(layout.frames) + len(layout.errors))
-        self.pool.submit(self._run, job, layout, work, intrinsics, depth_intrinsics, depth_scale)
+        held = ExitStack()   # a queued job's upload stays protected from sibling sweeps until it has run
+        held.enter_context(self.store.writer())
+        self.pool.submit(self._run, held, job, layout, work, intrinsics, depth_intrinsics, depth_scale)
         return job
 
-    def _run(self, job, layout, work, intrinsics, depth_intrinsics, depth_scale):
-        with self.store.writer():
+    def _run(self, held, job, layout, work, intrinsics, depth_intrinsics, depth_scale):
+        with held:
             self._import(job, layout, work, intrinsics, depth_intrinsics, depth_scale)
 
     def _import(self, job, layout, work, intrinsics, depth_intrinsics, depth_scale):

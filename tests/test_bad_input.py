@@ -118,6 +118,16 @@ def _frame_cases():
         "depth_scale inf": (lambda b: {"depth_scale": "inf"}, 422, "depth_scale"),
         "depth_scale text": (lambda b: {"depth_scale": "mm"}, 422, "depth_scale"),
         "name too long": (lambda b: {"name": "n" * 201}, 422, "name"),
+        # values that are numbers but cannot belong to a camera: they would only make infinities
+        "intrinsics 400-digit integer": (lambda b: {"intrinsics": '{"fx": 1' + "0" * 400 + ', "fy": 525, '
+                                                                  '"cx": 319.5, "cy": 239.5}'}, 422, "intrinsics"),
+        "intrinsics fy 1e-300": (lambda b: {"intrinsics": k(fy=1e-300)}, 422, "intrinsics"),
+        "intrinsics fx 1e300": (lambda b: {"intrinsics": k(fx=1e300)}, 422, "intrinsics"),
+        "intrinsics cx 3e9": (lambda b: {"intrinsics": k(cx=3e9)}, 422, "intrinsics"),
+        "pose 400-digit integer": (lambda b: {"pose": "[[1" + "0" * 400 + ",0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]"},
+                                   422, "pose"),
+        "depth_scale 1e300": (lambda b: {"depth_scale": "1e300"}, 422, "depth_scale"),
+        "depth all zero": (lambda b: {"depth": png(np.zeros_like(b.depth16))}, 422, "depth"),
     }
 
 
@@ -201,6 +211,13 @@ def test_localize_bad_input(bad, unchanged, icl):
         "intrinsics missing key": (bad.localize(bad.target, g["image"], {"fx": 1, "fy": 1, "cx": 1}), 422, "intrinsics"),
         "return_coordinates not a bool": (bad.localize(bad.target, g["image"], g["intrinsics"], return_coordinates="maybe"), 422, "return_coordinates"),
         "unknown method": (bad.localize(bad.target, g["image"], g["intrinsics"], method="sift"), 422, "method"),
+        "intrinsics cx 3e9": (bad.localize(bad.target, g["image"], {**g["intrinsics"], "cx": 3e9}), 422, "intrinsics"),
+        "intrinsics fx 1e-300": (bad.localize(bad.target, g["image"], {**g["intrinsics"], "fx": 1e-300}), 422,
+                                 "intrinsics"),
+        "timestamp NaN": (bad.localize(bad.target, g["image"], g["intrinsics"], sequence_id="s", timestamp="nan"),
+                          422, "timestamp"),
+        "sequence without scene": (bad.localize(None, g["image"], g["intrinsics"], sequence_id="s"), 422,
+                                   "sequence_id"),
     }
     for name, (r, status, field) in cases.items():
         assert r.status_code == status, (name, r.text)

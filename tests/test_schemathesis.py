@@ -1,13 +1,17 @@
 """Property-based requests generated from our own OpenAPI schema, against a real server: no 5xx, no hang."""
+import os
 import shutil
 import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
 
 @pytest.mark.slow
 def test_openapi_fuzzing_finds_no_server_error(tmp_path, server_factory):
-    exe = shutil.which("schemathesis") or shutil.which("st")
+    here = f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"   # the venv's bin, even if not on PATH
+    exe = shutil.which("schemathesis", path=here)
     if exe is None:
         pytest.skip("schemathesis not installed (test extra)")
     server = server_factory(tmp_path / "data")

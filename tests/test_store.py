@@ -83,3 +83,25 @@ def test_frame_limit_per_scene(tmp_path):
         store.add_frame(scene.id, record(rng, None))
     assert store.get_scene(scene.id).frames == 2
     assert len(list((tmp_path / "scenes" / scene.id / "frames").iterdir())) == 2   # nothing left behind
+
+
+def test_a_trained_index_spec_works_on_a_small_scene(tmp_path):
+    """IVF needs more frames than a young scene has: exact search until it does, never an error."""
+    rng = np.random.default_rng(3)
+    store = SceneStore(tmp_path, index_spec="IVF16,Flat")
+    scene = store.create_scene("young")
+    recs = [record(rng, None) for _ in range(3)]
+    ids = [store.add_frame(scene.id, r) for r in recs]
+    assert store.search(scene.id, recs[2].descriptor, 1)[0][0] == ids[2]
+
+
+def test_deleting_a_frame_twice_is_not_found(tmp_path):
+    rng = np.random.default_rng(4)
+    store = SceneStore(tmp_path)
+    scene = store.create_scene("a")
+    fid = store.add_frame(scene.id, record(rng, None))
+    store.delete_frame(scene.id, fid)
+    with pytest.raises(NotFoundError):
+        store.delete_frame(scene.id, fid)
+    with pytest.raises(NotFoundError):
+        store.get_frame(scene.id, 2 ** 70)

@@ -25,7 +25,8 @@ _RETURN = Form(False, description="also return the dense scene-coordinate map an
 _METHOD = Form("dsm", description="dsm (learned heads, default), top1 (best-correlated candidate, no heads) "
                                   "or sparse (SIFT matching)")
 _SEQUENCE = Form(None, description="a video stream's id: frames of one sequence are fused with the previous one")
-_TIMESTAMP = Form(None, description="the frame's time in seconds; a gap of more than 2 s resets the sequence")
+_TIMESTAMP = Form(None, description="the frame's time in seconds; a gap longer than DSMLOC_SEQUENCE_MAX_GAP_S "
+                                    "(default 2 s) resets the sequence")
 
 
 def _b64(a: np.ndarray) -> str:
@@ -52,11 +53,11 @@ def response(r: LocalizeResult, with_coords: bool) -> LocalizeResponse:
 
 def localize_request(rt: Runtime, scene_id, image, intrinsics, method, return_coordinates, sequence_id=None,
          timestamp=None) -> LocalizeResponse:
-    if method not in METHODS:  # plain names only over HTTP; variants are for benchmarks
+    if not isinstance(method, str) or method not in METHODS:  # plain names only; variants are for benchmarks
         raise InputError("method", f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    if sequence_id is not None and not (0 < len(sequence_id) <= 128):
+    if sequence_id is not None and not (isinstance(sequence_id, str) and 0 < len(sequence_id) <= 128):
         raise InputError("sequence_id", "must be 1 to 128 characters")
-    if timestamp is not None and not math.isfinite(timestamp):
+    if timestamp is not None and (not isinstance(timestamp, (int, float)) or not math.isfinite(timestamp)):
         raise InputError("timestamp", "must be a finite number of seconds")
     k = intrinsics_field(intrinsics)
     if scene_id is not None:
@@ -65,8 +66,9 @@ def localize_request(rt: Runtime, scene_id, image, intrinsics, method, return_co
             raise DamagedSceneError(f"scene {scene_id}: {damaged}")
     elif sequence_id is not None:
         raise InputError("sequence_id", "a sequence needs a scene_id (retrieval over all scenes is per photo)")
-    rgb = decode_image(image.file.read(), "image", rt.settings.max_image_pixels)
-    with rt.gate:
+    with rt.gate:  # before decoding: the queue bounds the decoded images held in memory too
+        rgb = decode_image(image.file.read(), "image", rt.settings.max_image_pixels)
+        k.check_plausible(rgb.shape[1], rgb.shape[0])
         if sequence_id is None:
             result = localize(rgb, k, rt.store, scene_id, rt.models, method)
         else:

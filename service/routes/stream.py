@@ -16,6 +16,7 @@ from starlette.concurrency import run_in_threadpool
 
 from pipeline.errors import DsmlocError, InputError, NotFoundError
 
+from ..errors import Busy
 from .localize import localize_request
 
 router = APIRouter(tags=["localize"])
@@ -36,8 +37,9 @@ async def stream(ws: WebSocket, scene_id: str):
     if rt.settings.read_key_list() or rt.settings.admin_key_list():
         from ..auth import key_matches
 
-        token = ws.headers.get("authorization", "").partition(" ")[2].strip()
-        if not (key_matches(token, rt.settings.read_key_list()) or key_matches(token, rt.settings.admin_key_list())):
+        scheme, _, token = ws.headers.get("authorization", "").partition(" ")
+        token = token.strip() if scheme.lower() == "bearer" else ""
+        if not token or not (key_matches(token, rt.settings.read_key_list()) or key_matches(token, rt.settings.admin_key_list())):
             await ws.close(code=1008, reason="missing or invalid API key")
             return
     try:
@@ -49,28 +51,46 @@ async def stream(ws: WebSocket, scene_id: str):
     sequence_id = f"ws-{uuid.uuid4().hex}"
     try:
         while True:
-            header = await ws.receive_text()
-            image = await ws.receive_bytes()
-            if len(image) > rt.settings.max_upload_bytes:
-                await ws.send_text(json.dumps({"error": "image too large", "field": "image", "status": 413}))
-                continue
-            try:
-                meta = json.loads(header)
-                if not isinstance(meta, dict):
-                    raise InputError("header", "must be a JSON object")
-                answer = await run_in_threadpool(
-                    localize_request, rt, scene_id, _Upload(image), json.dumps(meta.get("intrinsics")),
-                    meta.get("method", "dsm"), bool(meta.get("return_coordinates", False)), sequence_id,
-                    meta.get("timestamp"))
-                await ws.send_text(answer.model_dump_json(exclude_none=True))
-            except json.JSONDecodeError:
-                await ws.send_text(json.dumps({"error": "header: not valid JSON", "field": "header", "status": 422}))
-            except InputError as e:
-                await ws.send_text(json.dumps({"error": str(e), "field": e.field, "status": 422}))
-            except DsmlocError as e:
-                await ws.send_text(json.dumps({"error": str(e), "status": 409 if not isinstance(e, NotFoundError)
-                                               else 404}))
+            header = await _receive(ws, "text")
+            image = await _receive(ws, "bytes")
+            answer = await run_in_threadpool(_one_frame, rt, scene_id, header, image, sequence_id)
+            await ws.send_text(answer)
     except WebSocketDisconnect:
         pass
     finally:
         rt.sequences.update(sequence_id, None)
+
+
+async def _receive(ws: WebSocket, kind: str):
+    """The next message's text or bytes; a message of the other kind is answered, then skipped."""
+    while True:
+        msg = await ws.receive()
+        if msg["type"] == "websocket.disconnect":
+            raise WebSocketDisconnect(msg.get("code", 1000))
+        if msg.get(kind) is not None:
+            return msg[kind]
+        await ws.send_text(json.dumps({"error": f"expected a {kind} message", "field": "message", "status": 422}))
+
+
+def _one_frame(rt, scene_id: str, header: str, image: bytes, sequence_id: str) -> str:
+    """One frame's answer as JSON text: the LocalizeResponse, or a 4xx/503-style error object."""
+    if len(image) > rt.settings.max_upload_bytes:
+        return json.dumps({"error": "image too large", "field": "image", "status": 413})
+    try:
+        meta = json.loads(header)
+        if not isinstance(meta, dict):
+            raise InputError("header", "must be a JSON object")
+        answer = localize_request(rt, scene_id, _Upload(image), json.dumps(meta.get("intrinsics")),
+                                  meta.get("method", "dsm"), bool(meta.get("return_coordinates", False)),
+                                  sequence_id, meta.get("timestamp"))
+        return answer.model_dump_json(exclude_none=True)
+    except json.JSONDecodeError:
+        return json.dumps({"error": "header: not valid JSON", "field": "header", "status": 422})
+    except InputError as e:
+        return json.dumps({"error": str(e), "field": e.field, "status": 422})
+    except Busy:
+        return json.dumps({"error": "server busy, retry shortly", "status": 503})
+    except NotFoundError as e:
+        return json.dumps({"error": str(e), "status": 404})
+    except DsmlocError as e:
+        return json.dumps({"error": str(e), "status": 409})
