@@ -34,7 +34,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         jobs = ImportJobs(store, models.backbone, settings)
         app.state.metrics = Metrics(store)
         app.state.runtime = Runtime(settings, store, models, jobs,
-                                    Gate(settings.localize_concurrency, settings.localize_queue), app.state.metrics,
+                                    Gate(settings.localize_concurrency, settings.localize_queue, settings.localize_wait_s), app.state.metrics,
                                     Sequences(settings.max_sequences_per_scene, settings.sequence_idle_s,
                                               settings.sequence_max_gap_s))
         log.info("serving %d scene(s) from %s", len(store.list_scenes()), settings.data_dir)

@@ -67,14 +67,19 @@ class Gate:
     """At most ``concurrency`` localize computations at once and ``queue`` more waiting; beyond that,
     :class:`Busy` (503 + Retry-After) instead of an unbounded pile of decoded images in memory."""
 
-    def __init__(self, concurrency: int, queue: int):
+    def __init__(self, concurrency: int, queue: int, wait_s: float = 30.0):
         self._run = threading.BoundedSemaphore(concurrency)
         self._slots = threading.BoundedSemaphore(concurrency + queue)
+        self.wait_s = wait_s
 
     def __enter__(self):
+        """A request waits at most ``wait_s`` for its turn; with the computation itself bounded
+        (fixed pyramid, bounded RANSAC iterations) that bounds a localize request's time."""
         if not self._slots.acquire(blocking=False):
             raise Busy()
-        self._run.acquire()
+        if not self._run.acquire(timeout=self.wait_s):
+            self._slots.release()
+            raise Busy()
         return self
 
     def __exit__(self, *exc):

@@ -32,6 +32,7 @@ class Settings(BaseSettings):
     index_spec: str = "Flat"
     localize_concurrency: int = 2
     localize_queue: int = 8
+    localize_wait_s: float = 30.0
     log_level: str = "info"
     read_keys: str = ""
     admin_keys: str = ""

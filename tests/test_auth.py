@@ -58,3 +58,29 @@ def test_back_pressure_gate_sheds_load():
                 pass
     with gate:   # released again
         pass
+
+
+def test_a_request_waits_for_its_turn_only_so_long():
+    import threading
+    import time
+
+    from service.errors import Busy
+    from service.limits import Gate
+
+    gate = Gate(concurrency=1, queue=1, wait_s=0.2)
+    entered = threading.Event()
+
+    def hold():
+        with gate:
+            entered.set()
+            time.sleep(1.0)
+
+    t = threading.Thread(target=hold)
+    t.start()
+    entered.wait(5)
+    t0 = time.monotonic()
+    with pytest.raises(Busy):
+        with gate:
+            pass
+    assert 0.15 < time.monotonic() - t0 < 0.9
+    t.join()
