@@ -44,7 +44,7 @@ def describe(spec: str, base: str) -> str:
                f"{ref.retrieve} retrieved frames"
     parts = []
     if conf.dense.sort != ref.dense.sort:
-        parts.append(f"{'sorted' if conf.dense.sort else 'unsorted (first-K)'} candidates"
+        parts.append(f"{'sorted' if conf.dense.sort else 'unsorted (the same top-K, in storage order)'} candidates"
                      + ("" if conf.dense.learned or conf.dense.sort else
                         " (without Net_coords the 'top-1' is then the first existing candidate, not the best)"))
     if conf.retrieve != ref.retrieve:
