@@ -27,6 +27,15 @@ def test_runtime_image_has_no_torch_and_runs_as_non_root():
 
 
 def test_compose_file_declares_volume_port_healthcheck():
+    """`docker compose config`-style: parse it and check the structure (no compose tool here)."""
+    yaml = pytest.importorskip("yaml")
+    doc = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    svc = doc["services"]["dsmloc"]
+    assert svc["build"] == "." and svc["ports"] == ["8000:8000"] and svc["restart"] == "unless-stopped"
+    volume = svc["volumes"][0].split(":")
+    assert volume == ["dsmloc-data", "/data"] and "dsmloc-data" in doc["volumes"]
+    assert set(svc["healthcheck"]) >= {"test", "interval", "timeout", "retries"}
+    assert all(k.startswith("DSMLOC_") for k in svc["environment"])
     text = (ROOT / "docker-compose.yml").read_text()
     for needle in ("dsmloc-data:/data", '"8000:8000"', "healthcheck:", "/healthz", "restart: unless-stopped"):
         assert needle in text, needle
