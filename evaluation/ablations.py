@@ -20,12 +20,10 @@ from collections.abc import Sequence
 from datetime import datetime, timezone
 from pathlib import Path
 
-from pipeline.errors import DsmlocError
 from pipeline.localize import parse_method
 
 from . import bench
 from .metrics import coord_key, format_cell, pose_key
-from .plots import PlotsUnavailable
 
 BASES = ("dsm", "top1")
 RETRIEVE = (1, 3, 5, 10)
@@ -99,23 +97,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     command = "python -m evaluation.ablations " + shlex.join(argv)
-    try:
-        result = bench.run_from_args(args, variants(args.base))
-    except (ValueError, OSError, DsmlocError, PlotsUnavailable) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    text = markdown(result, args.base, command)
-    print(text)
-    try:
-        if args.out:
-            args.out.parent.mkdir(parents=True, exist_ok=True)
-            args.out.write_text(text)
-            print(f"wrote {args.out}")
-        bench.write_outputs(args, result)
-    except (OSError, PlotsUnavailable) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return bench.run_cli(args, variants(args.base), lambda result: markdown(result, args.base, command), args.out)
 
 
 if __name__ == "__main__":

@@ -352,17 +352,28 @@ def write_outputs(args: argparse.Namespace, result: dict) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run_cli(args, [m.strip() for m in args.methods.split(",") if m.strip()], report)
+
+
+def run_cli(args: argparse.Namespace, methods: Sequence[str], render: Callable[[dict], str],
+            out: Path | None = None) -> int:
+    """Run, print ``render(result)`` (and write it to ``out``), then ``--json`` / ``--plots``; a user
+    error is one line on stderr and exit code 2 (shared by the bench and the ablations)."""
     from .plots import PlotsUnavailable  # plots imports matplotlib only when it draws
 
-    args = build_parser().parse_args(argv)
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     try:
         result = run_from_args(args, methods)
     except (ValueError, OSError, DsmlocError, PlotsUnavailable) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(report(result))
+    text = render(result)
+    print(text)
     try:
+        if out:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(text)
+            print(f"wrote {out}")
         write_outputs(args, result)
     except (OSError, PlotsUnavailable) as e:
         print(f"error: {e}", file=sys.stderr)
