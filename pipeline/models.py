@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
+from model_export import ARTIFACTS   # the one definition; importing model_export does not import torch
+
 from .features import STRIDES, Backbone
 from .heads import Heads
-
-ARTIFACTS = Path(__file__).resolve().parents[1] / "model_export" / "artifacts"
 
 
 @dataclass

@@ -47,7 +47,7 @@ class Sequences:
         self.max_gap_s = max_gap_s
         self.min_inlier_ratio = min_inlier_ratio
         self._live: OrderedDict[str, SequenceState] = OrderedDict()
-        self._owner: dict[str, tuple[str, float]] = {}   # sequence id -> (scene id, last seen), survives resets
+        self._owner: OrderedDict[str, tuple[str, float]] = OrderedDict()  # id -> (scene, last seen); survives resets
         self._lock = threading.Lock()
 
     def previous(self, sequence_id: str, scene_id: str, timestamp: float | None) -> SequenceState | None:
@@ -60,8 +60,9 @@ class Sequences:
                 raise InputError("sequence_id", f"sequence {sequence_id!r} belongs to scene {owner[0]!r}; "
                                                 f"use a new sequence_id for scene {scene_id!r}")
             self._owner[sequence_id] = (scene_id, now)
-            while len(self._owner) > 100 * self.max_per_scene:   # bounded even under id churn
-                self._owner.pop(next(iter(self._owner)))
+            self._owner.move_to_end(sequence_id)
+            while len(self._owner) > 100 * self.max_per_scene:   # bounded even under id churn: LRU first
+                self._owner.popitem(last=False)
             state = self._live.get(sequence_id)
             if state is None:
                 return None

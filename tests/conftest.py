@@ -129,6 +129,13 @@ class Api:
             files["depth"] = ("depth.png", depth, "image/png")
         return self.c.post(f"/v1/scenes/{sid}/frames", data=data, files=files)
 
+    def icl_scene(self, name: str, icl: IclData, frames) -> str:
+        """A new scene holding the given ICL frames; returns its id."""
+        sid = self.create_scene(name)
+        for i in frames:
+            self.add_icl(sid, icl, i)
+        return sid
+
     def add_icl(self, sid: str, icl: IclData, i: int) -> int:
         r = self.post_frame(sid, icl.image(i), icl.depth(i), icl.pose(i), icl.K, name=icl.name(i))
         assert r.status_code == 201, r.text

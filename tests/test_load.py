@@ -14,10 +14,7 @@ def test_concurrent_clients_get_answers_or_back_pressure(tmp_path, server_factor
     import httpx
 
     with httpx.Client(base_url=server.url, timeout=120) as c:
-        api = Api(c)
-        sid = api.create_scene("load")
-        for i in range(0, 48, 8):
-            api.add_icl(sid, icl, i)
+        sid = Api(c).icl_scene("load", icl, range(0, 48, 8))
     image = cv2.imencode(".png", cv2.imread(str(icl.dir / "frame-000020.color.jpg")))[1].tobytes()
     out = run_load(server.url, sid, image, icl.K, clients=6, requests=24, method="top1")
     assert out["unexpected_5xx"] == 0, out
@@ -38,10 +35,7 @@ def test_sigterm_finishes_in_flight_requests(tmp_path, server_factory, shared_da
     icl = IclData(shared_data / "icl_livingroom1")
     server = server_factory(tmp_path / "data")
     with httpx.Client(base_url=server.url, timeout=120) as c:
-        api = Api(c)
-        sid = api.create_scene("drain")
-        for i in range(0, 48, 8):
-            api.add_icl(sid, icl, i)
+        sid = Api(c).icl_scene("drain", icl, range(0, 48, 8))
     answers = []
 
     def slow_request():

@@ -15,9 +15,7 @@ def test_two_workers_register_and_localize_at_once(tmp_path, server_factory, sha
     server = server_factory(tmp_path / "data", "--workers", "2")
     with httpx.Client(base_url=server.url, timeout=120) as c:
         api = Api(c)
-        sid = api.create_scene("shared")
-        for i in range(0, 60, 12):
-            api.add_icl(sid, icl, i)
+        sid = api.icl_scene("shared", icl, range(0, 60, 12))
         statuses = {"register": [], "localize": []}
 
         def register():
