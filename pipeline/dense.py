@@ -42,16 +42,19 @@ def _top1_confidence(vol: CostVolume) -> np.ndarray:
 
 
 def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Heads | None,
-            temporal: Temporal | None = None) -> DenseResult:
+            temporal: Temporal | None = None, levels: int | None = None) -> DenseResult:
     """Finest-level scene coordinates of every query cell, from the retrieved ``views`` (and, for a
-    video frame, fused with the previous frame of its sequence)."""
+    video frame, fused with the previous frame of its sequence). ``levels`` stops after that many
+    levels, coarse first: a cheap first estimate, scored by the top-1 margin instead of Net_conf
+    (which is trained at the finest level only)."""
+    levels = len(pyr.feats) if levels is None else levels
     # float16 on disk; one conversion of the N views is far cheaper than converting gathered windows
     views = [replace(v, feats=[np.asarray(f, np.float32) for f in v.feats]) for v in views]
     world_to_ref = invert_pose(views[0].pose)
     t_corr = t_head = 0.0
     est = None
     vols = []
-    for level, query in enumerate(pyr.feats):
+    for level, query in enumerate(pyr.feats[:levels]):
         t0 = time.perf_counter()
         if level == 0:
             vol = coarse_volume(query, views, world_to_ref, conf.top_k, conf.sort, temporal)
@@ -72,7 +75,7 @@ def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Head
         t_head += time.perf_counter() - t1
         vols.append(vol)
     t1 = time.perf_counter()
-    if conf.learned:
+    if conf.learned and levels == len(pyr.feats):
         confidence = heads.confidence(((est - vol.norm.mean) / vol.norm.scale).astype(np.float32), vol.corr)
     else:
         confidence = _top1_confidence(vol)

@@ -12,12 +12,12 @@ import numpy as np
 
 from scene_store.store import SceneStore
 
-from . import sparse
+from . import retrieval, sparse
 from .camera import Intrinsics
 from .correlation import Temporal
 from .dense import DenseConfig, DenseResult, regress
 from .errors import ConflictError
-from .features import STRIDES
+from .features import INPUT_HW
 from .models import Models
 from .pnp import solve_pnp
 from .sequences import SequenceState, Sequences
@@ -33,6 +33,9 @@ class MethodConfig:
     keep_best: float = 1.0          # then only this share of the cells, the most confident first
     min_inliers: int = 20
     matcher: str = "dense"          # "dense" (coarse-to-fine correlation) or "sparse" (SIFT, mutual NN)
+    covisible: bool = True          # retrieve again: the frames that see a first estimate's points
+    prior_levels: int = 1           # levels (coarse first) of that first estimate: 1/32 was as good
+    prior_threshold_px: float = 32.0  # as 1/16 on generated rooms, and cheaper; PnP threshold one cell
 
 
 METHODS: dict[str, MethodConfig] = {
@@ -55,11 +58,13 @@ class LocalizeResult:
     scene_id: str | None = None
     method: str = "dsm"
     extra: dict = field(default_factory=dict)
+    inlier_points: np.ndarray | None = None   # (m, 3) world points PnP kept
 
 
 def cell_centres(h: int, w: int) -> np.ndarray:
-    """(h, w, 2) pixel coordinates (x, y) of the finest cells' centres at the backbone resolution."""
-    s = STRIDES[-1]
+    """(h, w, 2) pixel coordinates (x, y) of the centres of an (h, w) grid of cells at the backbone
+    resolution."""
+    s = INPUT_HW[0] // h
     u, v = np.meshgrid(np.arange(w) * s + (s - 1) / 2, np.arange(h) * s + (s - 1) / 2)
     return np.stack([u, v], axis=-1).astype(np.float64)
 
@@ -111,20 +116,53 @@ class Prepared:
     views: list
     timings: dict
     t0: float
+    extra: dict = field(default_factory=dict)
 
 
 def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
-            conf: MethodConfig) -> Prepared:
+            conf: MethodConfig, prior: tuple[np.ndarray, np.ndarray] | None = None) -> Prepared:
+    """Backbone and retrieval. With ``conf.covisible`` the appearance-retrieved frames only serve a
+    first, coarse estimate (or ``prior``: a camera centre and world points, e.g. a video's previous
+    frame), and the frames matched in the end are the ones that see its points."""
     t0 = time.perf_counter()
     pyr = models.backbone(rgb, intrinsics)
     t1 = time.perf_counter()
     if scene_id is None:
-        scene_id, retrieved = _best_scene(store, pyr.descriptor, conf.retrieve)
+        scene_id, retrieved = retrieval.best_scene(store, pyr.descriptor, conf.retrieve)
     else:
-        retrieved = store.search(scene_id, pyr.descriptor, conf.retrieve)
+        retrieved = retrieval.appearance(store, scene_id, pyr.descriptor, conf.retrieve)
     views = store.load_views(scene_id, [fid for fid, _ in retrieved])
     timings = {"backbone": 1e3 * (t1 - t0), "retrieval": 1e3 * (time.perf_counter() - t1)}
-    return Prepared(rgb, intrinsics, pyr, scene_id, retrieved, views, timings, t0)
+    p = Prepared(rgb, intrinsics, pyr, scene_id, retrieved, views, timings, t0)
+    if conf.covisible:
+        t2 = time.perf_counter()
+        _retrieve_covisible(p, store, conf, models, prior)
+        timings["covisible_retrieval"] = 1e3 * (time.perf_counter() - t2)
+    return p
+
+
+def _retrieve_covisible(p: Prepared, store: SceneStore, conf: MethodConfig, models: Models,
+                        prior: tuple[np.ndarray, np.ndarray] | None) -> None:
+    """Swap ``p``'s frames for the co-visible ones; keep them when no first estimate can be made."""
+    if prior is None:
+        first = regress(p.pyr, p.views, replace(conf.dense, learned=False), None, levels=conf.prior_levels)
+        h, w = first.coords_world.shape[:2]
+        use = first.support & np.isfinite(first.coords_world[..., 0])
+        pts = first.coords_world[use]
+        pnp = solve_pnp(cell_centres(h, w)[use], pts, p.pyr.intrinsics, conf.prior_threshold_px,
+                        conf.pnp_solver, min_inliers=conf.min_inliers)
+        if not pnp.ok:
+            p.extra["retrieval"] = "appearance"
+            return
+        prior = (pnp.pose_c2w[:3, 3], pts[pnp.inliers])
+    centre, points = prior
+    ids, poses, ks = store.cameras(p.scene_id)
+    hits = retrieval.covisible(ids, poses, ks, points, centre, conf.retrieve)
+    seen = {fid for fid, _ in hits}
+    hits += [(fid, 0.0) for fid, _ in p.retrieved if fid not in seen][:conf.retrieve - len(hits)]
+    p.retrieved = hits
+    p.views = store.load_views(p.scene_id, [fid for fid, _ in hits])
+    p.extra["retrieval"] = "covisible"
 
 
 def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
@@ -151,7 +189,7 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     timings["total"] = 1e3 * (time.perf_counter() - p.t0)
     n_in = int(pnp.inliers.sum())
     return LocalizeResult(pnp.ok, pnp.pose_c2w, n_in, n_in / max(len(pix), 1), p.retrieved, timings,
-                          pnp.reason, dense, p.scene_id, method)
+                          pnp.reason, dense, p.scene_id, method, dict(p.extra), pts[pnp.inliers])
 
 
 def localize(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
@@ -176,7 +214,9 @@ def localize_video(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, s
     if conf.matcher != "dense":
         raise ConflictError(f"method {method!r} has no temporal fusion; use a dense method for sequences")
     prev = sequences.previous(sequence_id, scene_id, timestamp)
-    p = prepare(rgb, intrinsics, store, scene_id, models, conf)
+    # the previous frame's inlier points pick the co-visible frames: no first estimate needed
+    prior = None if prev is None or prev.points is None else (prev.pose[:3, 3], prev.points)
+    p = prepare(rgb, intrinsics, store, scene_id, models, conf, prior)
     if prev is None:
         result = estimate(p, conf, models, method)
         result.extra["temporal"] = "none"
@@ -193,7 +233,7 @@ def localize_video(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, s
     if result.localized:
         state = SequenceState(scene_id, [f.astype(np.float16) for f in p.pyr.feats], result.pose_c2w,
                               p.pyr.intrinsics, float(np.mean(result.dense.confidence)), result.confidence,
-                              timestamp, time.monotonic())
+                              timestamp, time.monotonic(), retrieval.subsample(result.inlier_points))
     sequences.update(sequence_id, state)
     return result
 
@@ -210,18 +250,3 @@ def sparse_correspondences(rgb: np.ndarray, intrinsics: Intrinsics, views) -> tu
         pix.append(kp.xy[m[:, 0]])
         pts.append(np.asarray(v.kp_xyz)[m[:, 1]])
     return np.concatenate(pix).astype(np.float64), np.concatenate(pts).astype(np.float64)
-
-
-def _best_scene(store: SceneStore, descriptor: np.ndarray, n: int) -> tuple[str, list]:
-    """Retrieval over every scene: the scene whose best frames are most similar wins."""
-    best = None
-    for info in store.list_scenes():
-        if info.frames == 0 or info.damaged:
-            continue
-        hits = store.search(info.id, descriptor, n)
-        score = float(np.mean([s for _, s in hits[:3]])) if hits else -1.0
-        if best is None or score > best[0]:
-            best = (score, info.id, hits)
-    if best is None:
-        raise ConflictError("no scene with frames is registered: create a scene and upload frames first")
-    return best[1], best[2]

@@ -169,6 +169,7 @@ class SceneStore:
         (self.root / "scenes").mkdir(parents=True, exist_ok=True)
         self.db_path = self.root / "dsmloc.sqlite"
         self._indexes: dict[str, tuple[int, object]] = {}
+        self._cameras: dict[str, tuple[int, tuple]] = {}
         self._lock = threading.Lock()
         with self._db() as db:
             db.executescript(_SCHEMA)
@@ -290,6 +291,7 @@ class SceneStore:
             db.execute("DELETE FROM jobs WHERE scene_id = ?", (scene_id,))
             db.execute("DELETE FROM scenes WHERE id = ?", (scene_id,))
         self._indexes.pop(scene_id, None)
+        self._cameras.pop(scene_id, None)
         shutil.rmtree(self.scene_dir(scene_id), ignore_errors=True)
 
     def damage(self, scene_id: str) -> str | None:
@@ -502,6 +504,30 @@ class SceneStore:
         if not hits:
             raise ConflictError(f"retrieval found no frame of scene {scene_id!r} for this image")
         return hits
+
+    def cameras(self, scene_id: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every frame's camera: ids (n,), camera-to-world poses (n, 4, 4) and intrinsics (n, 4) as
+        fx, fy, cx, cy at the backbone resolution; for pose-guided retrieval. Cached per scene version."""
+        with self._db() as db:
+            db.execute("BEGIN")
+            version = db.execute("SELECT version FROM scenes WHERE id = ?", (scene_id,)).fetchone()
+            if version is None:
+                db.execute("COMMIT")
+                raise NotFoundError(f"unknown scene id {scene_id!r}")
+            cached = self._cameras.get(scene_id)
+            if cached and cached[0] == version["version"]:
+                db.execute("COMMIT")
+                return cached[1]
+            rows = db.execute("SELECT id, pose, intrinsics FROM frames WHERE scene_id = ? ORDER BY id",
+                              (scene_id,)).fetchall()
+            db.execute("COMMIT")
+        ids = np.array([r["id"] for r in rows], np.int64)
+        poses = np.array([json.loads(r["pose"]) for r in rows], np.float64).reshape(-1, 4, 4)
+        ks = [json.loads(r["intrinsics"]) for r in rows]
+        k = np.array([[d["fx"], d["fy"], d["cx"], d["cy"]] for d in ks], np.float64).reshape(-1, 4)
+        with self._lock:
+            self._cameras[scene_id] = (version["version"], (ids, poses, k))
+        return ids, poses, k
 
     # -- import jobs ------------------------------------------------------------------------
     def create_job(self, scene_id: str, total: int) -> JobInfo:

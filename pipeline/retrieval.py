@@ -1,0 +1,89 @@
+"""Retrieval: which registered frames a query is matched against.
+
+Two rules, one per situation:
+
+* **appearance** (the paper): the N frames whose global descriptor (VLAD, FAISS) is closest to the
+  query's. It needs nothing but the image, so it is the first step of every query;
+* **co-visibility**: the N frames that see most of a set of world points, with a viewpoint close
+  enough to match (ray angle and distance ratio bounded). The points come from a first, cheap pose
+  estimate of the same query (or, in a video, from the previous frame). Appearance retrieval only
+  needs one good frame among its N for that estimate to land; the frames it then brings are the ones
+  a pose oracle would pick, not the ones that merely look alike: on the kitchen notes, oracle
+  retrieval lifted dense top-1 from 78 % to 84 % within 5 cm / 5 degrees (REFERENCE_NOTES).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from scene_store.store import SceneStore
+
+from .errors import ConflictError
+from .features import INPUT_HW
+
+MAX_RAY_ANGLE_DEG = 30.0        # the revisit rule's angle: beyond it dense matching degrades
+MAX_DISTANCE_RATIO = 1.6        # scale change between the two views of a point
+MAX_POINTS = 256
+MAX_CANDIDATES = 512            # frames nearest the camera centre that are scored at all
+
+
+def appearance(store: SceneStore, scene_id: str, descriptor: np.ndarray, n: int) -> list[tuple[int, float]]:
+    return store.search(scene_id, descriptor, n)
+
+
+def best_scene(store: SceneStore, descriptor: np.ndarray, n: int) -> tuple[str, list]:
+    """Appearance retrieval over every scene: the scene whose best frames are most similar wins."""
+    best = None
+    for info in store.list_scenes():
+        if info.frames == 0 or info.damaged:
+            continue
+        hits = store.search(info.id, descriptor, n)
+        score = float(np.mean([s for _, s in hits[:3]])) if hits else -1.0
+        if best is None or score > best[0]:
+            best = (score, info.id, hits)
+    if best is None:
+        raise ConflictError("no scene with frames is registered: create a scene and upload frames first")
+    return best[1], best[2]
+
+
+def subsample(points: np.ndarray | None) -> np.ndarray | None:
+    """At most MAX_POINTS of ``points``, evenly and deterministically chosen, as float32."""
+    if points is None:
+        return None
+    if len(points) > MAX_POINTS:
+        points = points[np.linspace(0, len(points) - 1, MAX_POINTS).astype(int)]
+    return np.asarray(points, np.float32)
+
+
+def covisible(ids: np.ndarray, poses_c2w: np.ndarray, ks: np.ndarray, points: np.ndarray, centre: np.ndarray,
+              n: int) -> list[tuple[int, float]]:
+    """The ``n`` frames (ids with their camera-to-world poses and fx, fy, cx, cy at the backbone
+    resolution) that see the largest share of ``points`` (world, m x 3) from a viewpoint like the one at
+    ``centre``: in front of the camera, inside the image, ray angle and distance ratio bounded.
+    Returns (frame id, share seen), best first; frames that see none are left out."""
+    if points is None or len(points) == 0 or len(ids) == 0:
+        return []
+    points = subsample(points).astype(np.float64)
+    centres = poses_c2w[:, :3, 3]
+    if len(ids) > MAX_CANDIDATES:
+        near = np.argsort(np.linalg.norm(centres - centre, axis=1), kind="stable")[:MAX_CANDIDATES]
+        ids, poses_c2w, ks, centres = ids[near], poses_c2w[near], ks[near], centres[near]
+    rot = poses_c2w[:, :3, :3]                                            # (F, 3, 3)
+    rel = points[None, :, :] - centres[:, None, :]                        # (F, m, 3) frame -> point
+    cam = np.einsum("fij,fmi->fmj", rot, rel)                             # R^T (p - c)
+    z = cam[..., 2]
+    front = z > 1e-3
+    zs = np.where(front, z, 1.0)
+    u = ks[:, None, 0] * cam[..., 0] / zs + ks[:, None, 2]
+    v = ks[:, None, 1] * cam[..., 1] / zs + ks[:, None, 3]
+    h, w = INPUT_HW
+    inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    q = points - centre                                                   # (m, 3) query -> point
+    dq = np.linalg.norm(q, axis=1)
+    df = np.linalg.norm(rel, axis=2)
+    cos = (rel * q[None]).sum(axis=2) / np.maximum(df * dq[None], 1e-9)
+    ratio = df / np.maximum(dq[None], 1e-9)
+    alike = (cos >= np.cos(np.radians(MAX_RAY_ANGLE_DEG))) & (ratio <= MAX_DISTANCE_RATIO) \
+        & (ratio >= 1 / MAX_DISTANCE_RATIO)
+    share = (inside & alike).mean(axis=1)
+    order = np.argsort(-share, kind="stable")[:n]
+    return [(int(ids[i]), float(share[i])) for i in order if share[i] > 0]
