@@ -270,7 +270,8 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
            "timings_ms": res.timings_ms if res is not None else {}, "n_coord_cells": int(cerr.size),
            "position": pose[:3, 3].tolist() if pose is not None else None,       # estimated camera centre, m
            "true_position": np.asarray(true_pose)[:3, 3].tolist(),
-           "temporal": res.extra.get("temporal") if res is not None else None}
+           "temporal": res.extra.get("temporal") if res is not None else None,
+           "retrieval": res.extra.get("retrieval", "appearance") if res is not None else None}
     for thr in COORD_THRESHOLDS_M:
         rec[coord_key(thr)] = share_within(cerr, thr)
     return rec

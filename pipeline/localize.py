@@ -1,7 +1,8 @@
 """The localization pipeline, one entry point: image + intrinsics + scene -> pose.
 
-retrieval (FAISS over VLAD) -> backbone pyramid -> coarse-to-fine correlation / top-K (numpy)
--> heads (ONNX) -> PnP + RANSAC. Methods are named configurations of the same stages (hloc style).
+backbone pyramid -> retrieval (FAISS over VLAD, then the frames co-visible with a coarse first
+estimate) -> coarse-to-fine correlation / top-K (numpy) -> heads (ONNX) -> PnP + RANSAC. Methods
+are named configurations of the same stages (hloc style).
 """
 from __future__ import annotations
 
@@ -51,7 +52,7 @@ class LocalizeResult:
     pose_c2w: np.ndarray | None
     inliers: int
     confidence: float                       # share of PnP inliers among the cells used
-    retrieved: list[tuple[int, float]]      # (frame id, retrieval similarity)
+    retrieved: list[tuple[int, float]]      # (frame id, retrieval score), best first
     timings_ms: dict
     reason: str = ""
     dense: DenseResult | None = None
@@ -158,6 +159,9 @@ def _retrieve_covisible(p: Prepared, store: SceneStore, conf: MethodConfig, mode
     centre, points = prior
     ids, poses, ks = store.cameras(p.scene_id)
     hits = retrieval.covisible(ids, poses, ks, points, centre, conf.retrieve)
+    if not hits:
+        p.extra["retrieval"] = "appearance"
+        return
     seen = {fid for fid, _ in hits}
     hits += [(fid, 0.0) for fid, _ in p.retrieved if fid not in seen][:conf.retrieve - len(hits)]
     p.retrieved = hits

@@ -55,7 +55,9 @@ class Pose(BaseModel):
 
 class RetrievedFrame(BaseModel):
     frame_id: int
-    score: float = Field(description="cosine similarity of the global descriptors")
+    score: float = Field(description="with retrieval 'covisible': the share of the first estimate's points "
+                                     "this frame sees (0 for a frame kept from appearance retrieval to fill "
+                                     "up N); with 'appearance': cosine similarity of the global descriptors")
 
 
 class DenseMap(BaseModel):
@@ -79,6 +81,10 @@ class LocalizeResponse(BaseModel):
     inliers: int
     confidence: float = Field(description="share of PnP inliers among the cells used")
     retrieved_frames: list[RetrievedFrame]
+    retrieval: Literal["covisible", "appearance"] = Field(
+        description="how retrieved_frames were chosen: 'covisible' = the frames that see a first, coarse "
+                    "estimate's points (or the previous frame's, in a sequence); 'appearance' = global "
+                    "descriptor similarity alone (when no first estimate could be made)")
     timings_ms: dict[str, float]
     reason: str | None = Field(None, description="why no pose was found, when localized is false")
     coordinates: DenseMap | None = None

@@ -47,6 +47,7 @@ def response(r: LocalizeResult, with_coords: bool) -> LocalizeResponse:
         localized=r.localized, scene_id=r.scene_id, method=r.method, pose=pose, inliers=r.inliers,
         confidence=round(r.confidence, 4),
         retrieved_frames=[RetrievedFrame(frame_id=f, score=round(s, 4)) for f, s in r.retrieved],
+        retrieval=r.extra.get("retrieval", "appearance"),
         timings_ms={k: round(v, 2) for k, v in r.timings_ms.items()}, reason=r.reason or None, coordinates=coords,
         temporal=r.extra.get("temporal"))
 

@@ -1,0 +1,96 @@
+"""Co-visibility retrieval: the geometry on a constructed rig, the store's camera table, and the
+pipeline choosing the frames that see the query on real data."""
+import numpy as np
+import pytest
+
+from pipeline.camera import Intrinsics
+from pipeline.retrieval import MAX_POINTS, covisible, subsample
+from scene_store.store import SceneStore
+from tests.test_store import record
+
+K = np.array([500.0, 500.0, 319.5, 239.5])
+
+
+def look_at(centre, target=(0.0, 0.0, 0.0)):
+    """Camera-to-world pose (OpenCV axes) at ``centre`` looking at ``target``, world z up."""
+    z = np.asarray(target, float) - centre
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, y, z], axis=1)
+    pose[:3, 3] = centre
+    return pose
+
+
+def ring(angles_deg, radius):
+    return np.stack([look_at(np.array([radius * np.cos(np.radians(a)), radius * np.sin(np.radians(a)), 0.0]))
+                     for a in angles_deg])
+
+
+def test_frames_ranked_by_shared_view_and_bounded_by_angle_and_scale():
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-0.2, 0.2, (400, 3))                       # a small object at the origin
+    angles = [0, 10, 20, 25, 40, 90, 180]
+    poses = np.concatenate([ring(angles, 2.0), ring([5], 4.0)])       # plus one at twice the distance
+    away = look_at(np.array([2.0, 0.0, 0.0]), target=(4.0, 0.0, 0.0))  # same place, looking away
+    poses = np.concatenate([poses, away[None]])
+    ids = np.arange(100, 100 + len(poses))
+    ks = np.tile(K, (len(poses), 1))
+    hits = covisible(ids, poses, ks, points, centre=np.array([2.0, 0.0, 0.0]), n=10)
+    got = [fid for fid, _ in hits]
+    # 0, 10, 20, 25 degrees see the object under less than 30 degrees; 40, 90, 180 do not; the far
+    # camera (distance ratio 2) and the one looking away see nothing usable
+    assert got[:4] == [100, 101, 102, 103]
+    assert set(got) == {100, 101, 102, 103}
+    shares = [s for _, s in hits]
+    assert shares[0] == pytest.approx(1.0) and all(0 < s <= 1 for s in shares)
+    assert covisible(ids, poses, ks, points, np.array([2.0, 0.0, 0.0]), n=2) == hits[:2]
+
+
+def test_no_points_or_no_frames_give_nothing():
+    poses = ring([0], 2.0)
+    assert covisible(np.array([1]), poses, K[None], np.zeros((0, 3)), np.zeros(3), 5) == []
+    assert covisible(np.zeros(0, int), np.zeros((0, 4, 4)), np.zeros((0, 4)), np.ones((3, 3)), np.zeros(3), 5) == []
+
+
+def test_subsample_is_even_and_bounded():
+    pts = np.arange(3000 * 3, dtype=float).reshape(-1, 3)
+    sub = subsample(pts)
+    assert sub.shape == (MAX_POINTS, 3) and sub.dtype == np.float32
+    np.testing.assert_array_equal(sub[0], pts[0])
+    np.testing.assert_array_equal(sub[-1], pts[-1])
+    np.testing.assert_array_equal(subsample(pts[:10]), pts[:10])
+
+
+def test_store_camera_table_follows_the_scene(tmp_path):
+    rng = np.random.default_rng(1)
+    store = SceneStore(tmp_path)
+    sid = store.create_scene("s").id
+    rec = record(rng, "a")
+    rec.pose = look_at(np.array([1.0, 2.0, 0.5]))
+    a = store.add_frame(sid, rec)
+    ids, poses, ks = store.cameras(sid)
+    assert ids.tolist() == [a]
+    np.testing.assert_allclose(poses[0], rec.pose, atol=1e-12)
+    np.testing.assert_allclose(ks[0], [500, 500, 319.5, 239.5])
+    b = store.add_frame(sid, record(rng, "b"))
+    assert store.cameras(sid)[0].tolist() == [a, b]                  # the cache follows the version
+    store.delete_frame(sid, a)
+    assert store.cameras(sid)[0].tolist() == [b]
+    assert SceneStore(tmp_path).cameras(sid)[0].tolist() == [b]       # and another process sees it
+
+
+@pytest.mark.parametrize("q", [45, 99])
+def test_dsm_matches_against_the_frames_that_see_the_query(api, icl, q):
+    """ICL frames every 6th are registered; the co-visible frames of a query are its neighbours in the
+    walk, whatever appearance retrieval ranked first."""
+    r = api.localize(api.icl_scene, icl.image(q), icl.K, method="dsm")
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["localized"] and body["retrieval"] == "covisible"
+    by_id = {fid: i for i, fid in api.icl_ids.items()}
+    first = by_id[body["retrieved_frames"][0]["frame_id"]]
+    assert abs(first - q) <= 12, (q, first)
+    assert "covisible_retrieval" in body["timings_ms"]
