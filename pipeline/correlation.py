@@ -55,30 +55,25 @@ class Temporal:
     alpha: float
 
 
-def temporal_fusion(corr: np.ndarray, query_rows: np.ndarray, pts_world: np.ndarray, temporal: Temporal,
-                    level: int) -> np.ndarray:
-    """``Corr = alpha * Corr_scene + (1 - alpha) * Corr_temporal``: each candidate's world point is
-    projected into the previous frame with its estimated pose and the query feature is correlated with
-    the previous frame's feature there. Candidates that project outside the previous frame keep their
-    scene correlation (no evidence either way, rather than a penalty).
+def temporal_fusion(feats: np.ndarray, pts_world: np.ndarray, temporal: Temporal, level: int) -> np.ndarray:
+    """Scene features fused with the previous frame's, so that for any query feature q
+    ``q . fused = alpha * Corr_scene + (1 - alpha) * Corr_temporal``: each scene cell's world point is
+    projected into the previous frame with its estimated pose and the previous frame's feature there
+    is blended in. Correlation is linear in the scene feature, so fusing the N frames' cells once is
+    exact and costs one projection per scene cell, instead of one per (query cell, candidate).
+    Cells that project outside the previous frame (or have no depth) keep their scene feature: no
+    evidence either way, rather than a penalty.
 
-    ``corr`` (R, Q, M): scene correlations of R groups of Q query cells against M candidates each;
-    ``query_rows`` (R, Q, C); ``pts_world`` (R, M, 3) or (M, 3) shared by all groups."""
+    ``feats`` (..., C) and ``pts_world`` (..., 3) of the same scene cells."""
     fp = temporal.feats[level]
     hp, wp, c = fp.shape
     u, v, front = _project_elementwise(pts_world, invert_pose(temporal.pose), level_intrinsics(temporal.intrinsics, level))
     iu, iv = np.rint(u), np.rint(v)
     seen = front & (iu >= 0) & (iu < wp) & (iv >= 0) & (iv < hp) & np.isfinite(u) & np.isfinite(v)
     idx = np.where(seen, np.nan_to_num(iv, nan=0).astype(np.int64) * wp + np.nan_to_num(iu, nan=0).astype(np.int64), 0)
-    gathered = fp.reshape(-1, c)[idx]                                   # (R, M, C) or (M, C)
-    if gathered.ndim == 2:
-        corr_t = query_rows @ gathered.T                                # (R, Q, M)
-        seen = seen[None, None, :]
-    else:
-        corr_t = np.matmul(query_rows, gathered.transpose(0, 2, 1))
-        seen = seen[:, None, :]
     a = temporal.alpha
-    return np.where(seen, a * corr + (1 - a) * corr_t, corr).astype(np.float32)
+    fused = a * feats + (1 - a) * fp.reshape(-1, c)[idx]
+    return np.where(seen[..., None], fused, feats).astype(np.float32)
 
 
 @dataclass
@@ -178,19 +173,16 @@ def _gather(corr, cand_corr_idx, cand_xyz, valid, shape, k):
 
 
 def coarse_volume(query: np.ndarray, views: list[SceneView], world_to_ref: np.ndarray,
-                  k: int = TOP_K, sort: bool = True, temporal: Temporal | None = None) -> CostVolume:
+                  k: int = TOP_K, sort: bool = True) -> CostVolume:
     """Level 0: every query cell against every valid scene cell of the retrieved frames."""
     h, w, c = query.shape
     feats = np.concatenate([v.feats[0].reshape(-1, c) for v in views]).astype(np.float32)
     xyz = np.concatenate([v.xyz[0].reshape(-1, 3) for v in views])
     ok = np.isfinite(xyz[:, 0])
     keys = _pixel_keys(xyz[ok], world_to_ref, level_intrinsics(views[0].intrinsics, 0))
-    world = xyz[ok]
-    feats, xyz = feats[ok], transform(world, world_to_ref)
+    feats, xyz = feats[ok], transform(xyz[ok], world_to_ref)
     norm = normaliser(views, 0, world_to_ref)
     corr = query.reshape(-1, c) @ feats.T if len(feats) else np.zeros((h * w, 0), np.float32)
-    if temporal is not None and len(feats):
-        corr = temporal_fusion(corr[None], query.reshape(1, -1, c), world, temporal, 0)[0]
     sel, valid = select_top_k(corr, keys, k, sort)
     if len(feats) < k:
         sel = np.minimum(sel, max(len(feats) - 1, 0))
@@ -207,8 +199,7 @@ def upsample(prev: np.ndarray) -> np.ndarray:
 
 
 def fine_volume(query: np.ndarray, views: list[SceneView], world_to_ref: np.ndarray, level: int,
-                prev_ref: np.ndarray, window: int = 7, k: int = TOP_K, sort: bool = True,
-                temporal: Temporal | None = None) -> CostVolume:
+                prev_ref: np.ndarray, window: int = 7, k: int = TOP_K, sort: bool = True) -> CostVolume:
     """Level >= 1: correlate each query cell with a window x window patch of every retrieved frame,
     centred on the projection of the upsampled estimate ``prev_ref`` ((h/2, w/2, 3), reference frame).
     """
@@ -240,8 +231,6 @@ def fine_volume(query: np.ndarray, views: list[SceneView], world_to_ref: np.ndar
     gf = feats[flat_idx].astype(np.float32, copy=False)                # (P', M, C)
     children = query.reshape(ph, 2, pw, 2, c).transpose(0, 2, 1, 3, 4).reshape(ph * pw, 4, c)
     corr = np.matmul(children, gf.transpose(0, 2, 1))                  # (P', 4, M)
-    if temporal is not None:
-        corr = temporal_fusion(corr, children, gx, temporal, level)
     corr = np.where(exists[:, None, :], corr, -np.inf).reshape(ph * pw * 4, -1)
     keys = _pixel_keys(gx, world_to_ref, level_intrinsics(views[0].intrinsics, level))
     keys = np.where(exists, keys, -1 - np.arange(keys.size).reshape(keys.shape))

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .camera import invert_pose, transform
-from .correlation import TOP_K, CostVolume, SceneView, Temporal, coarse_volume, fine_volume, upsample
+from .correlation import TOP_K, CostVolume, SceneView, Temporal, coarse_volume, fine_volume, temporal_fusion, upsample
 from .features import Pyramid
 from .heads import Heads
 
@@ -50,6 +50,9 @@ def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Head
     levels = len(pyr.feats) if levels is None else levels
     # float16 on disk; one conversion of the N views is far cheaper than converting gathered windows
     views = [replace(v, feats=[np.asarray(f, np.float32) for f in v.feats]) for v in views]
+    if temporal is not None:   # a video frame: the scene features, blended with the previous frame's
+        views = [replace(v, feats=[temporal_fusion(f, x, temporal, lv) for lv, (f, x) in enumerate(zip(v.feats, v.xyz))])
+                 for v in views]
     world_to_ref = invert_pose(views[0].pose)
     t_corr = t_head = 0.0
     est = None
@@ -57,10 +60,10 @@ def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Head
     for level, query in enumerate(pyr.feats[:levels]):
         t0 = time.perf_counter()
         if level == 0:
-            vol = coarse_volume(query, views, world_to_ref, conf.top_k, conf.sort, temporal)
+            vol = coarse_volume(query, views, world_to_ref, conf.top_k, conf.sort)
             prev_up = None
         else:
-            vol = fine_volume(query, views, world_to_ref, level, est, conf.window, conf.top_k, conf.sort, temporal)
+            vol = fine_volume(query, views, world_to_ref, level, est, conf.window, conf.top_k, conf.sort)
             prev_up = upsample(est)
         t1 = time.perf_counter()
         t_corr += t1 - t0

@@ -59,7 +59,6 @@ class LocalizeResult:
     scene_id: str | None = None
     method: str = "dsm"
     extra: dict = field(default_factory=dict)
-    inlier_points: np.ndarray | None = None   # (m, 3) world points PnP kept
 
 
 def cell_centres(h: int, w: int) -> np.ndarray:
@@ -121,10 +120,9 @@ class Prepared:
 
 
 def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
-            conf: MethodConfig, prior: tuple[np.ndarray, np.ndarray] | None = None) -> Prepared:
+            conf: MethodConfig) -> Prepared:
     """Backbone and retrieval. With ``conf.covisible`` the appearance-retrieved frames only serve a
-    first, coarse estimate (or ``prior``: a camera centre and world points, e.g. a video's previous
-    frame), and the frames matched in the end are the ones that see its points."""
+    first, coarse estimate, and the frames matched in the end are the ones that see its points."""
     t0 = time.perf_counter()
     pyr = models.backbone(rgb, intrinsics)
     t1 = time.perf_counter()
@@ -137,26 +135,27 @@ def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id
     p = Prepared(rgb, intrinsics, pyr, scene_id, retrieved, views, timings, t0)
     if conf.covisible:
         t2 = time.perf_counter()
-        _retrieve_covisible(p, store, conf, models, prior)
+        _retrieve_covisible(p, store, conf)
         timings["covisible_retrieval"] = 1e3 * (time.perf_counter() - t2)
     return p
 
 
-def _retrieve_covisible(p: Prepared, store: SceneStore, conf: MethodConfig, models: Models,
-                        prior: tuple[np.ndarray, np.ndarray] | None) -> None:
-    """Swap ``p``'s frames for the co-visible ones; keep them when no first estimate can be made."""
-    if prior is None:
-        first = regress(p.pyr, p.views, replace(conf.dense, learned=False), None, levels=conf.prior_levels)
-        h, w = first.coords_world.shape[:2]
-        use = first.support & np.isfinite(first.coords_world[..., 0])
-        pts = first.coords_world[use]
-        pnp = solve_pnp(cell_centres(h, w)[use], pts, p.pyr.intrinsics, conf.prior_threshold_px,
-                        conf.pnp_solver, min_inliers=conf.min_inliers)
-        if not pnp.ok:
-            p.extra["retrieval"] = "appearance"
-            return
-        prior = (pnp.pose_c2w[:3, 3], pts[pnp.inliers])
-    centre, points = prior
+def _retrieve_covisible(p: Prepared, store: SceneStore, conf: MethodConfig) -> None:
+    """Swap ``p``'s frames for the co-visible ones; keep them when no first estimate can be made.
+
+    Every frame, of a video too, makes its own first estimate, so that a video frame differs from a
+    single one by the paper's temporal fusion alone. (Seeding it with the previous frame's points
+    saves ~40 ms but makes a stream stick to the frames it started with.)"""
+    first = regress(p.pyr, p.views, replace(conf.dense, learned=False), None, levels=conf.prior_levels)
+    h, w = first.coords_world.shape[:2]
+    use = first.support & np.isfinite(first.coords_world[..., 0])
+    pts = first.coords_world[use]
+    pnp = solve_pnp(cell_centres(h, w)[use], pts, p.pyr.intrinsics, conf.prior_threshold_px,
+                    conf.pnp_solver, min_inliers=conf.min_inliers)
+    if not pnp.ok:
+        p.extra["retrieval"] = "appearance"
+        return
+    centre, points = pnp.pose_c2w[:3, 3], pts[pnp.inliers]
     ids, poses, ks = store.cameras(p.scene_id)
     hits = retrieval.covisible(ids, poses, ks, points, centre, conf.retrieve)
     if not hits:
@@ -193,7 +192,7 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     timings["total"] = 1e3 * (time.perf_counter() - p.t0)
     n_in = int(pnp.inliers.sum())
     return LocalizeResult(pnp.ok, pnp.pose_c2w, n_in, n_in / max(len(pix), 1), p.retrieved, timings,
-                          pnp.reason, dense, p.scene_id, method, dict(p.extra), pts[pnp.inliers])
+                          pnp.reason, dense, p.scene_id, method, dict(p.extra))
 
 
 def localize(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
@@ -218,9 +217,7 @@ def localize_video(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, s
     if conf.matcher != "dense":
         raise ConflictError(f"method {method!r} has no temporal fusion; use a dense method for sequences")
     prev = sequences.previous(sequence_id, scene_id, timestamp)
-    # the previous frame's inlier points pick the co-visible frames: no first estimate needed
-    prior = None if prev is None or prev.points is None else (prev.pose[:3, 3], prev.points)
-    p = prepare(rgb, intrinsics, store, scene_id, models, conf, prior)
+    p = prepare(rgb, intrinsics, store, scene_id, models, conf)
     if prev is None:
         result = estimate(p, conf, models, method)
         result.extra["temporal"] = "none"
@@ -237,7 +234,7 @@ def localize_video(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, s
     if result.localized:
         state = SequenceState(scene_id, [f.astype(np.float16) for f in p.pyr.feats], result.pose_c2w,
                               p.pyr.intrinsics, float(np.mean(result.dense.confidence)), result.confidence,
-                              timestamp, time.monotonic(), retrieval.subsample(result.inlier_points))
+                              timestamp, time.monotonic())
     sequences.update(sequence_id, state)
     return result
 

@@ -2,11 +2,10 @@
 and time, so a stream of frames can use DSM's temporal fusion.
 
 Memory per live sequence: the previous frame's feature pyramid in float16 (15x20 + 30x40 + 60x80 cells
-x 64 channels x 2 bytes = 0.8 MB) plus its pose and at most 256 inlier points (3 kB); with the
-defaults (64 sequences per scene) a scene's sequences hold at most ~52 MB. A sequence is forgotten
-after ``idle_s`` without a frame, when its frame fails to localize, after a gap of more than
-``max_gap_s`` between timestamps, and (least recently used first) when a scene has more than
-``max_per_scene`` live sequences.
+x 64 channels x 2 bytes = 0.8 MB) plus its pose; with the defaults (64 sequences per scene) a scene's
+sequences hold at most ~52 MB. A sequence is forgotten after ``idle_s`` without a frame, when its
+frame fails to localize, after a gap of more than ``max_gap_s`` between timestamps, and (least
+recently used first) when a scene has more than ``max_per_scene`` live sequences.
 """
 from __future__ import annotations
 
@@ -34,8 +33,6 @@ class SequenceState:
     inlier_ratio: float
     timestamp: float | None       # the client's, seconds
     seen: float                   # time.monotonic() of the last frame
-    points: np.ndarray | None = None  # (<= 256, 3) float32 world points its PnP kept: the next
-                                      # frame's co-visible retrieval
 
     def temporal(self) -> Temporal:
         alpha = min(self.mean_confidence + ALPHA_OFFSET, 1.0)

@@ -21,9 +21,11 @@ def test_fusion_blends_scene_and_temporal_correlation_with_alpha():
     """Two candidates: the scene prefers A, but the previous frame saw the query's feature where B
     projects. With alpha = min(0.2 + 0.4, 1) = 0.6 the fused ranking must flip to B."""
     c = 4
-    q = np.zeros((1, 1, c), np.float32)
-    q[0, 0, 0] = 1.0                                   # one query cell, feature e0
-    scene_corr = np.array([[[0.9, 0.7]]], np.float32)  # (groups=1, Q=1, M=2): A then B
+    q = np.zeros(c, np.float32)
+    q[0] = 1.0                                         # the query cell's feature: e0
+    scene = np.zeros((2, c), np.float32)               # scene features of A and B: q.A = 0.9, q.B = 0.7
+    scene[0, :2] = [0.9, np.sqrt(1 - 0.81)]
+    scene[1, :3:2] = [0.7, np.sqrt(1 - 0.49)]
     prev = np.zeros((4, 4, c), np.float32)
     prev[..., 1] = 1.0                                 # the previous frame: e1 everywhere ...
     k32 = Intrinsics(K.fx * 32, K.fy * 32, (K.cx + 0.5) * 32 - 0.5, (K.cy + 0.5) * 32 - 0.5)
@@ -31,14 +33,16 @@ def test_fusion_blends_scene_and_temporal_correlation_with_alpha():
     prev[2, 2] = [1, 0, 0, 0]                          # ... except where B projects: e0
     pts = np.array([[0.5, 0.5, 1.0], [0.0, 0.0, 1.0]])   # A projects to cell (5.5 -> 6): outside
     t = Temporal([prev], np.eye(4), k32, alpha=min(0.2 + 0.4, 1.0))
-    fused = temporal_fusion(scene_corr, q, pts, t, 0)
-    assert fused[0, 0, 0] == pytest.approx(0.9)                    # A: outside the previous frame, kept
-    assert fused[0, 0, 1] == pytest.approx(0.6 * 0.7 + 0.4 * 1.0)  # B: 0.82, still below A
+    corr = temporal_fusion(scene, pts, t, 0) @ q
+    assert corr[0] == pytest.approx(0.9)                           # A: outside the previous frame, kept
+    assert corr[1] == pytest.approx(0.6 * 0.7 + 0.4 * 1.0)         # B: 0.82, still below A
 
     pts[0] = [0.15, 0.0, 1.0]                                      # A now projects to cell (row 2, col 3)
-    fused = temporal_fusion(scene_corr, q, pts, t, 0)              # where the previous frame saw e1
-    assert fused[0, 0, 0] == pytest.approx(0.6 * 0.9)              # A: 0.54, temporal evidence 0
-    assert fused[0, 0, 1] > fused[0, 0, 0]                         # the ranking flips to B
+    corr = temporal_fusion(scene, pts, t, 0) @ q                   # where the previous frame saw e1
+    assert corr[0] == pytest.approx(0.6 * 0.9)                     # A: 0.54, temporal evidence 0
+    assert corr[1] > corr[0]                                       # the ranking flips to B
+    no_depth = np.array([[np.nan] * 3, [0.0, 0.0, 1.0]])
+    np.testing.assert_array_equal(temporal_fusion(scene, no_depth, t, 0)[0], scene[0])   # no point: kept
 
 
 def test_alpha_from_previous_confidence():
