@@ -309,6 +309,8 @@ def build_parser(prog: str = "python -m evaluation.bench", description: str | No
     p.add_argument("--every", type=int, default=1, metavar="K", help="use every K-th query (default: all)")
     p.add_argument("--store-dir", type=Path, help="register into this store instead of a temporary one")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: %(default)s)")
+    p.add_argument("--artifacts", type=Path, help="models folder (default: model_export/artifacts), e.g. an "
+                                                  "export of other heads for an ablation")
     p.add_argument("--json", type=Path, metavar="OUT.json", help="write every number, per query too")
     p.add_argument("--plots", type=Path, metavar="DIR",
                    help="write coordinate_cdf.png and coordinate_map.png into DIR (needs matplotlib)")
@@ -332,10 +334,16 @@ def run_from_args(args: argparse.Namespace, methods: Sequence[str]) -> dict:
     rgb_k = parse_intrinsics(args.rgb_intrinsics, "--rgb-intrinsics")
     depth_k = parse_intrinsics(args.depth_intrinsics, "--depth-intrinsics")
     keep_maps: bool | str = False if args.plots is None else (args.plot_query or True)
+    models = None
+    if args.artifacts is not None:
+        if not (args.artifacts / "manifest.json").is_file():
+            raise ValueError(f"--artifacts {args.artifacts}: no manifest.json there (make one with "
+                             "python -m model_export.export --out DIR)")
+        models = load_models(args.artifacts, threads=args.threads)
     return run_benchmark(
         args.data_dir, methods, rgb_intrinsics=rgb_k, depth_intrinsics=depth_k, depth_scale=args.depth_scale,
         split=args.split, limit_queries=args.limit_queries, every=args.every, store_dir=args.store_dir,
-        threads=args.threads, keep_maps=keep_maps,
+        threads=args.threads, keep_maps=keep_maps, models=models,
         log=None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
 
 

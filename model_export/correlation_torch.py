@@ -49,7 +49,8 @@ def _pixel_keys(pts, world_to_ref, k):
     return torch.where(ok, keys, uniq)
 
 
-def select_top_k(corr, keys, k=TOP_K):
+def select_top_k(corr, keys, k=TOP_K, sort=True):
+    """The numpy ``select_top_k``'s twin; ``sort=False`` returns the same K in storage order."""
     p, m = corr.shape
     if keys.dim() == 1:
         keys = keys.expand(p, m)
@@ -64,10 +65,14 @@ def select_top_k(corr, keys, k=TOP_K):
     earlier = torch.tril(torch.ones(t, t, dtype=torch.bool, device=corr.device), -1)
     dup = ((kk[:, :, None] == kk[:, None, :]) & earlier).any(2) | ~torch.isfinite(c)
     keep = torch.sort(dup.to(torch.uint8), dim=1, stable=True)[1][:, :k]
-    return torch.gather(idx, 1, keep), ~torch.gather(dup, 1, keep)
+    sel, valid = torch.gather(idx, 1, keep), ~torch.gather(dup, 1, keep)
+    if not sort:
+        order = torch.sort(torch.where(valid, sel, torch.iinfo(torch.int64).max), dim=1, stable=True)[1]
+        sel, valid = torch.gather(sel, 1, order), torch.gather(valid, 1, order)
+    return sel, valid
 
 
-def coarse_volume(query, views, world_to_ref, k=TOP_K, device="cpu"):
+def coarse_volume(query, views, world_to_ref, k=TOP_K, device="cpu", sort=True):
     """query (h, w, C) numpy/tensor; views: SceneViews (numpy). Returns (corr, coords, valid, norm)."""
     q = _t(query, device=device)
     h, w, c = q.shape
@@ -79,7 +84,7 @@ def coarse_volume(query, views, world_to_ref, k=TOP_K, device="cpu"):
     feats, xyz = feats[ok], _transform(xyz[ok], w2r)
     norm = normaliser(views, 0, world_to_ref)
     corr = q.reshape(-1, c) @ feats.T
-    sel, valid = select_top_k(corr, keys, k)
+    sel, valid = select_top_k(corr, keys, k, sort)
     sel = sel.clamp(max=max(len(feats) - 1, 0))
     cand = (xyz[sel] - _t(norm.mean, device=device)) / norm.scale
     cand = torch.where(valid[..., None], cand, torch.zeros_like(cand))
@@ -87,7 +92,7 @@ def coarse_volume(query, views, world_to_ref, k=TOP_K, device="cpu"):
     return corr_k.reshape(h, w, k), cand.reshape(h, w, k, 3), valid.reshape(h, w, k), norm
 
 
-def fine_volume(query, views, world_to_ref, level, prev_ref, window=7, k=TOP_K, device="cpu"):
+def fine_volume(query, views, world_to_ref, level, prev_ref, window=7, k=TOP_K, device="cpu", sort=True):
     """Level >= 1; ``prev_ref`` (h/2, w/2, 3) estimate of the level above, reference frame."""
     q = _t(query, device=device)
     h, w, c = q.shape
@@ -124,7 +129,7 @@ def fine_volume(query, views, world_to_ref, level, prev_ref, window=7, k=TOP_K, 
     keys = _pixel_keys(gx, world_to_ref, level_intrinsics(views[0].intrinsics, level))
     uniq = -1 - torch.arange(keys.numel(), device=device).reshape(keys.shape)
     keys = torch.where(exists, keys, uniq).repeat_interleave(4, 0)
-    sel, valid = select_top_k(corr, keys, k)
+    sel, valid = select_top_k(corr, keys, k, sort)
     norm = normaliser(views, level, world_to_ref)
     parent = torch.arange(ph * pw, device=device).repeat_interleave(4)
     cand = gx_ref[parent[:, None], sel]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -35,6 +36,8 @@ def main(argv=None):
     heads = Heads()
     heads.load_state_dict(state["heads"])
     export_backbone(args.out / "xfeat.onnx")
+    if not (args.out / "vlad_codebook.npy").exists():   # another folder (an ablation's heads): same codebook
+        shutil.copyfile(ARTIFACTS / "vlad_codebook.npy", args.out / "vlad_codebook.npy")
     export_onnx(heads, args.out)
     torch.save({"heads": heads.state_dict(), "step": state.get("step"), "train_args": state.get("args")},
                args.out / "heads.pt")

@@ -59,7 +59,7 @@ def load_scenes(cache: Path, names_and_sources, backbone) -> list[EncodedScene]:
     return out
 
 
-def forward_sample(heads: Heads, sample, window: int = 7, train: bool = True):
+def forward_sample(heads: Heads, sample, window: int = 7, train: bool = True, sort: bool = True):
     """Coarse to fine through the torch correlation and the heads; returns losses and metrics."""
     q = sample.query
     views = [v.__class__([np.asarray(f, np.float32) for f in v.feats], v.xyz, v.pose, v.intrinsics)
@@ -69,10 +69,10 @@ def forward_sample(heads: Heads, sample, window: int = 7, train: bool = True):
     losses, est = [], None
     for level, feats in enumerate(q.query_feats):
         if level == 0:
-            corr, coords, valid, norm = ct.coarse_volume(feats, views, w2r)
+            corr, coords, valid, norm = ct.coarse_volume(feats, views, w2r, sort=sort)
             prev_up = None
         else:
-            corr, coords, valid, norm = ct.fine_volume(feats, views, w2r, level, est, window)
+            corr, coords, valid, norm = ct.fine_volume(feats, views, w2r, level, est, window, sort=sort)
             prev_up = upsample(est)
         h, w = feats.shape[:2]
         gt_ref = transform(gt_world[level], w2r)
@@ -130,12 +130,12 @@ def top1_baseline(samples) -> dict:
     return {"top1_chain_within5": float(np.mean(w5)), "top1_chain_within10": float(np.mean(w10))}
 
 
-def validate(heads, samples) -> dict:
+def validate(heads, samples, sort: bool = True) -> dict:
     heads.eval()
     agg = {}
     with torch.no_grad():
         for s in samples:
-            lc, la, m = forward_sample(heads, s, train=False)
+            lc, la, m = forward_sample(heads, s, train=False, sort=sort)
             m = {**m, "coord_loss": float(lc), "ap_loss": float(la)}
             for k, v in m.items():
                 agg.setdefault(k, []).append(v)
@@ -156,7 +156,11 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--l1-cap", type=float, default=None, help="truncate the L1 loss (normalised units)")
+    ap.add_argument("--unsorted", action="store_true",
+                    help="the paper's ablation: candidates in storage order instead of best first "
+                         "(serve such heads with sort=false)")
     args = ap.parse_args(argv)
+    sort = not args.unsorted
     global L1_CAP
     L1_CAP = args.l1_cap
     torch.manual_seed(args.seed)
@@ -204,7 +208,7 @@ def main(argv=None):
         sample = make_sample(sc, int(rng.integers(len(sc.frames))), args.retrieve, rng)
         if sample is None:
             continue
-        lc, la, _ = forward_sample(heads, sample)
+        lc, la, _ = forward_sample(heads, sample, sort=sort)
         loss = lc + la
         opt.zero_grad()
         loss.backward()
@@ -217,7 +221,7 @@ def main(argv=None):
         bar.update(1)
         run_loss, run_ap, n_run = run_loss + lc.item(), run_ap + la.item(), n_run + 1
         if step % args.val_every == 0:
-            val = validate(heads, val_samples)
+            val = validate(heads, val_samples, sort)
             rec = {"step": step, "time": time.time(), "train_coord_loss": run_loss / n_run,
                    "train_ap_loss": run_ap / n_run, **{f"val_{k}": v for k, v in val.items()}, **baseline}
             log.write(json.dumps(rec) + "\n")
@@ -226,7 +230,7 @@ def main(argv=None):
             run_loss, run_ap, n_run = 0.0, 0.0, 0
             _save(ckpt, heads, opt, step, args)
     _save(ckpt, heads, opt, step, args)
-    val = validate(heads, val_samples)
+    val = validate(heads, val_samples, sort)
     log.write(json.dumps({"step": step, "time": time.time(), "final": True, **{f"val_{k}": v for k, v in val.items()}}) + "\n")
     print("final validation", json.dumps(val), flush=True)
 

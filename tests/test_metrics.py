@@ -79,3 +79,21 @@ def test_format_table_rows_and_skipped():
     assert lines[2].startswith("| top1") and "inf" in lines[2] and "33.3" in lines[2]
     assert lines[-1] == "skipped dsm: no heads"
     assert len({len(line) for line in lines[:3]}) == 1  # aligned columns
+
+
+def test_consensus_counts_queries_where_methods_agree_against_the_truth():
+    from evaluation.consensus import consensus
+
+    def q(name, truth, **pos):
+        return {"name": name, "methods": {m: {"position": p, "true_position": truth} for m, p in pos.items()}}
+
+    result = {"queries": [
+        q("agree-right", [0, 0, 0], a=[0.01, 0, 0], b=[0, 0.01, 0]),
+        q("agree-wrong", [0, 0, 0], a=[0.10, 0, 0], b=[0.11, 0, 0]),     # both 10 cm off, 1 cm apart
+        q("disagree", [0, 0, 0], a=[0.10, 0, 0], b=[0.0, 0, 0]),
+        q("failed", [0, 0, 0], a=None, b=[0.2, 0, 0]),
+    ]}
+    c = consensus(result, ["a", "b"])
+    assert c["agreeing"] == 2 and c["disputed"] == ["agree-wrong"] and c["ceiling_pct"] == 75.0
+    with pytest.raises(ValueError, match="'c'"):
+        consensus(result, ["a", "c"])

@@ -77,21 +77,23 @@ def _tie_swaps_only(a_corr, a_coords, b_coords, tol=1e-5):
     return diff.mean(), bool(np.all(near[diff]))
 
 
-def test_correlation_numpy_matches_torch(models, icl_views):
-    """Same inputs -> the same cost-coordinate volume, level by level (max abs diffs printed)."""
+@pytest.mark.parametrize("sort", [True, False])
+def test_correlation_numpy_matches_torch(models, icl_views, sort):
+    """Same inputs -> the same cost-coordinate volume, level by level (max abs diffs printed), sorted
+    (served) and unsorted (the ablation's training)."""
     import model_export.correlation_torch as ct
 
     query, views = icl_views
     views = [replace(v, feats=[np.asarray(f, np.float32) for f in v.feats]) for v in views]
     w2r = invert_pose(views[0].pose)
-    a = coarse_volume(query.feats[0], views, w2r)
-    b = ct.coarse_volume(query.feats[0], views, w2r)
+    a = coarse_volume(query.feats[0], views, w2r, sort=sort)
+    b = ct.coarse_volume(query.feats[0], views, w2r, sort=sort)
     report = {}
     est = None
     for level in range(3):
         if level:
-            a = fine_volume(query.feats[level], views, w2r, level, est)
-            b = ct.fine_volume(query.feats[level], views, w2r, level, est)
+            a = fine_volume(query.feats[level], views, w2r, level, est, sort=sort)
+            b = ct.fine_volume(query.feats[level], views, w2r, level, est, sort=sort)
         corr_b, coords_b, valid_b = (t.numpy() for t in b[:3])
         swapped, only_ties = _tie_swaps_only(a.corr, a.coords, coords_b)
         report[level] = dict(corr=float(np.abs(a.corr - corr_b).max()),
