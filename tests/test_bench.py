@@ -1,0 +1,45 @@
+"""The benchmark and ablation commands end to end on a generated room (never the evaluation scene)."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+from evaluation.ablations import describe, variants
+from tests.conftest import REPO
+
+
+def test_ablation_variants_say_what_they_change():
+    assert variants("dsm")[:3] == ["dsm", "dsm+sort=false", "dsm+covisible=false"]
+    assert describe("dsm", "dsm").startswith("baseline: sorted top-16, 5 co-visible frames")
+    assert "appearance retrieval only" in describe("dsm+covisible=false", "dsm")
+    assert describe("dsm+retrieve=3", "dsm") == "3 retrieved frames"
+    assert describe("dsm+retrieve=5", "dsm") == "same configuration as the baseline"
+
+
+@pytest.mark.slow
+def test_bench_scores_every_method_side_by_side(tmp_path):
+    """Generate a small revisit room, run the bench CLI with single-frame and video methods, and check
+    the numbers it writes: every method on every query, top1 and dsm localize this easy room."""
+    room = tmp_path / "room"
+    run = lambda *a: subprocess.run([sys.executable, "-m", *a], cwd=REPO, capture_output=True, text=True,
+                                    timeout=600)
+    gen = run("evaluation.synthetic", "--seed", "200003", "--frames", "60", "--out", str(room))
+    assert gen.returncode == 0, gen.stderr
+    out = tmp_path / "r.json"
+    r = run("evaluation.bench", str(room), "--methods", "top1,dsm,sparse,dsm@video", "--limit-queries", "4",
+            "--json", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "| dsm@video" in r.stdout and "registration:" in r.stdout
+    result = json.loads(out.read_text())
+    assert list(result["summary"]) == ["top1", "dsm", "sparse", "dsm@video"]
+    assert len(result["queries"]) == 4
+    for m in ("top1", "dsm", "dsm@video"):
+        s = result["summary"][m]
+        assert s["n_queries"] == 4 and s["failures"] == 0, (m, s)
+        assert s["median_t_cm"] < 5, (m, s)
+    recs = [q["methods"]["dsm"] for q in result["queries"]]
+    assert all(rec["retrieval"] in ("covisible", "appearance") and len(rec["retrieved"]) == 5 for rec in recs)
+    assert [q["methods"]["dsm@video"]["temporal"] for q in result["queries"]][0] == "none"
+    bad = run("evaluation.bench", str(room), "--methods", "dsm", "--artifacts", str(tmp_path))
+    assert bad.returncode == 2 and "no manifest.json" in bad.stderr
