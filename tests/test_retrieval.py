@@ -3,7 +3,6 @@ pipeline choosing the frames that see the query on real data."""
 import numpy as np
 import pytest
 
-from pipeline.camera import Intrinsics
 from pipeline.retrieval import MAX_POINTS, covisible, subsample
 from scene_store.store import SceneStore
 from tests.test_store import record
