@@ -32,11 +32,11 @@ def load_real_frames(name: str, step: int = 1):
         yield fr.rgb, fr.depth_m, fr.pose, fr.intrinsics
 
 
-def synthetic_frames(seed: int, n_frames: int, kinect_noise: bool = True):
+def synthetic_frames(seed: int, n_frames: int, kinect_noise: bool = True, photos: bool = False):
     from pipeline.camera import Intrinsics
     from scenegen import generate_scene
 
-    scene = generate_scene(seed, n_frames=n_frames, kinect_noise=kinect_noise)
+    scene = generate_scene(seed, n_frames=n_frames, kinect_noise=kinect_noise, photos=photos)
     k = Intrinsics(*scene.intrinsics)
     for f in scene.frames:
         yield f.rgb, f.depth_m, f.pose, k

@@ -36,7 +36,9 @@ from .nets import Heads
 LEVEL_WEIGHTS = (0.9, 1.0, 1.1)
 L1_CAP = None           # normalised units, or None for the paper's plain L1 (see losses.masked_l1, --l1-cap)
 TRAIN_SEEDS = range(1, 1000)
+PHOTO_SEEDS = range(501, 1000)          # photo-textured training rooms (a subrange of TRAIN_SEEDS)
 VAL_SEEDS = (100_001, 100_002, 100_003)
+VAL_PHOTO_SEEDS = (100_004, 100_005, 100_006)
 
 
 def nchw(a) -> torch.Tensor:
@@ -149,6 +151,11 @@ def main(argv=None):
     ap.add_argument("--minutes", type=float, default=60.0, help="stop after this much training time")
     ap.add_argument("--steps", type=int, default=10 ** 9, help="or after this many samples")
     ap.add_argument("--synthetic-scenes", type=int, default=12)
+    ap.add_argument("--photo-scenes", type=int, default=0,
+                    help="more generated rooms whose surfaces mix in real photographs (scenegen/photos.py); "
+                         "validation then adds three held-out photo rooms")
+    ap.add_argument("--init", type=Path, help="start the heads from this checkpoint (e.g. "
+                                              "model_export/artifacts/heads.pt) instead of zero-initialised")
     ap.add_argument("--frames-per-scene", type=int, default=48)
     ap.add_argument("--retrieve", type=int, default=5, help="N scene frames per sample (paper: 5 in training)")
     ap.add_argument("--lr", type=float, default=5e-4)
@@ -175,9 +182,14 @@ def main(argv=None):
     assert all(n in TRAINABLE for n, _, _ in sources)
     sources += [(f"synth_{s}", (lambda s=s: synthetic_frames(s, fpc)), 3)
                 for s in list(TRAIN_SEEDS)[:args.synthetic_scenes]]
+    sources += [(f"photo_{s}", (lambda s=s: synthetic_frames(s, fpc, photos=True)), 3)
+                for s in list(PHOTO_SEEDS)[:args.photo_scenes]]
     train_scenes = load_scenes(args.out / "cache", sources, backbone)
-    val_scenes = load_scenes(args.out / "cache", [(f"val_{s}", (lambda s=s: synthetic_frames(s, 32)), 3)
-                                                  for s in VAL_SEEDS], backbone)
+    val_sources = [(f"val_{s}", (lambda s=s: synthetic_frames(s, 32)), 3) for s in VAL_SEEDS]
+    if args.photo_scenes:
+        val_sources += [(f"valphoto_{s}", (lambda s=s: synthetic_frames(s, 32, photos=True)), 3)
+                        for s in VAL_PHOTO_SEEDS]
+    val_scenes = load_scenes(args.out / "cache", val_sources, backbone)
     vrng = np.random.default_rng(12345)
     val_samples = [x for sc in val_scenes for q in vrng.choice(len(sc.frames), 8, replace=False)
                    if (x := make_sample(sc, int(q), args.retrieve)) is not None]
@@ -185,6 +197,9 @@ def main(argv=None):
     baseline = top1_baseline(val_samples)
     print("validation baseline (top-1, no heads):", json.dumps(baseline), flush=True)
     heads = Heads()
+    if args.init is not None:
+        heads.load_state_dict(torch.load(args.init, map_location="cpu", weights_only=False)["heads"])
+        print(f"heads initialised from {args.init}", flush=True)
     opt = torch.optim.Adam(heads.parameters(), lr=args.lr)
     step = 0
     ckpt = args.out / "last.pt"

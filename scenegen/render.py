@@ -82,7 +82,7 @@ class Room:
     ``(rgb uint8 (H, W, 3), depth float32 (H, W) metres)`` for a camera-to-world ``pose``.
     """
 
-    def __init__(self, layout: Layout, seed: int):
+    def __init__(self, layout: Layout, seed: int, photos: tuple[np.ndarray, ...] | None = None):
         self.layout = layout
         self.seed = seed
         tex_seeds = np.random.SeedSequence([seed, 2]).spawn(6 * len(layout.boxes))
@@ -97,7 +97,7 @@ class Room:
                     d = box.density
                     tw = int(np.ceil(fr["size_u"] * d / step)) * step
                     th = int(np.ceil(fr["size_v"] * d / step)) * step
-                    img = make_texture(box.materials[j], np.random.default_rng(tex_seeds[6 * b + j]), th, tw, d)
+                    img = make_texture(box.materials[j], np.random.default_rng(tex_seeds[6 * b + j]), th, tw, d, photos)
                 pyr = [img]
                 for _ in range(N_LEVELS - 1):
                     pyr.append(cv2.resize(pyr[-1], (pyr[-1].shape[1] // 2, pyr[-1].shape[0] // 2),
@@ -123,10 +123,11 @@ class Room:
         self._grid_cache: dict = {}
 
     @classmethod
-    def build(cls, seed: int) -> "Room":
-        """Random room for ``seed`` (layout and textures from independent, seeded streams)."""
+    def build(cls, seed: int, photos: tuple[np.ndarray, ...] | None = None) -> "Room":
+        """Random room for ``seed`` (layout and textures from independent, seeded streams); with
+        ``photos``, some surfaces are photographs (:func:`scenegen.photos.load_photos`)."""
         layout = build_layout(np.random.default_rng(np.random.SeedSequence([seed, 1])))
-        return cls(layout, seed)
+        return cls(layout, seed, photos)
 
     # ------------------------------------------------------------------ geometry
     def _rays(self, intrinsics, width, height):

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from .photos import load_photos
 from .render import Room, default_intrinsics
 from .trajectory import sample_trajectory
 
@@ -33,14 +34,15 @@ class SyntheticScene:
 
 
 def generate_scene(seed: int, n_frames: int = 60, width: int = 640, height: int = 480,
-                   fov_deg: float = 60.0, kinect_noise: bool = False) -> SyntheticScene:
+                   fov_deg: float = 60.0, kinect_noise: bool = False, photos: bool = False) -> SyntheticScene:
     """Build the room for ``seed``, walk a smooth path of ``n_frames`` poses and render them.
 
     ``fov_deg`` is the horizontal field of view (square pixels). Depth is exact z-depth unless
     ``kinect_noise`` is set. Auto-exposure is imitated by a slowly varying gain (±10 %) along the
-    sequence plus small per-frame jitter.
+    sequence plus small per-frame jitter. ``photos`` mixes real photographs into the textures (training
+    rooms; needs scikit-image).
     """
-    room = Room.build(seed)
+    room = Room.build(seed, load_photos() if photos else None)
     intr = default_intrinsics(width, height, fov_deg)
     traj_rng = np.random.default_rng(np.random.SeedSequence([seed, 3]))
     poses = sample_trajectory(room.layout, n_frames, traj_rng)

@@ -1,4 +1,5 @@
-"""Procedural textures, made here from a seeded RNG (no downloaded images).
+"""Procedural textures, made here from a seeded RNG (no downloaded images; training rooms may mix in
+the CC0 / public-domain photographs of :mod:`scenegen.photos`).
 
 Why: the demo scene and the training data must be matchable by a feature network across views, so
 every surface needs rich, *non-repetitive* structure at several scales (a plain painted wall or a
@@ -17,6 +18,8 @@ import string
 
 import cv2
 import numpy as np
+
+from .photos import photo_patch
 
 _FONTS = (cv2.FONT_HERSHEY_SIMPLEX, cv2.FONT_HERSHEY_DUPLEX, cv2.FONT_HERSHEY_COMPLEX,
           cv2.FONT_HERSHEY_TRIPLEX, cv2.FONT_HERSHEY_PLAIN, cv2.FONT_HERSHEY_SCRIPT_SIMPLEX)
@@ -395,8 +398,9 @@ MATERIALS = {
 }
 
 
-def wall_texture(rng, h, w, d) -> np.ndarray:
-    """A wall: plaster/wallpaper plus posters, shelves of books, a door, sockets, writing."""
+def wall_texture(rng, h, w, d, photos=None) -> np.ndarray:
+    """A wall: plaster/wallpaper plus posters (half of them photographs, given ``photos``), shelves of
+    books, a door, sockets, writing."""
     img = plaster(rng, h, w, d)
     width_m = w / d
     placed = []
@@ -411,6 +415,9 @@ def wall_texture(rng, h, w, d) -> np.ndarray:
         else:
             continue
         placed.append((x0, y0, pw, ph))
+        if photos is not None and rng.random() < 0.5:
+            img[y0:y0 + ph, x0:x0 + pw] = photo_patch(rng, photos, ph, pw)
+            continue
         r = rng.random()
         patch = poster(rng, ph, pw) if r < 0.6 else books(rng, ph, pw, d) if r < 0.8 else marble(rng, ph, pw, d)
         img[y0:y0 + ph, x0:x0 + pw] = patch
@@ -419,12 +426,20 @@ def wall_texture(rng, h, w, d) -> np.ndarray:
     return img
 
 
-def make_texture(kind: str, rng: np.random.Generator, h: int, w: int, density: float) -> np.ndarray:
+def make_texture(kind: str, rng: np.random.Generator, h: int, w: int, density: float,
+                 photos: tuple[np.ndarray, ...] | None = None) -> np.ndarray:
     """Texture ``kind`` (``"wall"`` or a key of :data:`MATERIALS`) of ``h x w`` texels, uint8 RGB.
 
     ``density`` is texels per metre: generators use it so bricks, grain and text have physical
-    sizes independent of the face size.
+    sizes independent of the face size. With ``photos`` (:func:`scenegen.photos.load_photos`) half
+    of a wall's pictures are photographs and a third of the other faces are one; without, the
+    output is exactly the procedural one (the same random draws).
     """
     h, w = max(int(h), 4), max(int(w), 4)
-    img = wall_texture(rng, h, w, density) if kind == "wall" else MATERIALS[kind](rng, h, w, density)
+    if kind == "wall":
+        img = wall_texture(rng, h, w, density, photos)
+    elif photos is not None and kind != "ceiling" and rng.random() < 1 / 3:
+        img = photo_patch(rng, photos, h, w)
+    else:
+        img = MATERIALS[kind](rng, h, w, density)
     return np.clip(img, 0, 255).astype(np.uint8)

@@ -138,3 +138,22 @@ def test_room_renders_arbitrary_pose():
         outside = pose.copy()
         outside[:3, 3] = [-1.0, 1.0, 1.0]
         room.render(outside, default_intrinsics(W, H), W, H)
+
+
+def test_photo_textures_are_free_and_only_where_asked():
+    """Training rooms may mix in scikit-image's CC0 / public-domain photographs; the demo room
+    (photos=False) must not change, and a photo room is as deterministic as any other."""
+    from scenegen import generate_scene
+    from scenegen.photos import PHOTOS, load_photos, photo_patch
+
+    assert all(lic.startswith(("CC0", "public domain")) for lic, _ in PHOTOS.values())
+    photos = load_photos()
+    assert len(photos) == len(PHOTOS) and all(p.dtype == np.uint8 and p.shape[2] == 3 for p in photos)
+    patch = photo_patch(np.random.default_rng(0), photos, 37, 91)
+    assert patch.shape == (37, 91, 3) and patch.dtype == np.float32 and patch.std() > 5
+    plain = generate_scene(11, n_frames=2)
+    a = generate_scene(11, n_frames=2, photos=True)
+    b = generate_scene(11, n_frames=2, photos=True)
+    assert all(np.array_equal(x.rgb, y.rgb) for x, y in zip(a.frames, b.frames))
+    assert not all(np.array_equal(x.rgb, y.rgb) for x, y in zip(a.frames, plain.frames))
+    assert all(np.array_equal(x.depth_m, y.depth_m) for x, y in zip(a.frames, plain.frames))  # same room
