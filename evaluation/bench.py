@@ -41,7 +41,7 @@ import numpy as np
 from pipeline.camera import Intrinsics, pose_errors
 from pipeline.errors import DsmlocError, InputError
 from pipeline.frames import decode_image, make_frame
-from pipeline.localize import METHODS, localize, localize_video, method_config
+from pipeline.localize import METHODS, localize, localize_video, method_config, parse_method
 from pipeline.sequences import Sequences
 from pipeline.models import Models, load_models
 from pipeline.register import frame_record
@@ -187,7 +187,8 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
                             if r["localized"] else f"failed ({r['reason']})")
                 for m, r in row["methods"].items()))
     for m in runnable:
-        summary[m] = summarize(acc[m]["errors"], acc[m]["lat"], acc[m]["coord"])
+        dense = parse_method(m.split("@")[0]).matcher == "dense"   # sparse makes no coordinate map: "—"
+        summary[m] = summarize(acc[m]["errors"], acc[m]["lat"], acc[m]["coord"] if dense else None)
     summary = {m: summary[m] for m in methods}  # the order asked for
     config = {"data_dir": str(data_dir), "split": str(split_path), "methods": list(methods),
               "rgb_intrinsics": image_k.as_dict(),

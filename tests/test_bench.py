@@ -38,6 +38,8 @@ def test_bench_scores_every_method_side_by_side(tmp_path):
         s = result["summary"][m]
         assert s["n_queries"] == 4 and s["failures"] == 0, (m, s)
         assert s["median_t_cm"] < 5, (m, s)
+    assert result["summary"]["sparse"].get("coord_pct_5cm") is None          # no dense map: no figure
+    assert 0 < result["summary"]["dsm"]["coord_pct_5cm"] <= 100
     recs = [q["methods"]["dsm"] for q in result["queries"]]
     assert all(rec["retrieval"] in ("covisible", "appearance") and len(rec["retrieved"]) == 5 for rec in recs)
     assert [q["methods"]["dsm@video"]["temporal"] for q in result["queries"]][0] == "none"
