@@ -25,9 +25,10 @@ def consensus(result: dict, methods: list[str], agree_m: float = AGREE_M, off_m:
     from the true one; from a ``dsmloc bench --json`` result."""
     agreed, disputed = [], []
     for q in result["queries"]:
-        got = [q["methods"].get(m) for m in methods]
-        if any(g is None for g in got):
-            raise ValueError(f"query {q['name']}: the result has no {methods[[g is None for g in got].index(True)]!r}")
+        missing = [m for m in methods if m not in q["methods"]]
+        if missing:
+            raise ValueError(f"query {q['name']}: the result has no {missing[0]!r}")
+        got = [q["methods"][m] for m in methods]
         if any(g["position"] is None for g in got):
             continue
         pos = np.array([g["position"] for g in got])

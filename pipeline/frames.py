@@ -326,7 +326,8 @@ def make_frame(image: bytes, depth: bytes, pose, intrinsics, depth_intrinsics=No
     depth_m = depth_to_metres(raw, scale)
     if depth_k is not None and not (depth_k == image_k and raw.shape == (h, w)):
         depth_m = reproject_depth(depth_m, depth_k, image_k, (h, w))
-    if (depth_m > 0).mean() < MIN_VALID_DEPTH:
-        raise InputError("depth", f"only {100 * (depth_m > 0).mean():.2f} % of the pixels have depth "
+    share = float((depth_m > 0).mean())
+    if share < MIN_VALID_DEPTH:
+        raise InputError("depth", f"only {100 * share:.2f} % of the pixels have depth "
                                   f"(need {100 * MIN_VALID_DEPTH:g} %): check depth_scale and the depth map")
     return RGBDFrame(rgb=rgb, depth_m=depth_m, pose=pose, intrinsics=image_k, name=name)

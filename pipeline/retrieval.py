@@ -26,10 +26,6 @@ MAX_POINTS = 256
 MAX_CANDIDATES = 512            # frames nearest the camera centre that are scored at all
 
 
-def appearance(store: SceneStore, scene_id: str, descriptor: np.ndarray, n: int) -> list[tuple[int, float]]:
-    return store.search(scene_id, descriptor, n)
-
-
 def best_scene(store: SceneStore, descriptor: np.ndarray, n: int) -> tuple[str, list]:
     """Appearance retrieval over every scene: the scene whose best frames are most similar wins."""
     best = None
@@ -45,10 +41,8 @@ def best_scene(store: SceneStore, descriptor: np.ndarray, n: int) -> tuple[str, 
     return best[1], best[2]
 
 
-def subsample(points: np.ndarray | None) -> np.ndarray | None:
+def subsample(points: np.ndarray) -> np.ndarray:
     """At most MAX_POINTS of ``points``, evenly and deterministically chosen, as float32."""
-    if points is None:
-        return None
     if len(points) > MAX_POINTS:
         points = points[np.linspace(0, len(points) - 1, MAX_POINTS).astype(int)]
     return np.asarray(points, np.float32)
@@ -60,7 +54,7 @@ def covisible(ids: np.ndarray, poses_c2w: np.ndarray, ks: np.ndarray, points: np
     resolution) that see the largest share of ``points`` (world, m x 3) from a viewpoint like the one at
     ``centre``: in front of the camera, inside the image, ray angle and distance ratio bounded.
     Returns (frame id, share seen), best first; frames that see none are left out."""
-    if points is None or len(points) == 0 or len(ids) == 0:
+    if len(points) == 0 or len(ids) == 0:
         return []
     points = subsample(points).astype(np.float64)
     centres = poses_c2w[:, :3, 3]

@@ -35,8 +35,8 @@ from pipeline.errors import InputError
 
 DEFAULT_MAX_MEMBERS = 20_000
 """Members per archive; 7-Scenes' 1000-frame sequence has 3001."""
-DEFAULT_MAX_TOTAL_BYTES = 8 << 30   # = the service default, DSMLOC_MAX_UNPACKED_BYTES
-"""Unpacked bytes per archive (4 GiB); a 1000-frame 640x480 sequence is about 120 MB."""
+DEFAULT_MAX_TOTAL_BYTES = 8 << 30
+"""Unpacked bytes per archive (8 GiB); a 1000-frame 640x480 sequence is about 120 MB."""
 DEFAULT_MAX_DT = 0.02
 """TUM association tolerance in seconds (the TUM tools use 0.02 s)."""
 

@@ -161,8 +161,12 @@ def check_id(value: str, what: str = "scene id") -> str:
     return value
 
 
+MAX_FRAMES_PER_SCENE = 10_000
+"""Default frame limit per scene (DSMLOC_MAX_FRAMES_PER_SCENE)."""
+
+
 class SceneStore:
-    def __init__(self, root: Path | str, index_spec: str = "Flat", max_frames_per_scene: int = 10_000):
+    def __init__(self, root: Path | str, index_spec: str = "Flat", max_frames_per_scene: int = MAX_FRAMES_PER_SCENE):
         self.root = Path(root)
         self.index_spec = index_spec
         self.max_frames_per_scene = max_frames_per_scene

@@ -83,7 +83,7 @@ class LocalizeResponse(BaseModel):
     retrieved_frames: list[RetrievedFrame]
     retrieval: Literal["covisible", "appearance"] = Field(
         description="how retrieved_frames were chosen: 'covisible' = the frames that see a first, coarse "
-                    "estimate's points (or the previous frame's, in a sequence); 'appearance' = global "
+                    "estimate's points (every frame of a sequence makes its own); 'appearance' = global "
                     "descriptor similarity alone (when no first estimate could be made)")
     timings_ms: dict[str, float]
     reason: str | None = Field(None, description="why no pose was found, when localized is false")

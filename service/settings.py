@@ -9,6 +9,9 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from scene_store.layouts import DEFAULT_MAX_MEMBERS, DEFAULT_MAX_TOTAL_BYTES
+from scene_store.store import MAX_FRAMES_PER_SCENE
+
 
 def default_data_dir() -> Path:
     return Path.home() / ".local" / "share" / "dsmloc"
@@ -24,10 +27,10 @@ class Settings(BaseSettings):
     demo_scene: bool = True
     max_upload_bytes: int = 64 * 2 ** 20
     max_archive_bytes: int = 2 * 2 ** 30
-    max_unpacked_bytes: int = 8 * 2 ** 30
-    max_archive_members: int = 20_000
+    max_unpacked_bytes: int = DEFAULT_MAX_TOTAL_BYTES
+    max_archive_members: int = DEFAULT_MAX_MEMBERS
     max_image_pixels: int = 40_000_000
-    max_frames_per_scene: int = 10_000
+    max_frames_per_scene: int = MAX_FRAMES_PER_SCENE
     onnx_threads: int = 2
     index_spec: str = "Flat"
     localize_concurrency: int = 2
