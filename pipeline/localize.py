@@ -13,14 +13,14 @@ import numpy as np
 
 from scene_store.store import SceneStore
 
-from . import retrieval, sparse
+from . import refine, retrieval, sparse
 from .camera import Intrinsics
 from .correlation import Temporal
 from .dense import DenseConfig, DenseResult, regress
 from .errors import ConflictError
 from .features import INPUT_HW
 from .models import Models
-from .pnp import solve_pnp
+from .pnp import refine_pose, solve_pnp
 from .sequences import SequenceState, Sequences
 
 
@@ -37,6 +37,11 @@ class MethodConfig:
     covisible: bool = True          # retrieve again: the frames that see a first estimate's points
     prior_levels: int = 1           # levels (coarse first) of that first estimate: 1/32 was as good
     prior_threshold_px: float = 32.0  # as 1/16 on generated rooms, and cheaper; PnP threshold one cell
+    refine: bool = True             # PnP on per-frame, sub-cell correspondences (pipeline/refine.py)
+    refine_window: int = 3          # ... matched in a d x d window around the map's projection
+    refine_cells: int = 1000        # ... for at most this many of the RANSAC inlier cells
+    refine_threshold_px: float = 6.0
+    refine_loss: str = "TRUNCATED"  # MSAC at the PnP threshold: on TUM 86 % within 2 cm / 2° vs 69 % with Cauchy
 
 
 METHODS: dict[str, MethodConfig] = {
@@ -189,6 +194,15 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     t3 = time.perf_counter()
     pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver, min_inliers=conf.min_inliers)
     timings["pnp"] = 1e3 * (time.perf_counter() - t3)
+    if dense is not None and conf.refine and pnp.ok:
+        t4 = time.perf_counter()
+        cells = np.zeros(use.shape, bool)
+        cells[use] = pnp.inliers
+        cells = refine.spread(cells, conf.refine_cells)
+        pix2, pts2 = refine.correspondences(dense.coords_world, p.pyr.feats[-1], p.views, models.fine, cells,
+                                            cell_centres(h, w), conf.refine_window)
+        pnp.pose_c2w = refine_pose(pnp.pose_c2w, pix2, pts2, p.pyr.intrinsics, conf.refine_threshold_px, conf.refine_loss)
+        timings["refine"] = 1e3 * (time.perf_counter() - t4)
     timings["total"] = 1e3 * (time.perf_counter() - p.t0)
     n_in = int(pnp.inliers.sum())
     return LocalizeResult(pnp.ok, pnp.pose_c2w, n_in, n_in / max(len(pix), 1), p.retrieved, timings,

@@ -11,6 +11,7 @@ from model_export import ARTIFACTS   # the one definition; importing model_expor
 
 from .features import STRIDES, Backbone
 from .heads import Heads
+from .refine import FineMatcher
 
 
 @dataclass
@@ -18,6 +19,7 @@ class Models:
     backbone: Backbone
     heads: Heads | None        # None when no trained heads ship: method=dsm then answers 409
     manifest: dict
+    fine: FineMatcher | None = None   # XFeat's fine matcher (pipeline/refine.py); cell-level without it
 
 
 def _session(path: Path, threads: int):
@@ -39,4 +41,6 @@ def load_models(artifacts: Path = ARTIFACTS, threads: int = 2) -> Models:
     heads = None
     if all(p.exists() for p in coord_files) and (artifacts / "conf.onnx").exists():
         heads = Heads([_session(p, threads) for p in coord_files], _session(artifacts / "conf.onnx", threads))
-    return Models(backbone, heads, manifest)
+    fine_path = artifacts / "fine.onnx"
+    fine = FineMatcher(_session(fine_path, threads)) if fine_path.exists() else None
+    return Models(backbone, heads, manifest, fine)

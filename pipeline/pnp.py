@@ -61,3 +61,25 @@ def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px:
     if inliers.sum() < min_inliers or not np.all(np.isfinite(w2c)):
         return PnPResult(False, None, inliers, f"only {int(inliers.sum())} inliers (need {min_inliers})")
     return PnPResult(True, invert_pose(w2c), inliers)
+
+
+def refine_pose(pose_c2w: np.ndarray, pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics,
+                threshold_px: float, loss: str = "CAUCHY") -> np.ndarray:
+    """Non-linear refinement of a RANSAC pose on another set of correspondences, robust to the outliers
+    among them (poselib's bundle adjustment; Cauchy loss at half the threshold, as poselib's own final
+    refit). Returns camera-to-world; the input pose when there is too little to refine on."""
+    if len(pts2d) < 6:
+        return pose_c2w
+    import poselib
+
+    w2c = invert_pose(pose_c2w)
+    init = poselib.CameraPose()
+    init.R, init.t = w2c[:3, :3], w2c[:3, 3]
+    camera = {"model": "PINHOLE", "width": INPUT_HW[1], "height": INPUT_HW[0], "params": [k.fx, k.fy, k.cx, k.cy]}
+    scale = threshold_px / 2 if loss == "CAUCHY" else threshold_px
+    pose, _info = poselib.refine_absolute_pose(np.ascontiguousarray(pts2d, np.float64),
+                                               np.ascontiguousarray(pts3d, np.float64), init, camera,
+                                               {"loss_type": loss, "loss_scale": scale})
+    out = np.eye(4)
+    out[:3, :4] = pose.Rt
+    return invert_pose(out) if np.all(np.isfinite(out)) else pose_c2w

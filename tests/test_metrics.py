@@ -97,3 +97,27 @@ def test_consensus_counts_queries_where_methods_agree_against_the_truth():
     assert c["agreeing"] == 2 and c["disputed"] == ["agree-wrong"] and c["ceiling_pct"] == 75.0
     with pytest.raises(ValueError, match="'c'"):
         consensus(result, ["a", "c"])
+
+
+def test_paired_comparison_counts_discordant_queries_and_tests_them():
+    from evaluation.paired import paired, sign_test
+
+    assert sign_test(0, 0) == 1.0
+    assert sign_test(0, 6) == pytest.approx(2 / 64)            # 6 of 6 one way: p = 2 * 0.5^6
+    assert sign_test(3, 6) == 1.0 and sign_test(5, 6) == sign_test(1, 6) == pytest.approx(14 / 64)
+
+    def rec(t_m, r_deg=1.0, localized=True):
+        return {"localized": localized, "t_m": t_m, "r_deg": r_deg}
+
+    result = {"queries": [
+        {"name": "both", "methods": {"a": rec(0.01), "b": rec(0.03)}},
+        {"name": "a-only", "methods": {"a": rec(0.04), "b": rec(0.06)}},
+        {"name": "a-only-rot", "methods": {"a": rec(0.04), "b": rec(0.04, r_deg=6.0)}},
+        {"name": "b-only", "methods": {"a": rec(None, None, localized=False), "b": rec(0.01)}},
+    ]}
+    five, two, ten = paired(result, "a", "b")
+    assert (five["only_a"], five["only_b"]) == (2, 1) and five["p"] == 1.0
+    assert (two["only_a"], two["only_b"]) == (1, 1)             # within 2 cm: "both" (a) and "b-only" (b)
+    assert (ten["only_a"], ten["only_b"]) == (0, 1)             # 6 cm and 6° are within 10 cm, 10°
+    with pytest.raises(ValueError, match="'c'"):
+        paired(result, "a", "c")

@@ -1,0 +1,69 @@
+"""Is one method's lead real? A paired comparison of two methods of one benchmark run.
+
+Two methods scored on the same queries differ only on the *discordant* ones: those one method gets
+within the thresholds and the other does not. Under "no difference", each discordant query is a fair
+coin, so the exact two-sided sign test (McNemar's, exact) says how often a split at least this uneven
+comes from chance. A lead of a few queries out of 212 is usually noise; this says how much.
+
+    python -m evaluation.paired docs/results/kitchen-revisit.json dsm sparse
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from math import comb
+from pathlib import Path
+
+THRESHOLDS = ((0.05, 5.0), (0.02, 2.0), (0.10, 10.0))     # (metres, degrees), as the benchmark reports
+
+
+def sign_test(k: int, n: int) -> float:
+    """Two-sided exact p-value of k successes in n fair coin flips."""
+    if n == 0:
+        return 1.0
+    tail = sum(comb(n, i) for i in range(min(k, n - k) + 1)) / 2 ** n
+    return min(1.0, 2 * tail)
+
+
+def within(rec: dict, t_m: float, r_deg: float) -> bool:
+    return bool(rec["localized"]) and rec["t_m"] is not None and rec["t_m"] < t_m and rec["r_deg"] < r_deg
+
+
+def paired(result: dict, a: str, b: str, thresholds=THRESHOLDS) -> list[dict]:
+    """Per threshold: queries only ``a`` gets, only ``b`` gets, and the sign test's p-value; from a
+    ``dsmloc bench --json`` result."""
+    rows = []
+    for t_m, r_deg in thresholds:
+        only_a = only_b = 0
+        for q in result["queries"]:
+            missing = [m for m in (a, b) if m not in q["methods"]]
+            if missing:
+                raise ValueError(f"query {q['name']}: the result has no {missing[0]!r}")
+            ga, gb = within(q["methods"][a], t_m, r_deg), within(q["methods"][b], t_m, r_deg)
+            only_a += ga and not gb
+            only_b += gb and not ga
+        rows.append({"t_cm": 100 * t_m, "r_deg": r_deg, "only_a": only_a, "only_b": only_b,
+                     "p": sign_test(only_a, only_a + only_b)})
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("result", type=Path, help="a dsmloc bench --json file")
+    p.add_argument("a", help="a method of that run")
+    p.add_argument("b", help="another method of that run")
+    args = p.parse_args(argv)
+    try:
+        rows = paired(json.loads(args.result.read_text()), args.a, args.b)
+    except (OSError, ValueError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for r in rows:
+        print(f"within {r['t_cm']:g} cm, {r['r_deg']:g}°: only {args.a} {r['only_a']}, only {args.b} {r['only_b']}"
+              f" -> sign test p = {r['p']:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,113 @@
+"""Per-frame, sub-cell correspondences (pipeline/refine.py): the geometry on constructed grids, and
+the real fine matcher placing real ICL points inside their cells."""
+import numpy as np
+import pytest
+
+from pipeline.camera import pose_errors
+from pipeline.dense import DenseConfig, regress
+from pipeline.localize import cell_centres
+from pipeline.models import load_models
+from pipeline.pnp import refine_pose, solve_pnp
+from pipeline.refine import CELL, correspondences, interpolate, spread
+
+
+def plane_grid(depth: np.ndarray) -> np.ndarray:
+    """(60, 80, 3) camera-frame points of the cell centres of a 480x640 camera (fx 500) seeing
+    ``depth`` (60, 80) metres along each centre's ray."""
+    c = cell_centres(60, 80)
+    return np.stack([(c[..., 0] - 319.5) / 500 * depth, (c[..., 1] - 239.5) / 500 * depth, depth], -1)
+
+
+def test_spread_keeps_a_covering_subset_within_budget():
+    cells = np.zeros((60, 80), bool)
+    cells[10:50, 5:75] = True
+    kept = spread(cells, 500)
+    assert kept.sum() == 500 and not (kept & ~cells).any()
+    rows = np.flatnonzero(kept.any(axis=1))
+    assert rows.min() <= 11 and rows.max() >= 48                      # spans the mask, not its top rows
+    assert np.array_equal(kept, spread(cells, 500))                   # deterministic
+    assert np.array_equal(spread(cells, 10_000), cells)               # under budget: all of them
+
+
+def test_interpolation_is_exact_on_a_plane_and_refuses_an_edge():
+    xyz = plane_grid(np.full((60, 80), 2.0))
+    rng = np.random.default_rng(0)
+    px = rng.uniform([8, 8], [630, 470], (200, 2))
+    pts, ok = interpolate(xyz, np.eye(4), px)
+    assert ok.all()
+    truth = np.stack([(px[:, 0] - 319.5) / 500 * 2.0, (px[:, 1] - 239.5) / 500 * 2.0, np.full(200, 2.0)], -1)
+    np.testing.assert_allclose(pts, truth, atol=1e-9)
+    step = np.full((60, 80), 2.0)
+    step[:, 40:] = 3.0                                                 # a depth edge between columns 39 and 40
+    pts, ok = interpolate(plane_grid(step), np.eye(4), np.array([[CELL * 39.5 + 3.5, 200.0], [100.0, 200.0]]))
+    assert ok.tolist() == [False, True]
+    hole = xyz.copy()
+    hole[20, 20] = np.nan
+    _, ok = interpolate(hole, np.eye(4), np.array([[CELL * 20 + 1, CELL * 20 + 1]]))
+    assert not ok[0]
+
+
+def _true_centres(frame) -> np.ndarray:
+    """World points of the query's cell-centre pixels from its own depth (the four pixels around each
+    centre, where they agree); NaN elsewhere."""
+    c = cell_centres(60, 80)
+    k, d = frame.intrinsics, frame.depth_m
+    corners = []
+    for dy in (0, 1):
+        for dx in (0, 1):
+            u = np.floor(c[..., 0]).astype(int) + dx
+            v = np.floor(c[..., 1]).astype(int) + dy
+            z = np.where(d[v, u] > 0, d[v, u], np.nan)
+            corners.append(np.stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z], -1))
+    corners = np.stack(corners)
+    z = corners[..., 2]
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(z).all(0) & (z.max(0) < 1.05 * z.min(0))
+    pts = corners.mean(0) @ frame.pose[:3, :3].T + frame.pose[:3, 3]
+    return np.where(ok[..., None], pts, np.nan)
+
+
+@pytest.fixture(scope="module")
+def fine():
+    models = load_models(threads=1)
+    assert models.fine is not None, "fine.onnx must ship in model_export/artifacts"
+    return models.fine
+
+
+def test_fine_matcher_places_real_points_inside_their_cells(icl_frames, icl_views, fine):
+    """Given the true coordinate map of ICL frame 30, every retrieved frame's correspondence to a cell
+    centre is a third closer to the truth with the fine matcher than the matched cell's own point
+    (measured: median 1.27 vs 1.87 cm; frames 0-50, so some are 3 m of walk away)."""
+    query, views = icl_views
+    truth = _true_centres(icl_frames[30])
+    use = np.isfinite(truth[..., 0])
+    centres = cell_centres(60, 80)
+    errors = {}
+    for name, matcher in (("fine", fine), ("cell", None)):
+        pix, pts = correspondences(np.nan_to_num(truth), query.feats[-1], views, matcher, use, centres)
+        cell = ((pix[:, 1] - 3.5) / CELL).round().astype(int) * 80 + ((pix[:, 0] - 3.5) / CELL).round().astype(int)
+        errors[name] = np.linalg.norm(pts - truth.reshape(-1, 3)[cell], axis=1)
+        assert len(pts) > 3 * use.sum()                                # most cells, in most of the 5 frames
+    print({k: float(np.median(v)) for k, v in errors.items()})
+    assert np.median(errors["fine"]) < 0.8 * np.median(errors["cell"])
+
+
+def test_refined_pose_stays_on_the_truth(icl_frames, icl_views, fine):
+    """The map's RANSAC pose, refined on all frames' correspondences, stays within a centimetre of the
+    truth on exact data (where the map's pose is already that close)."""
+    query, views = icl_views
+    models = load_models(threads=1)
+    dense = regress(query, views, DenseConfig(learned=True), models.heads)
+    use = dense.support & (dense.confidence >= 0.3)
+    centres = cell_centres(60, 80)
+    pnp = solve_pnp(centres[use], dense.coords_world[use], query.intrinsics, 6.0)
+    assert pnp.ok
+    cells = np.zeros(use.shape, bool)
+    cells[use] = pnp.inliers
+    pix, pts = correspondences(dense.coords_world, query.feats[-1], views, fine, spread(cells, 1000), centres)
+    pose = refine_pose(pnp.pose_c2w, pix, pts, query.intrinsics, 6.0, "TRUNCATED")
+    t, r = pose_errors(pose, icl_frames[30].pose)
+    assert t < 0.01 and r < 0.5, (t, r)
+    # the refinement moves the pose (it is not a no-op) but not far
+    t_move, _ = pose_errors(pose, pnp.pose_c2w)
+    assert 0 < t_move < 0.01
