@@ -10,10 +10,11 @@ from tests.conftest import REPO
 
 
 def test_ablation_variants_say_what_they_change():
-    assert variants("dsm")[:3] == ["dsm", "dsm+sort=false", "dsm+covisible=false"]
+    assert variants("dsm")[:4] == ["dsm", "dsm+sort=false", "dsm+covisible=false", "dsm+refine=false"]
     assert describe("dsm", "dsm").startswith("baseline: sorted top-16, 5 co-visible frames")
     assert "appearance retrieval only" in describe("dsm+covisible=false", "dsm")
     assert describe("dsm+retrieve=3", "dsm") == "3 retrieved frames"
+    assert describe("dsm+refine=false", "dsm").startswith("PnP on the coordinate map only")
     assert describe("dsm+retrieve=5", "dsm") == "same configuration as the baseline"
 
 
