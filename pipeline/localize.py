@@ -169,7 +169,11 @@ def _retrieve_covisible(p: Prepared, store: SceneStore, conf: MethodConfig) -> N
     seen = {fid for fid, _ in hits}
     hits += [(fid, 0.0) for fid, _ in p.retrieved if fid not in seen][:conf.retrieve - len(hits)]
     p.retrieved = hits
-    p.views = store.load_views(p.scene_id, [fid for fid, _ in hits])
+    have = {v.frame_id: v for v in p.views}        # frames both sets share are not opened again
+    missing = [fid for fid, _ in hits if fid not in have]
+    if missing:
+        have.update((v.frame_id, v) for v in store.load_views(p.scene_id, missing))
+    p.views = [have[fid] for fid, _ in hits]
     p.extra["retrieval"] = "covisible"
 
 

@@ -11,7 +11,8 @@ intrinsics (585, unregistered depth; the RGB camera is 525), while in ICL-NUIM-s
 RGB camera's (depth registered). The file cannot tell which, so the caller must.
 
 Archives (:func:`extract_archive`) are untrusted: no absolute paths, no ``..``, no links or devices,
-and the member count and unpacked bytes are capped *while* extracting (zip/tar bombs).
+and the member count and unpacked bytes are capped *while* extracting (zip/tar bombs); a zip's declared
+member count and central-directory size are checked before it is parsed.
 """
 from __future__ import annotations
 
@@ -37,6 +38,10 @@ DEFAULT_MAX_MEMBERS = 20_000
 """Members per archive; 7-Scenes' 1000-frame sequence has 3001."""
 DEFAULT_MAX_TOTAL_BYTES = 8 << 30
 """Unpacked bytes per archive (8 GiB); a 1000-frame 640x480 sequence is about 120 MB."""
+CENTRAL_DIRECTORY_BYTES_PER_MEMBER = 1024
+"""A zip's central directory may hold this many bytes per allowed member (46-byte header + name +
+extra field; 7-Scenes' names are ~25 bytes): ``zipfile`` reads the whole directory into memory and
+builds an object per entry before the first member is looked at, so its size is checked first."""
 DEFAULT_MAX_DT = 0.02
 """TUM association tolerance in seconds (the TUM tools use 0.02 s)."""
 
@@ -427,8 +432,38 @@ class _Budget:
                 out.write(chunk)
 
 
+def _zip_directory(f) -> tuple[int, int]:
+    """(entries, central directory bytes) that a zip's end-of-central-directory record declares
+    (ZIP64 where the classic fields overflow); ``BadZipFile`` without one."""
+    f.seek(0, os.SEEK_END)
+    size = f.tell()
+    tail_len = min(size, 22 + 65535)          # the record, plus a comment of at most 64 KiB
+    f.seek(size - tail_len)
+    tail = f.read(tail_len)
+    at = tail.rfind(b"PK\x05\x06")
+    if at < 0 or len(tail) - at < 22:
+        raise zipfile.BadZipFile("no end of central directory record")
+    entries = int.from_bytes(tail[at + 10:at + 12], "little")
+    cd_size = int.from_bytes(tail[at + 12:at + 16], "little")
+    if (entries == 0xFFFF or cd_size == 0xFFFFFFFF) and at >= 20 and tail[at - 20:at - 16] == b"PK\x06\x07":
+        f.seek(int.from_bytes(tail[at - 12:at - 4], "little"))
+        rec = f.read(56)
+        if rec[:4] != b"PK\x06\x06" or len(rec) < 56:
+            raise zipfile.BadZipFile("corrupt ZIP64 end of central directory record")
+        entries = int.from_bytes(rec[32:40], "little")
+        cd_size = int.from_bytes(rec[40:48], "little")
+    f.seek(0)
+    return entries, cd_size
+
+
 def _extract_zip(f, dest: Path, max_members: int, max_total_bytes: int) -> None:
     budget = _Budget(max_members, max_total_bytes)
+    entries, cd_size = _zip_directory(f)
+    if entries > max_members:
+        raise InputError("archive", f"more than {max_members} members ({entries} declared)")
+    if cd_size > CENTRAL_DIRECTORY_BYTES_PER_MEMBER * max_members:
+        raise InputError("archive", f"central directory of {cd_size} bytes is larger than "
+                                    f"{CENTRAL_DIRECTORY_BYTES_PER_MEMBER * max_members} for {max_members} members")
     with zipfile.ZipFile(f) as zf:
         for info in zf.infolist():
             budget.member()

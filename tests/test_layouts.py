@@ -312,3 +312,45 @@ def test_archive_needs_empty_destination(tmp_path):
     (tmp_path / "x").write_text("already here")
     with pytest.raises(ValueError):
         extract_archive(zip_bytes([("a", b"1")]), tmp_path)
+
+
+def _patch_eocd(data: bytes, entries: int | None = None, cd_size: int | None = None) -> bytes:
+    at = data.rfind(b"PK\x05\x06")
+    out = bytearray(data)
+    if entries is not None:
+        out[at + 8:at + 12] = entries.to_bytes(2, "little") * 2      # entries on this disk, and in all
+    if cd_size is not None:
+        out[at + 12:at + 16] = cd_size.to_bytes(4, "little")
+    return bytes(out)
+
+
+def _as_zip64(data: bytes, entries: int) -> bytes:
+    """``data`` with a ZIP64 end record (declaring ``entries``) and locator in front of its end record,
+    whose classic fields then say 0xFFFF / 0xFFFFFFFF as a ZIP64 writer's do."""
+    at = data.rfind(b"PK\x05\x06")
+    cd_size = int.from_bytes(data[at + 12:at + 16], "little")
+    cd_offset = int.from_bytes(data[at + 16:at + 20], "little")
+    le = lambda v, n: v.to_bytes(n, "little")
+    rec = (b"PK\x06\x06" + le(44, 8) + le(45, 2) + le(45, 2) + le(0, 4) + le(0, 4) + le(entries, 8)
+           + le(entries, 8) + le(cd_size, 8) + le(cd_offset, 8))
+    locator = b"PK\x06\x07" + le(0, 4) + le(at, 8) + le(1, 4)
+    eocd = b"PK\x05\x06" + le(0, 2) + le(0, 2) + le(0xFFFF, 2) + le(0xFFFF, 2) + le(0xFFFFFFFF, 4) \
+        + le(0xFFFFFFFF, 4) + le(0, 2)
+    return data[:at] + rec + locator + eocd
+
+
+def test_zip_directory_is_bounded_before_it_is_parsed(tmp_path):
+    """zipfile would read a declared central directory whole and build an object per entry: the
+    declared sizes are refused first, from the end record alone."""
+    data = zip_bytes([(f"f{i}.txt", b"x") for i in range(3)])
+    expect_archive_error(extract_archive, _patch_eocd(data, entries=60_000), tmp_path / "a",
+                         match="more than 20000 members")
+    expect_archive_error(extract_archive, _patch_eocd(data, cd_size=3_000_000_000), tmp_path / "b",
+                         match="central directory")
+    expect_archive_error(extract_archive, _patch_eocd(data, cd_size=1_000_000), tmp_path / "c", max_members=100,
+                         match="central directory of 1000000 bytes")
+    # ZIP64: the classic fields say "see the ZIP64 record", whose count is the one that counts
+    assert extract_archive(_as_zip64(data, 3), tmp_path / "d") == tmp_path / "d"     # zipfile agrees
+    assert sorted(p.name for p in (tmp_path / "d").iterdir()) == ["f0.txt", "f1.txt", "f2.txt"]
+    expect_archive_error(extract_archive, _as_zip64(data, 60_000), tmp_path / "z", match="60000 declared")
+    expect_archive_error(extract_archive, data[:-22], tmp_path / "e", match="corrupt")
