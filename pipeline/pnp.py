@@ -1,4 +1,4 @@
-"""PnP + RANSAC on the finest coordinate map -> camera pose.
+"""PnP + RANSAC on the finest coordinate map -> camera pose, and its refinement on other correspondences.
 
 Two solvers behind one function: OpenCV's USAC (MAGSAC++ scoring, local optimisation) and poselib's
 LO-RANSAC with a final bundle adjustment. ``benchmark`` measures both; the default is whichever was
@@ -23,6 +23,11 @@ class PnPResult:
     reason: str = ""
 
 
+def _camera(k: Intrinsics) -> dict:
+    """poselib's camera for the backbone resolution (pixel centres as OpenCV's)."""
+    return {"model": "PINHOLE", "width": INPUT_HW[1], "height": INPUT_HW[0], "params": [k.fx, k.fy, k.cx, k.cy]}
+
+
 def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px: float = 6.0,
               solver: str = "poselib", max_iterations: int = 2000, min_inliers: int = 12,
               seed: int = 0) -> PnPResult:
@@ -36,10 +41,8 @@ def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px:
     if solver == "poselib":
         import poselib
 
-        camera = {"model": "PINHOLE", "width": INPUT_HW[1], "height": INPUT_HW[0],
-                  "params": [k.fx, k.fy, k.cx, k.cy]}
         pose, info = poselib.estimate_absolute_pose(
-            pts2d, pts3d, camera,
+            pts2d, pts3d, _camera(k),
             {"max_reproj_error": threshold_px, "max_iterations": max_iterations, "seed": seed}, {})
         inliers = np.asarray(info["inliers"], bool)
         w2c = np.eye(4)
@@ -75,10 +78,9 @@ def refine_pose(pose_c2w: np.ndarray, pts2d: np.ndarray, pts3d: np.ndarray, k: I
     w2c = invert_pose(pose_c2w)
     init = poselib.CameraPose()
     init.R, init.t = w2c[:3, :3], w2c[:3, 3]
-    camera = {"model": "PINHOLE", "width": INPUT_HW[1], "height": INPUT_HW[0], "params": [k.fx, k.fy, k.cx, k.cy]}
     scale = threshold_px / 2 if loss == "CAUCHY" else threshold_px
     pose, _info = poselib.refine_absolute_pose(np.ascontiguousarray(pts2d, np.float64),
-                                               np.ascontiguousarray(pts3d, np.float64), init, camera,
+                                               np.ascontiguousarray(pts3d, np.float64), init, _camera(k),
                                                {"loss_type": loss, "loss_scale": scale})
     out = np.eye(4)
     out[:3, :4] = pose.Rt

@@ -10,7 +10,8 @@ Why a stage between the map and PnP:
   to several frames does.
 * **Below the 8-pixel cell.** XFeat*'s fine matcher (pretrained MLP of the backbone's wheel,
   Apache-2.0, ``model_export/backbone.py: XFeatFine``) says where inside the matched scene cell the
-  query cell's centre lies: median 1.6 px from the truth on ICL against 3.2 px for the cell's centre.
+  query cell's centre lies: given the true query coordinates, its points are a median 1.27 cm from
+  the truth on ICL against 1.87 cm for the matched cell's own point (``tests/test_refine.py``).
   The 3D point there is interpolated bilinearly in the frame's coordinate grid; where the four cells
   around it disagree in depth (an edge, where interpolation would invent geometry) the
   correspondence is dropped.
@@ -28,9 +29,9 @@ from .features import STRIDES
 
 CELL = STRIDES[-1]          # pixels per finest cell
 DEPTH_SPREAD = 1.1          # max / min depth of the four cells a point is interpolated from
-# The matcher was trained with bins = the integer pixel of the point inside the cell (0..7 from the
-# cell's top-left pixel); its softmax expectation lands half a pixel short of the truth in both axes
-# on ICL (median -0.63, -0.44 px), a tuning scene.
+# The matcher was trained with bin = the integer pixel of the point inside the cell (0..7 from the
+# cell's top-left pixel), so the point's centre is half a pixel further: with +0.5 the check of
+# tests/test_refine.py (ICL, a tuning scene) gives a median 1.27 cm, with 0 or +1.0 px 1.33 / 1.29 cm.
 OFFSET_BIAS = 0.5
 
 
