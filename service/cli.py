@@ -4,7 +4,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 
@@ -25,8 +27,15 @@ def serve(args) -> None:
         # worker processes build their own app from the environment: hand the overrides down that way
         for key, value in overrides.items():
             os.environ[f"DSMLOC_{key.upper()}"] = str(value).lower() if isinstance(value, bool) else str(value)
-        uvicorn.run("service.app:create_app", factory=True, host=settings.host, port=settings.port,
-                    workers=settings.workers, log_level=settings.log_level, timeout_graceful_shutdown=30)
+        # the workers (fresh interpreters) write their metrics here, so that any one of them can
+        # answer /metrics for all; a fresh folder per start, or counts would carry over between runs
+        metrics_dir = tempfile.mkdtemp(prefix="dsmloc-metrics-")
+        os.environ["PROMETHEUS_MULTIPROC_DIR"] = metrics_dir
+        try:
+            uvicorn.run("service.app:create_app", factory=True, host=settings.host, port=settings.port,
+                        workers=settings.workers, log_level=settings.log_level, timeout_graceful_shutdown=30)
+        finally:
+            shutil.rmtree(metrics_dir, ignore_errors=True)
     else:
         uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
                     log_level=settings.log_level, timeout_graceful_shutdown=30)

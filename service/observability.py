@@ -7,16 +7,21 @@ Metrics (``GET /metrics``, Prometheus text format):
 * ``dsmloc_stage_seconds{stage}`` — backbone, retrieval, correlation, heads, matching, pnp, total;
 * ``dsmloc_localize_total{method, outcome}`` with outcome ``localized`` or the failure reason class;
 * ``dsmloc_scenes`` / ``dsmloc_frames`` — what the store holds, read at scrape time.
+
+With several worker processes (``dsmloc serve --workers N``) every worker writes its samples to the
+folder named by ``PROMETHEUS_MULTIPROC_DIR`` (the CLI makes a fresh one per start) and a scrape,
+whichever worker answers it, sums them all: one scrape target, as with one process.
 """
 from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import time
 import uuid
 
-from prometheus_client import CollectorRegistry, Counter, Histogram
+from prometheus_client import CollectorRegistry, Counter, Histogram, multiprocess
 from prometheus_client.core import GaugeMetricFamily
 from starlette.types import ASGIApp, Receive, Scope, Send
 
@@ -34,7 +39,12 @@ class Metrics:
                                 buckets=_BUCKETS, registry=self.registry)
         self.outcomes = Counter("dsmloc_localize", "localize results", ["method", "outcome"],
                                 registry=self.registry)
-        self.registry.register(_StoreCollector(store))
+        if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+            self.exposition = CollectorRegistry()            # what /metrics serves: every worker's samples
+            multiprocess.MultiProcessCollector(self.exposition)
+        else:
+            self.exposition = self.registry
+        self.exposition.register(_StoreCollector(store))
 
     def observe_localize(self, method: str, localized: bool, reason: str, timings_ms: dict) -> None:
         for stage, ms in timings_ms.items():

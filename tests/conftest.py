@@ -161,6 +161,17 @@ class Api:
             time.sleep(0.2)
 
 
+def metric_sample(text: str, name: str, default: float | None = None) -> float:
+    """The value of one sample of a Prometheus text exposition, e.g. ``'x_total{a="1",b="2"}'``
+    (labels in the order the exposition writes them); ``default`` when absent, else an error."""
+    for line in text.splitlines():
+        if line.startswith(name + " "):
+            return float(line.split()[-1])
+    if default is not None:
+        return default
+    raise AssertionError(f"no sample {name} in:\n{text[:2000]}")
+
+
 def make_client(data_dir: Path, **overrides):
     """``TestClient(create_app(Settings(...)))``, not yet entered (use it as a context manager)."""
     from fastapi.testclient import TestClient

@@ -14,7 +14,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from conftest import ICL_MAP, ICL_QUERIES, TUM_DIR, tum_archive
+from conftest import ICL_MAP, ICL_QUERIES, TUM_DIR, metric_sample, tum_archive
 
 MAX_CENTRE_M = 0.05
 MAX_ROT_DEG = 2.0
@@ -270,3 +270,15 @@ def test_import_7scenes_zip_with_intrinsics_field(fresh, icl):
     assert job["status"] == "failed" and job["registered"] == 0
     assert any("intrinsics" in e["error"] for e in job["errors"]), job
     assert fresh.frames(sid) == 3
+
+
+def test_metrics_count_localize_calls_and_their_stages(api, icl):
+    key = 'dsmloc_localize_total{method="dsm",outcome="localized"}'
+    before = metric_sample(api.c.get("/metrics").text, key, default=0.0)
+    r = api.localize(api.icl_scene, icl.image(45), icl.K, method="dsm")
+    assert r.status_code == 200 and r.json()["localized"], r.text
+    text = api.c.get("/metrics").text
+    assert metric_sample(text, key) == before + 1
+    assert metric_sample(text, 'dsmloc_stage_seconds_count{stage="refine"}') >= 1
+    assert metric_sample(text, "dsmloc_scenes") >= 1
+    assert metric_sample(text, 'dsmloc_http_requests_total{method="POST",route="/v1/scenes/{scene_id}/localize",status="200"}') >= 1

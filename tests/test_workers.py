@@ -6,7 +6,7 @@ import httpx
 import numpy as np
 import pytest
 
-from conftest import Api, IclData
+from conftest import Api, IclData, metric_sample
 
 
 @pytest.mark.slow
@@ -45,3 +45,8 @@ def test_two_workers_register_and_localize_at_once(tmp_path, server_factory, sha
         assert counts == {12}
         r = api.localize(sid, icl.image(138), icl.K, "top1")   # a frame near one registered meanwhile
         assert r.status_code == 200 and r.json()["localized"], json.dumps(r.json())[:300]
+        # /metrics, whichever worker answers, counts the requests of both
+        seen = {metric_sample(c.get("/metrics").text, 'dsmloc_localize_total{method="top1",outcome="localized"}')
+                for _ in range(6)}
+        assert seen == {8.0}, seen
+

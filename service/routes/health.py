@@ -24,4 +24,4 @@ def readyz(rt: Runtime = Depends(runtime)):
 
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response)
 def metrics(rt: Runtime = Depends(runtime)):
-    return Response(generate_latest(rt.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+    return Response(generate_latest(rt.metrics.exposition), media_type=CONTENT_TYPE_LATEST)
