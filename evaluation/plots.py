@@ -286,15 +286,20 @@ def plot_coordinate_map(result: dict, path: Path | str, query: str | None = None
     return path
 
 
-def plot_trajectories(result: dict, path: Path | str) -> Path:
+def plot_trajectories(result: dict, path: Path | str, methods: Sequence[str] | None = None) -> Path:
     """Top view (the two horizontal axes of largest spread) of the estimated camera centres of each
-    method against the truth, queries in order, as in the DSM paper's trajectory figure."""
+    method (default: all of the run's) against the truth, queries in order, as in the DSM paper's
+    trajectory figure. Needs only what ``--json`` keeps."""
     from matplotlib.figure import Figure
 
     queries = result["queries"]
     truth = np.array([q["methods"][next(iter(q["methods"]))]["true_position"] for q in queries])
     axes = np.argsort(-truth.std(axis=0))[:2]
-    methods = list(queries[0]["methods"]) if queries else []
+    available = list(queries[0]["methods"]) if queries else []
+    methods = available if methods is None else list(methods)
+    unknown = [m for m in methods if m not in available]
+    if unknown:
+        raise ValueError(f"the result has no method {unknown[0]!r}; it has {', '.join(available)}")
     fig = Figure(figsize=(6.5 * len(methods), 6), dpi=110)
     for i, m in enumerate(methods):
         ax = fig.add_subplot(1, len(methods), i + 1)
@@ -326,3 +331,31 @@ def make_plots(result: dict, out_dir: Path | str, query: str | None = None) -> l
     if any("@video" in m for m in result.get("summary", {})):
         written.append(plot_trajectories(result, out / "trajectories.png"))
     return written
+
+
+def main(argv=None) -> int:
+    """``python -m evaluation.plots RESULT.json --methods dsm,sparse,dsm@video --out trajectories.png``:
+    the trajectory figure of some of a saved run's methods (the other figures need the run's arrays,
+    which only ``dsmloc bench --plots`` has)."""
+    import argparse
+    import json
+    import sys
+
+    p = argparse.ArgumentParser(description=main.__doc__)
+    p.add_argument("result", type=Path, help="a dsmloc bench --json file")
+    p.add_argument("--methods", help="comma-separated methods of that run (default: all)")
+    p.add_argument("--out", type=Path, required=True, help="PNG to write")
+    args = p.parse_args(argv)
+    try:
+        require_matplotlib()
+        result = json.loads(args.result.read_text())
+        methods = [m for m in args.methods.split(",") if m] if args.methods else None
+        print(f"wrote {plot_trajectories(result, args.out, methods)}")
+    except (OSError, ValueError, KeyError, PlotsUnavailable) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -67,10 +67,11 @@ def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px:
 
 
 def refine_pose(pose_c2w: np.ndarray, pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics,
-                threshold_px: float, loss: str = "CAUCHY") -> np.ndarray:
+                threshold_px: float, loss: str = "TRUNCATED") -> np.ndarray:
     """Non-linear refinement of a RANSAC pose on another set of correspondences, robust to the outliers
-    among them (poselib's bundle adjustment; Cauchy loss at half the threshold, as poselib's own final
-    refit). Returns camera-to-world; the input pose when there is too little to refine on."""
+    among them (poselib's bundle adjustment): ``TRUNCATED`` = MSAC at the threshold, or ``CAUCHY`` at
+    half of it, as poselib's own final refit. Returns camera-to-world; the input pose when there is
+    too little to refine on or the solver returns no finite pose."""
     if len(pts2d) < 6:
         return pose_c2w
     import poselib

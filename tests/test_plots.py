@@ -80,3 +80,20 @@ def test_missing_matplotlib_is_a_clear_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ImportError
     with pytest.raises(PlotsUnavailable, match=r"pip install .dsmloc\[plots\]."):
         require_matplotlib()
+
+
+def test_trajectories_of_chosen_methods_from_a_saved_result(tmp_path):
+    pytest.importorskip("matplotlib")
+    from evaluation.plots import main
+
+    result = json_ready(_fabricated_result())
+    for q in result["queries"]:
+        for m, rec in q["methods"].items():
+            rec["true_position"] = [0.1 * int(q["name"][-2:]), 0.0, 1.0]
+            rec["position"] = [rec["true_position"][0] + 0.01, 0.01, 1.0] if rec["localized"] else None
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(result))
+    assert main([str(path), "--methods", "top1,sparse", "--out", str(tmp_path / "t.png")]) == 0
+    assert (tmp_path / "t.png").read_bytes()[:8] == PNG_SIGNATURE
+    assert main([str(path), "--methods", "dsm@video", "--out", str(tmp_path / "u.png")]) == 2  # not in the run
+    assert not (tmp_path / "u.png").exists()
