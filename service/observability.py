@@ -4,7 +4,8 @@ Metrics (``GET /metrics``, Prometheus text format):
 * ``dsmloc_http_requests_total{route, method, status}`` and ``dsmloc_http_request_seconds{route, method}``
   — per endpoint, labelled by the route *template* (``/v1/scenes/{scene_id}/localize``) so ids don't
   explode cardinality;
-* ``dsmloc_stage_seconds{stage}`` — backbone, retrieval, correlation, heads, matching, pnp, total;
+* ``dsmloc_stage_seconds{stage}`` — backbone, retrieval, covisible_retrieval, correlation, heads,
+  matching, pnp, refine, total;
 * ``dsmloc_localize_total{method, outcome}`` with outcome ``localized`` or the failure reason class;
 * ``dsmloc_scenes`` / ``dsmloc_frames`` — what the store holds, read at scrape time.
 
