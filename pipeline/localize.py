@@ -20,7 +20,7 @@ from .dense import DenseConfig, DenseResult, regress
 from .errors import ConflictError
 from .features import INPUT_HW
 from .models import Models
-from .pnp import refine_pose, solve_pnp
+from .pnp import refine_pose, reprojection_errors, solve_pnp
 from .sequences import SequenceState, Sequences
 
 
@@ -40,8 +40,12 @@ class MethodConfig:
     refine: bool = True             # PnP on per-frame, sub-cell correspondences (pipeline/refine.py)
     refine_window: int = 3          # ... matched in a d x d window around the map's projection
     refine_cells: int = 1000        # ... for at most this many of the RANSAC inlier cells
-    refine_threshold_px: float = 6.0
-    refine_loss: str = "TRUNCATED"  # MSAC at the PnP threshold: on TUM 86 % within 2 cm / 2° vs 69 % with Cauchy
+    refine_loss: str = "TRUNCATED"  # MSAC: on TUM 86 % within 2 cm / 2° vs 69 % with Cauchy
+    # ... at this many times the median reprojection error of the map's RANSAC inliers, between
+    # refine_min_px and pnp_threshold_px: the data's own noise (1.5-1.8 px on exact data, 3.2 px on
+    # TUM), so exact data gets the tight threshold it prefers and a real camera the loose one
+    refine_residual_scale: float = 2.5
+    refine_min_px: float = 3.0
 
 
 METHODS: dict[str, MethodConfig] = {
@@ -205,7 +209,9 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
         cells = refine.spread(cells, conf.refine_cells)
         pix2, pts2 = refine.correspondences(dense.coords_world, p.pyr.feats[-1], p.views, models.fine, cells,
                                             cell_centres(h, w), conf.refine_window)
-        pnp.pose_c2w = refine_pose(pnp.pose_c2w, pix2, pts2, p.pyr.intrinsics, conf.refine_threshold_px, conf.refine_loss)
+        noise = np.median(reprojection_errors(pnp.pose_c2w, pix[pnp.inliers], pts[pnp.inliers], p.pyr.intrinsics))
+        threshold = float(np.clip(conf.refine_residual_scale * noise, conf.refine_min_px, conf.pnp_threshold_px))
+        pnp.pose_c2w = refine_pose(pnp.pose_c2w, pix2, pts2, p.pyr.intrinsics, threshold, conf.refine_loss)
         timings["refine"] = 1e3 * (time.perf_counter() - t4)
     timings["total"] = 1e3 * (time.perf_counter() - p.t0)
     n_in = int(pnp.inliers.sum())

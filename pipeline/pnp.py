@@ -66,6 +66,16 @@ def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px:
     return PnPResult(True, invert_pose(w2c), inliers)
 
 
+def reprojection_errors(pose_c2w: np.ndarray, pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics) -> np.ndarray:
+    """Pixel distance between each 2D point and its world point projected with the pose (inf behind
+    the camera)."""
+    w2c = invert_pose(pose_c2w)
+    c = np.asarray(pts3d, np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
+    z = np.where(c[:, 2] > 1e-9, c[:, 2], np.nan)
+    uv = np.stack([k.fx * c[:, 0] / z + k.cx, k.fy * c[:, 1] / z + k.cy], axis=1)
+    return np.nan_to_num(np.linalg.norm(uv - np.asarray(pts2d, np.float64), axis=1), nan=np.inf)
+
+
 def refine_pose(pose_c2w: np.ndarray, pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics,
                 threshold_px: float, loss: str = "TRUNCATED") -> np.ndarray:
     """Non-linear refinement of a RANSAC pose on another set of correspondences, robust to the outliers

@@ -111,3 +111,15 @@ def test_refined_pose_stays_on_the_truth(icl_frames, icl_views, fine):
     # the refinement moves the pose (it is not a no-op) but not far
     t_move, _ = pose_errors(pose, pnp.pose_c2w)
     assert 0 < t_move < 0.01
+
+
+def test_reprojection_errors_measure_pixels_and_refuse_points_behind():
+    from pipeline.camera import Intrinsics
+    from pipeline.pnp import reprojection_errors
+
+    k = Intrinsics(500.0, 500.0, 319.5, 239.5)
+    pose = np.eye(4)
+    pose[:3, 3] = [0.1, 0.0, 0.0]                                      # camera 10 cm along x
+    pts3d = np.array([[0.1, 0.0, 2.0], [0.3, 0.2, 4.0], [0.1, 0.0, -1.0]])
+    pix = np.array([[319.5, 239.5], [319.5 + 25.0 + 3.0, 239.5 + 25.0 - 4.0], [319.5, 239.5]])
+    np.testing.assert_allclose(reprojection_errors(pose, pix, pts3d, k), [0.0, 5.0, np.inf])
