@@ -204,19 +204,27 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     timings["pnp"] = 1e3 * (time.perf_counter() - t3)
     if dense is not None and conf.refine and pnp.ok:
         t4 = time.perf_counter()
-        cells = np.zeros(use.shape, bool)
-        cells[use] = pnp.inliers
-        cells = refine.spread(cells, conf.refine_cells)
-        pix2, pts2 = refine.correspondences(dense.coords_world, p.pyr.feats[-1], p.views, models.fine, cells,
-                                            cell_centres(h, w), conf.refine_window)
-        noise = np.median(reprojection_errors(pnp.pose_c2w, pix[pnp.inliers], pts[pnp.inliers], p.pyr.intrinsics))
-        threshold = float(np.clip(conf.refine_residual_scale * noise, conf.refine_min_px, conf.pnp_threshold_px))
-        pnp.pose_c2w = refine_pose(pnp.pose_c2w, pix2, pts2, p.pyr.intrinsics, threshold, conf.refine_loss)
+        pnp.pose_c2w = _refined_pose(p, conf, models, dense, use, pix, pts, pnp)
         timings["refine"] = 1e3 * (time.perf_counter() - t4)
     timings["total"] = 1e3 * (time.perf_counter() - p.t0)
     n_in = int(pnp.inliers.sum())
     return LocalizeResult(pnp.ok, pnp.pose_c2w, n_in, n_in / max(len(pix), 1), p.retrieved, timings,
                           pnp.reason, dense, p.scene_id, method, dict(p.extra))
+
+
+def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseResult, use: np.ndarray,
+                  pix: np.ndarray, pts: np.ndarray, pnp) -> np.ndarray:
+    """The map's RANSAC pose refined on every retrieved frame's sub-cell correspondences of (up to
+    ``conf.refine_cells``) inlier cells, with a loss threshold scaled to the map's own residuals."""
+    cells = np.zeros(use.shape, bool)
+    cells[use] = pnp.inliers
+    h, w = use.shape
+    pix2, pts2 = refine.correspondences(dense.coords_world, p.pyr.feats[-1], p.views, models.fine,
+                                        refine.spread(cells, conf.refine_cells), cell_centres(h, w),
+                                        conf.refine_window)
+    noise = np.median(reprojection_errors(pnp.pose_c2w, pix[pnp.inliers], pts[pnp.inliers], p.pyr.intrinsics))
+    threshold = float(np.clip(conf.refine_residual_scale * noise, conf.refine_min_px, conf.pnp_threshold_px))
+    return refine_pose(pnp.pose_c2w, pix2, pts2, p.pyr.intrinsics, threshold, conf.refine_loss)
 
 
 def localize(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
