@@ -272,7 +272,9 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
            "position": pose[:3, 3].tolist() if pose is not None else None,       # estimated camera centre, m
            "true_position": np.asarray(true_pose)[:3, 3].tolist(),
            "temporal": res.extra.get("temporal") if res is not None else None,
-           "retrieval": res.extra.get("retrieval", "appearance") if res is not None else None}
+           "retrieval": res.extra.get("retrieval", "appearance") if res is not None else None,
+           # median reprojection error of the map's RANSAC inliers, which sets the refinement's threshold
+           "refine_noise_px": res.extra.get("refine_noise_px") if res is not None else None}
     for thr in COORD_THRESHOLDS_M:
         rec[coord_key(thr)] = share_within(cerr, thr)
     return rec

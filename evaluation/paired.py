@@ -15,7 +15,8 @@ import sys
 from math import comb
 from pathlib import Path
 
-THRESHOLDS = ((0.05, 5.0), (0.02, 2.0), (0.10, 10.0))     # (metres, degrees), as the benchmark reports
+from .metrics import POSE_THRESHOLDS
+
 
 
 def sign_test(k: int, n: int) -> float:
@@ -30,7 +31,7 @@ def within(rec: dict, t_m: float, r_deg: float) -> bool:
     return bool(rec["localized"]) and rec["t_m"] is not None and rec["t_m"] < t_m and rec["r_deg"] < r_deg
 
 
-def paired(result: dict, a: str, b: str, thresholds=THRESHOLDS) -> list[dict]:
+def paired(result: dict, a: str, b: str, thresholds=POSE_THRESHOLDS) -> list[dict]:
     """Per threshold: queries only ``a`` gets, only ``b`` gets, and the sign test's p-value; from a
     ``dsmloc bench --json`` result."""
     rows = []

@@ -18,7 +18,10 @@ here and only when drawing (Agg canvas, no pyplot state); without it :class:`Plo
 """
 from __future__ import annotations
 
+import argparse
+import json
 import math
+import sys
 import textwrap
 from collections.abc import Sequence
 from pathlib import Path
@@ -337,10 +340,6 @@ def main(argv=None) -> int:
     """``python -m evaluation.plots RESULT.json --methods dsm,sparse,dsm@video --out trajectories.png``:
     the trajectory figure of some of a saved run's methods (the other figures need the run's arrays,
     which only ``dsmloc bench --plots`` has)."""
-    import argparse
-    import json
-    import sys
-
     p = argparse.ArgumentParser(description=main.__doc__)
     p.add_argument("result", type=Path, help="a dsmloc bench --json file")
     p.add_argument("--methods", help="comma-separated methods of that run (default: all)")

@@ -193,6 +193,21 @@ def coarse_volume(query: np.ndarray, views: list[SceneView], world_to_ref: np.nd
     return CostVolume(corr_k, coords, valid, norm, 0)
 
 
+def window_cells(pts_world: np.ndarray, view: SceneView, level: int, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``window`` x ``window`` cells of ``view`` at ``level`` around the rounded projection of each
+    world point (P, 3): (P, window^2) flat cell indices into that level's grid (0 where outside) and
+    whether each is inside the image (and the point in front of the camera)."""
+    hs, ws = view.xyz[level].shape[:2]
+    r = window // 2
+    dy, dx = (a.reshape(-1) for a in np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij"))
+    u, v, front = _project_elementwise(pts_world, invert_pose(view.pose), level_intrinsics(view.intrinsics, level))
+    cu = np.clip(np.nan_to_num(np.rint(u), nan=-10 * ws), -10 * ws, 10 * ws).astype(np.int64)
+    cv = np.clip(np.nan_to_num(np.rint(v), nan=-10 * hs), -10 * hs, 10 * hs).astype(np.int64)
+    iy, ix = cv[:, None] + dy, cu[:, None] + dx
+    inside = (iy >= 0) & (iy < hs) & (ix >= 0) & (ix < ws) & front[:, None]
+    return np.where(inside, iy * ws + ix, 0), inside
+
+
 def upsample(prev: np.ndarray) -> np.ndarray:
     """Nearest 2x upsampling of an (h, w, ...) map."""
     return prev.repeat(2, axis=0).repeat(2, axis=1)
@@ -206,20 +221,12 @@ def fine_volume(query: np.ndarray, views: list[SceneView], world_to_ref: np.ndar
     h, w, c = query.shape
     ph, pw = prev_ref.shape[:2]
     assert (2 * ph, 2 * pw) == (h, w), "prev estimate must be the level above"
-    r = window // 2
-    dy, dx = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
-    dy, dx = dy.reshape(-1), dx.reshape(-1)
     prev_world = np.stack(_transform_elementwise(prev_ref.reshape(-1, 3), invert_pose(world_to_ref)), -1)
     flat_idx, ok_all = [], []
     hs, ws = views[0].xyz[level].shape[:2]
     for n, v in enumerate(views):
-        u, v_, front = _project_elementwise(prev_world, invert_pose(v.pose), level_intrinsics(v.intrinsics, level))
-        cu, cv = np.rint(u), np.rint(v_)
-        cu = np.clip(np.nan_to_num(cu, nan=-10 * ws), -10 * ws, 10 * ws).astype(np.int64)
-        cv = np.clip(np.nan_to_num(cv, nan=-10 * hs), -10 * hs, 10 * hs).astype(np.int64)
-        iy, ix = cv[:, None] + dy, cu[:, None] + dx                    # (P', d^2)
-        inside = (iy >= 0) & (iy < hs) & (ix >= 0) & (ix < ws) & front[:, None]
-        flat_idx.append(n * hs * ws + np.where(inside, iy * ws + ix, 0))
+        idx, inside = window_cells(prev_world, v, level, window)
+        flat_idx.append(n * hs * ws + idx)
         ok_all.append(inside)
     flat_idx = np.concatenate(flat_idx, axis=1)                        # (P', N d^2)
     inside = np.concatenate(ok_all, axis=1)

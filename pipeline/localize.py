@@ -42,7 +42,7 @@ class MethodConfig:
     refine_cells: int = 1000        # ... for at most this many of the RANSAC inlier cells
     refine_loss: str = "TRUNCATED"  # MSAC: on TUM 86 % within 2 cm / 2° vs 69 % with Cauchy
     # ... at this many times the median reprojection error of the map's RANSAC inliers, between
-    # refine_min_px and pnp_threshold_px: the data's own noise (1.5-1.8 px on exact data, 3.2 px on
+    # refine_min_px and pnp_threshold_px: the data's own noise (1.2-1.6 px on exact data, 3.1 px on
     # TUM), so exact data gets the tight threshold it prefers and a real camera the loose one
     refine_residual_scale: float = 2.5
     refine_min_px: float = 3.0
@@ -202,20 +202,22 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     t3 = time.perf_counter()
     pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver, min_inliers=conf.min_inliers)
     timings["pnp"] = 1e3 * (time.perf_counter() - t3)
+    extra = dict(p.extra)
     if dense is not None and conf.refine and pnp.ok:
         t4 = time.perf_counter()
-        pnp.pose_c2w = _refined_pose(p, conf, models, dense, use, pix, pts, pnp)
+        pnp.pose_c2w, extra["refine_noise_px"] = _refined_pose(p, conf, models, dense, use, pix, pts, pnp)
         timings["refine"] = 1e3 * (time.perf_counter() - t4)
     timings["total"] = 1e3 * (time.perf_counter() - p.t0)
     n_in = int(pnp.inliers.sum())
     return LocalizeResult(pnp.ok, pnp.pose_c2w, n_in, n_in / max(len(pix), 1), p.retrieved, timings,
-                          pnp.reason, dense, p.scene_id, method, dict(p.extra))
+                          pnp.reason, dense, p.scene_id, method, extra)
 
 
 def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseResult, use: np.ndarray,
-                  pix: np.ndarray, pts: np.ndarray, pnp) -> np.ndarray:
+                  pix: np.ndarray, pts: np.ndarray, pnp) -> tuple[np.ndarray, float]:
     """The map's RANSAC pose refined on every retrieved frame's sub-cell correspondences of (up to
-    ``conf.refine_cells``) inlier cells, with a loss threshold scaled to the map's own residuals."""
+    ``conf.refine_cells``) inlier cells, with a loss threshold scaled to the map's own residuals; and
+    that median residual (px), which the benchmark records per query."""
     cells = np.zeros(use.shape, bool)
     cells[use] = pnp.inliers
     h, w = use.shape
@@ -224,7 +226,7 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
                                         conf.refine_window)
     noise = np.median(reprojection_errors(pnp.pose_c2w, pix[pnp.inliers], pts[pnp.inliers], p.pyr.intrinsics))
     threshold = float(np.clip(conf.refine_residual_scale * noise, conf.refine_min_px, conf.pnp_threshold_px))
-    return refine_pose(pnp.pose_c2w, pix2, pts2, p.pyr.intrinsics, threshold, conf.refine_loss)
+    return refine_pose(pnp.pose_c2w, pix2, pts2, p.pyr.intrinsics, threshold, conf.refine_loss), float(noise)
 
 
 def localize(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,

@@ -24,14 +24,15 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import invert_pose
-from .correlation import SceneView, _project_elementwise, level_intrinsics
+from .correlation import SceneView, window_cells
 from .features import STRIDES
 
 CELL = STRIDES[-1]          # pixels per finest cell
 DEPTH_SPREAD = 1.1          # max / min depth of the four cells a point is interpolated from
 # The matcher was trained with bin = the integer pixel of the point inside the cell (0..7 from the
 # cell's top-left pixel), so the point's centre is half a pixel further: with +0.5 the check of
-# tests/test_refine.py (ICL, a tuning scene) gives a median 1.27 cm, with 0 or +1.0 px 1.33 / 1.29 cm.
+# tests/test_refine.py (ICL, a tuning scene; `pytest tests/test_refine.py -k places -s` prints it)
+# gives a median 1.27 cm, and 1.33 / 1.29 cm with this constant set to 0 / 1.0.
 OFFSET_BIAS = 0.5
 
 
@@ -93,20 +94,13 @@ def correspondences(coords_world: np.ndarray, query: np.ndarray, views: list[Sce
     x = coords_world.reshape(-1, 3)[cells]
     q = query.reshape(-1, query.shape[-1])[cells].astype(np.float32)
     pix = pixels.reshape(-1, 2)[cells]
-    r = window // 2
-    dy, dx = (a.reshape(-1) for a in np.mgrid[-r:r + 1, -r:r + 1])
     out_pix, out_pts = [], []
     for v in views:
         xyz = np.asarray(v.xyz[level])
         hs, ws = xyz.shape[:2]
         feats = np.asarray(v.feats[level]).reshape(hs * ws, -1)
         w2c = invert_pose(v.pose)
-        u, vv, front = _project_elementwise(x, w2c, level_intrinsics(v.intrinsics, level))
-        cu = np.rint(np.nan_to_num(u, nan=-1e6)).clip(-1e6, 1e6).astype(np.int64)
-        cv = np.rint(np.nan_to_num(vv, nan=-1e6)).clip(-1e6, 1e6).astype(np.int64)
-        iy, ix = cv[:, None] + dy, cu[:, None] + dx                              # (P, d^2)
-        inside = (iy >= 0) & (iy < hs) & (ix >= 0) & (ix < ws) & front[:, None]
-        idx = np.where(inside, iy * ws + ix, 0)
+        idx, inside = window_cells(x, v, level, window)                         # (P, d^2)
         inside &= np.isfinite(xyz.reshape(-1, 3)[idx, 0])
         corr = np.einsum("pc,pmc->pm", q, feats[idx].astype(np.float32))
         corr = np.where(inside, corr, -np.inf)

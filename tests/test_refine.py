@@ -77,7 +77,7 @@ def fine():
 def test_fine_matcher_places_real_points_inside_their_cells(icl_frames, icl_views, fine):
     """Given the true coordinate map of ICL frame 30, every retrieved frame's correspondence to a cell
     centre is a third closer to the truth with the fine matcher than the matched cell's own point
-    (measured: median 1.27 vs 1.87 cm; frames 0-50, so some are 3 m of walk away)."""
+    (measured: median 1.27 vs 1.87 cm; the five frames are 10-30 frames from the query)."""
     query, views = icl_views
     truth = _true_centres(icl_frames[30])
     use = np.isfinite(truth[..., 0])
