@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.camera import Intrinsics, pose_errors
+from pipeline.camera import Intrinsics, pose_errors, quaternion_wxyz
 from pipeline.errors import DsmlocError, InputError
 from pipeline.frames import decode_image, make_frame
 from pipeline.localize import METHODS, localize, localize_video, method_config, parse_method
@@ -270,6 +270,8 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
            "retrieved": [int(fid) for fid, _ in res.retrieved] if res is not None else [],
            "timings_ms": res.timings_ms if res is not None else {}, "n_coord_cells": int(cerr.size),
            "position": pose[:3, 3].tolist() if pose is not None else None,       # estimated camera centre, m
+           # ... and orientation, so that a result can be scored again without running it again
+           "rotation_wxyz": quaternion_wxyz(pose[:3, :3]) if pose is not None else None,
            "true_position": np.asarray(true_pose)[:3, 3].tolist(),
            "temporal": res.extra.get("temporal") if res is not None else None,
            "retrieval": res.extra.get("retrieval", "appearance") if res is not None else None,

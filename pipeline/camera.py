@@ -97,9 +97,8 @@ def parse_pose(obj, field: str = "pose", tol: float = 1e-3) -> np.ndarray:
         raise InputError(field, f"rotation part is not orthonormal (max |R R^T - I| = {err:.3g})")
     if np.linalg.det(r) < 0:
         raise InputError(field, "rotation part has determinant -1 (a reflection, not a rotation)")
-    u, _, vt = np.linalg.svd(r)
     out = m.copy()
-    out[:3, :3] = u @ vt
+    out[:3, :3] = nearest_rotation(r)
     out[3] = [0, 0, 0, 1]
     return out
 
@@ -158,11 +157,30 @@ def transform(points: np.ndarray, t: np.ndarray) -> np.ndarray:
     return points @ t[:3, :3].T.astype(points.dtype) + t[:3, 3].astype(points.dtype)
 
 
+def nearest_rotation(m: np.ndarray) -> np.ndarray:
+    """The rotation closest to a 3x3 matrix (Frobenius norm): U V^T of its SVD, det +1."""
+    u, _, vt = np.linalg.svd(np.asarray(m, dtype=np.float64))
+    if np.linalg.det(u @ vt) < 0:
+        u[:, -1] = -u[:, -1]
+    return u @ vt
+
+
+def rotation_angle_deg(m: np.ndarray) -> float:
+    """Angle in degrees of the rotation nearest to ``m``.
+
+    Why not ``arccos((trace(m) - 1) / 2)`` of ``m`` itself: ground-truth files are not exactly
+    orthonormal, and near zero the trace formula turns a scale error into an angle (cos = 1 - 1.5 e
+    for a scale 1 - e). 7-Scenes' redkitchen poses have singular values of 0.9998-0.99996: an exact
+    estimate read 0.97-1.33° (median 1.11°) from the kitchen-revisit queries' truth. Projecting onto
+    SO(3) first is what ``cv2.Rodrigues`` does, which the DSAC* and ACE evaluations use."""
+    r = nearest_rotation(m)
+    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos)))
+
+
 def pose_errors(est_c2w: np.ndarray | None, true_c2w: np.ndarray) -> tuple[float, float]:
     """(camera-centre distance in metres, rotation angle of R_est R_true^T in degrees); inf if no pose."""
     if est_c2w is None:
         return math.inf, math.inf
     dt = float(np.linalg.norm(est_c2w[:3, 3] - true_c2w[:3, 3]))
-    r = est_c2w[:3, :3] @ true_c2w[:3, :3].T
-    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
-    return dt, float(np.degrees(np.arccos(cos)))
+    return dt, rotation_angle_deg(est_c2w[:3, :3] @ true_c2w[:3, :3].T)

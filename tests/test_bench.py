@@ -3,9 +3,11 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from evaluation.ablations import describe, variants
+from pipeline.camera import pose_errors, rotation_from_quaternion_wxyz
 from tests.conftest import REPO
 
 
@@ -43,6 +45,11 @@ def test_bench_scores_every_method_side_by_side(tmp_path):
     assert 0 < result["summary"]["dsm"]["coord_pct_5cm"] <= 100
     recs = [q["methods"]["dsm"] for q in result["queries"]]
     assert all(rec["retrieval"] in ("covisible", "appearance") and len(rec["retrieved"]) == 5 for rec in recs)
+    for q, rec in zip(result["queries"], recs):     # the record holds the estimate: it can be scored again
+        est = np.eye(4)
+        est[:3, :3], est[:3, 3] = rotation_from_quaternion_wxyz(rec["rotation_wxyz"]), rec["position"]
+        truth = np.loadtxt(room / f"{q['name']}.pose.txt")
+        assert pose_errors(est, truth) == pytest.approx((rec["t_m"], rec["r_deg"]), abs=1e-6)
     assert [q["methods"]["dsm@video"]["temporal"] for q in result["queries"]][0] == "none"
     bad = run("evaluation.bench", str(room), "--methods", "dsm", "--artifacts", str(tmp_path))
     assert bad.returncode == 2 and "no manifest.json" in bad.stderr

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.camera import Intrinsics, backproject, parse_pose
+from pipeline.camera import Intrinsics, backproject, nearest_rotation, parse_pose, pose_errors, rotation_angle_deg
 from pipeline.errors import InputError
 from pipeline.frames import (RGBDFrame, decode_depth, decode_image, depth_to_metres, make_frame,
                              reproject_depth)
@@ -297,3 +297,26 @@ def test_reproject_upsampling_keeps_edges_and_leaves_no_holes():
     out = reproject_depth(d, k, k.scaled(2.0), (12, 16))
     expected = np.kron(d, np.ones((2, 2), np.float32))
     assert np.array_equal(out, expected)
+
+
+def test_rotation_error_ignores_scale_of_ground_truth_rotations(shared_data):
+    """7-Scenes' pose files hold rotations scaled by 0.9998-0.99996: an exact estimate must score 0°,
+    where the trace formula on the raw product reads up to 1.33° (the kitchen's frame 998)."""
+    truth = np.loadtxt(shared_data / "7scenes_redkitchen" / "frame-000998.pose.txt")
+    exact = parse_pose(truth)
+    r = truth[:3, :3]
+    assert math.degrees(math.acos((np.trace(exact[:3, :3] @ r.T) - 1) / 2)) > 1.3   # the phantom
+    assert pose_errors(exact, truth) == pytest.approx((0.0, 0.0), abs=1e-4)
+    turned = exact.copy()
+    turned[:3, :3] = cv2.Rodrigues(np.array([0.0, math.radians(3.0), 0.0]))[0] @ exact[:3, :3]
+    assert pose_errors(turned, truth)[1] == pytest.approx(3.0, abs=1e-3)
+    assert pose_errors(turned, exact)[1] == pytest.approx(3.0, abs=1e-6)
+
+
+def test_nearest_rotation_is_a_rotation_and_fixes_rotations():
+    rng = np.random.default_rng(0)
+    r = cv2.Rodrigues(rng.normal(size=3))[0]
+    assert np.allclose(nearest_rotation(r), r)
+    noisy = nearest_rotation(r * 0.99 + 1e-3 * rng.normal(size=(3, 3)))
+    assert np.allclose(noisy @ noisy.T, np.eye(3)) and np.linalg.det(noisy) == pytest.approx(1.0)
+    assert rotation_angle_deg(noisy @ r.T) < 0.2
