@@ -11,6 +11,13 @@ class Busy(Exception):
     """The localize queue is full: shed load instead of piling up memory."""
 
 
+class ClientGone(Exception):
+    """The client hung up before its localize request got its turn: nothing was computed."""
+
+
+CLIENT_CLOSED_REQUEST = 499   # nginx's status for it: nobody reads the answer, the access log and metrics do
+
+
 def install(app: FastAPI) -> None:
     @app.exception_handler(InputError)
     async def _input(_: Request, e: InputError):
@@ -27,6 +34,11 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(DamagedSceneError)
     async def _damaged(_: Request, e: DamagedSceneError):
         return JSONResponse({"detail": f"scene is damaged: {e}"}, status_code=409)
+
+    @app.exception_handler(ClientGone)
+    async def _gone(_: Request, e: ClientGone):
+        return JSONResponse({"detail": "the client closed the connection before the request was computed"},
+                            status_code=CLIENT_CLOSED_REQUEST)
 
     @app.exception_handler(Busy)
     async def _busy(_: Request, e: Busy):

@@ -2,11 +2,16 @@
 from __future__ import annotations
 
 import threading
+import time
+from collections.abc import Callable
+from contextlib import contextmanager
 
 from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from .errors import Busy
+from .errors import Busy, ClientGone
+
+POLL_S = 0.05   # how often a waiting localize request checks that its client is still there
 
 
 class BodyLimit:
@@ -70,18 +75,51 @@ class Gate:
     def __init__(self, concurrency: int, queue: int, wait_s: float = 30.0):
         self._run = threading.BoundedSemaphore(concurrency)
         self._slots = threading.BoundedSemaphore(concurrency + queue)
+        self._count = threading.Lock()
+        self._occupied = 0
         self.wait_s = wait_s
 
-    def __enter__(self):
-        """A request waits at most ``wait_s`` for its turn; with the computation itself bounded
-        (fixed pyramid, bounded RANSAC iterations) that bounds a localize request's time."""
+    @property
+    def occupied(self) -> int:
+        """Requests holding a place: computing or waiting for their turn."""
+        return self._occupied
+
+    @contextmanager
+    def turn(self, gone: Callable[[], bool] | None = None):
+        """A request's turn. It waits at most ``wait_s``; with the computation itself bounded (fixed
+        pyramid, bounded RANSAC iterations) that bounds a localize request's time.
+
+        ``gone`` (asked every ``POLL_S`` while waiting, and once when the turn comes) says whether the
+        client has hung up: then :class:`ClientGone` frees the place at once. Under overload clients
+        time out and retry, and computing the requests they abandoned would only deepen the queue."""
         if not self._slots.acquire(blocking=False):
             raise Busy()
-        if not self._run.acquire(timeout=self.wait_s):
+        self._add(1)
+        try:
+            self._wait_for_run(gone)
+        except BaseException:
+            self._add(-1)
             self._slots.release()
-            raise Busy()
-        return self
+            raise
+        try:
+            yield self
+        finally:
+            self._add(-1)
+            self._run.release()
+            self._slots.release()
 
-    def __exit__(self, *exc):
-        self._run.release()
-        self._slots.release()
+    def _wait_for_run(self, gone: Callable[[], bool] | None) -> None:
+        deadline = time.monotonic() + self.wait_s
+        step = self.wait_s if gone is None else POLL_S
+        while not self._run.acquire(timeout=max(0.0, min(step, deadline - time.monotonic()))):
+            if gone is not None and gone():
+                raise ClientGone()
+            if time.monotonic() >= deadline:
+                raise Busy()
+        if gone is not None and gone():
+            self._run.release()
+            raise ClientGone()
+
+    def _add(self, n: int) -> None:
+        with self._count:
+            self._occupied += n

@@ -52,11 +52,13 @@ def test_back_pressure_gate_sheds_load():
     from service.limits import Gate
 
     gate = Gate(concurrency=1, queue=0)
-    with gate:
+    with gate.turn():
+        assert gate.occupied == 1
         with pytest.raises(Busy):
-            with gate:
+            with gate.turn():
                 pass
-    with gate:   # released again
+    assert gate.occupied == 0
+    with gate.turn():   # released again
         pass
 
 
@@ -71,7 +73,7 @@ def test_a_request_waits_for_its_turn_only_so_long():
     entered = threading.Event()
 
     def hold():
-        with gate:
+        with gate.turn():
             entered.set()
             time.sleep(1.0)
 
@@ -80,7 +82,30 @@ def test_a_request_waits_for_its_turn_only_so_long():
     entered.wait(5)
     t0 = time.monotonic()
     with pytest.raises(Busy):
-        with gate:
+        with gate.turn():
             pass
-    assert 0.15 < time.monotonic() - t0 < 0.9
+    assert time.monotonic() - t0 >= 0.2 and t.is_alive()   # gave up waiting while the turn was still taken
     t.join()
+    assert gate.occupied == 0
+
+
+def test_a_waiting_request_whose_client_left_gives_its_place_back():
+    from service.errors import ClientGone
+    from service.limits import Gate
+
+    gate = Gate(concurrency=1, queue=1, wait_s=60)
+    asked = []
+
+    def gone():
+        asked.append(1)
+        return len(asked) >= 3          # the client hangs up while the request waits
+
+    with gate.turn():
+        with pytest.raises(ClientGone):
+            with gate.turn(gone):
+                raise AssertionError("computed for a client that left")
+        assert gate.occupied == 1 and len(asked) == 3
+    with pytest.raises(ClientGone):     # its turn comes at once, but the client has already left
+        with gate.turn(lambda: True):
+            raise AssertionError("computed for a client that left")
+    assert gate.occupied == 0

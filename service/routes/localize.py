@@ -3,9 +3,11 @@ from __future__ import annotations
 
 import base64
 import math
+from collections.abc import Callable
 
 import numpy as np
-from fastapi import APIRouter, Depends, File, Form, UploadFile
+import anyio
+from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
 
 from pipeline.camera import invert_pose, quaternion_wxyz
 from pipeline.frames import decode_image
@@ -53,7 +55,8 @@ def response(r: LocalizeResult, with_coords: bool) -> LocalizeResponse:
 
 
 def localize_request(rt: Runtime, scene_id, image, intrinsics, method, return_coordinates, sequence_id=None,
-         timestamp=None) -> LocalizeResponse:
+                     timestamp=None, gone: Callable[[], bool] | None = None) -> LocalizeResponse:
+    """``gone``: whether the client has hung up (see :meth:`service.limits.Gate.turn`)."""
     if not isinstance(method, str) or method not in METHODS:  # plain names only; variants are for benchmarks
         raise InputError("method", f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     if sequence_id is not None and not (isinstance(sequence_id, str) and 0 < len(sequence_id) <= 128):
@@ -67,7 +70,7 @@ def localize_request(rt: Runtime, scene_id, image, intrinsics, method, return_co
             raise DamagedSceneError(f"scene {scene_id}: {damaged}")
     elif sequence_id is not None:
         raise InputError("sequence_id", "a sequence needs a scene_id (retrieval over all scenes is per photo)")
-    with rt.gate:  # before decoding: the queue bounds the decoded images held in memory too
+    with rt.gate.turn(gone):  # before decoding: the queue bounds the decoded images held in memory too
         rgb = decode_image(image.file.read(), "image", rt.settings.max_image_pixels)
         k.check_plausible(rgb.shape[1], rgb.shape[0])
         if sequence_id is None:
@@ -79,24 +82,31 @@ def localize_request(rt: Runtime, scene_id, image, intrinsics, method, return_co
     return response(result, return_coordinates)
 
 
+def hung_up(request: Request) -> Callable[[], bool]:
+    """For a route running in the thread pool: asks the event loop whether the client disconnected."""
+    return lambda: anyio.from_thread.run(request.is_disconnected)
+
+
 @router.post("/v1/scenes/{scene_id}/localize", response_model=LocalizeResponse, response_model_exclude_none=True,
              summary="Localize a photo in a scene", dependencies=[Depends(require_read)])
-def localize_in_scene(scene_id: str, image: UploadFile = _IMAGE, intrinsics: str = _INTRINSICS,
+def localize_in_scene(request: Request, scene_id: str, image: UploadFile = _IMAGE, intrinsics: str = _INTRINSICS,
                       return_coordinates: bool = _RETURN, method: str = _METHOD,
                       sequence_id: str | None = _SEQUENCE, timestamp: float | None = _TIMESTAMP,
                       rt: Runtime = Depends(runtime)):
     """A photo whose pose cannot be found is a 200 with ``localized: false`` and a ``reason``.
     With ``sequence_id`` the frame is fused with the previous well-localized frame of that sequence
     (DSM's temporal correlation); ``temporal`` in the answer says whether it was."""
-    return localize_request(rt, scene_id, image, intrinsics, method, return_coordinates, sequence_id, timestamp)
+    return localize_request(rt, scene_id, image, intrinsics, method, return_coordinates, sequence_id, timestamp,
+                            hung_up(request))
 
 
 @router.post("/localize", response_model=LocalizeResponse, response_model_exclude_none=True,
              summary="Localize a photo; without scene_id, retrieval picks the scene",
              dependencies=[Depends(require_read)])
-def localize_anywhere(image: UploadFile = _IMAGE, intrinsics: str = _INTRINSICS,
+def localize_anywhere(request: Request, image: UploadFile = _IMAGE, intrinsics: str = _INTRINSICS,
                       scene_id: str | None = Form(None, description="omit to search every scene"),
                       return_coordinates: bool = _RETURN, method: str = _METHOD,
                       sequence_id: str | None = _SEQUENCE, timestamp: float | None = _TIMESTAMP,
                       rt: Runtime = Depends(runtime)):
-    return localize_request(rt, scene_id, image, intrinsics, method, return_coordinates, sequence_id, timestamp)
+    return localize_request(rt, scene_id, image, intrinsics, method, return_coordinates, sequence_id, timestamp,
+                            hung_up(request))
