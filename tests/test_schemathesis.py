@@ -17,6 +17,7 @@ def test_openapi_fuzzing_finds_no_server_error(tmp_path, server_factory):
     server = server_factory(tmp_path / "data")
     out = subprocess.run([exe, "run", f"{server.url}/openapi.json", "--max-examples", "25", "--checks",
                           "not_a_server_error", "--generation-deterministic", "--request-timeout", "60",
-                          "--workers", "1"], capture_output=True, text=True, timeout=900)
+                          "--workers", "1"], capture_output=True, text=True, timeout=900,
+                         cwd=tmp_path)   # its example cache goes there, not into the working tree
     assert out.returncode == 0, out.stdout[-4000:]
     assert " 500 " not in server.log.read_text()
