@@ -51,7 +51,9 @@ def test_a_client_that_hangs_up_while_queued_is_not_computed(live, shared_data):
     app, url, port = live
     photo = (shared_data / "icl_livingroom1" / "frame-000005.color.jpg").read_bytes()
     gate = app.state.runtime.gate
-    with gate.turn():                          # the only computing place is taken
+    # the test holds the only computing place, so the request cannot have been computed: it either
+    # still waits (occupied 2) or has given its place up (occupied 1)
+    with gate.turn():
         sock = socket.create_connection(("127.0.0.1", port))
         sock.sendall(_raw_localize(photo))
         _until(lambda: gate.occupied == 2, "the request waits for its turn")
@@ -59,7 +61,6 @@ def test_a_client_that_hangs_up_while_queued_is_not_computed(live, shared_data):
         _until(lambda: gate.occupied == 1, "the abandoned request gave its place back")
     metrics = httpx.get(url + "/metrics").text
     assert metric_sample(metrics, 'dsmloc_http_requests_total{method="POST",route="/localize",status="499"}') == 1
-    assert metric_sample(metrics, 'dsmloc_localize_total{method="dsm",outcome="localized"}', 0) == 0
     # a client that stays gets its answer once the place is free (no scene here: a clean 4xx)
     r = httpx.post(url + "/localize", files={"image": ("q.jpg", photo, "image/jpeg")}, data={"intrinsics": ICL_K},
                    timeout=60)

@@ -5,8 +5,8 @@ import base64
 import math
 from collections.abc import Callable
 
-import numpy as np
 import anyio
+import numpy as np
 from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
 
 from pipeline.camera import invert_pose, quaternion_wxyz
