@@ -22,16 +22,16 @@ OFF_M = 0.05        # ... and their mean this far from the truth
 
 def consensus(result: dict, methods: list[str], agree_m: float = AGREE_M, off_m: float = OFF_M) -> dict:
     """Queries whose ``methods`` agree within ``agree_m`` and whose agreed centre is more than ``off_m``
-    from the true one, and the share that at least one method puts within ``off_m``; from a ``dsmloc
-    bench --json`` result."""
-    agreed, disputed, anyone = [], [], 0
+    from the true one; and what a perfect choice among the methods would score, query by query (the
+    share within ``off_m``, the median centre error); from a ``dsmloc bench --json`` result."""
+    agreed, disputed, best = [], [], []
     for q in result["queries"]:
         missing = [m for m in methods if m not in q["methods"]]
         if missing:
             raise ValueError(f"query {q['name']}: the result has no {missing[0]!r}")
         got = [q["methods"][m] for m in methods]
-        anyone += any(g["position"] is not None and
-                      np.linalg.norm(np.subtract(g["position"], g["true_position"])) <= off_m for g in got)
+        best.append(min((np.linalg.norm(np.subtract(g["position"], g["true_position"])) for g in got
+                         if g["position"] is not None), default=np.inf))
         if any(g["position"] is None for g in got):
             continue
         pos = np.array([g["position"] for g in got])
@@ -43,7 +43,8 @@ def consensus(result: dict, methods: list[str], agree_m: float = AGREE_M, off_m:
     n = len(result["queries"])
     return {"methods": methods, "queries": n, "agree_m": agree_m, "off_m": off_m, "agreeing": len(agreed),
             "disputed": disputed, "ceiling_pct": 100.0 * (n - len(disputed)) / n if n else None,
-            "any_within_pct": 100.0 * anyone / n if n else None}
+            "any_within_pct": 100.0 * float(np.mean(np.array(best) <= off_m)) if n else None,
+            "best_median_cm": 100.0 * float(np.median(best)) if n else None}
 
 
 def main(argv=None) -> int:
@@ -64,8 +65,8 @@ def main(argv=None) -> int:
           f"-> no method that agrees with them can exceed {c['ceiling_pct']:.1f} % within {args.off_cm:g} cm")
     if c["disputed"]:
         print("disputed:", " ".join(c["disputed"]))
-    print(f"{c['any_within_pct']:.1f} % of the queries have at least one of them within {args.off_cm:g} cm "
-          "(a perfect choice among the methods, query by query)")
+    print(f"a perfect choice among them, query by query: {c['any_within_pct']:.1f} % within {args.off_cm:g} cm, "
+          f"median {c['best_median_cm']:.2f} cm")
     return 0
 
 

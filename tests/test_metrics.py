@@ -96,6 +96,7 @@ def test_consensus_counts_queries_where_methods_agree_against_the_truth():
     c = consensus(result, ["a", "b"])
     assert c["agreeing"] == 2 and c["disputed"] == ["agree-wrong"] and c["ceiling_pct"] == 75.0
     assert c["any_within_pct"] == 50.0          # agree-right, and b of disagree
+    assert c["best_median_cm"] == pytest.approx(5.5)   # best per query: 1, 10, 0, 20 cm
     with pytest.raises(ValueError, match="'c'"):
         consensus(result, ["a", "c"])
 
