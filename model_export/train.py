@@ -9,6 +9,12 @@ Validation: held-out *generated* rooms (seeds never trained on); it reports the 
 cells whose coordinate is within 5 / 10 cm, for the heads and for top-1 on the same samples.
 Losses as in the paper: L1 on normalised coordinates with level weights, AP loss for confidence
 with the label "reprojects within 1 cell (8 px at 1/8) under the true pose".
+
+Determinism: a run that ends by ``--steps`` is a function of the code and ``--seed`` (same weights,
+same log; ``tests/test_training.py``). The learning rate drops tenfold in the last fifth of the
+``--minutes`` budget, so a run that a time budget ends depends on the machine's speed; a resumed run
+draws its samples from a generator seeded with the step it resumes at, so it is reproducible but
+not the same as one uninterrupted run.
 """
 from __future__ import annotations
 

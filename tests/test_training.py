@@ -1,0 +1,53 @@
+"""The training command end to end, tiny: progress bar, periodic validation in the log, deterministic
+for a seed, and resumable from its checkpoint. (Trains on TUM, ICL and one generated room, never the
+evaluation scene; about two minutes, most of it encoding the scenes once.)"""
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from tests.conftest import REPO
+
+ARGS = ["--synthetic-scenes", "1", "--frames-per-scene", "12", "--val-every", "10", "--threads", "1",
+        "--minutes", "30", "--seed", "3"]
+
+
+def _train(out, steps: int) -> subprocess.CompletedProcess:
+    r = subprocess.run([sys.executable, "-m", "model_export.train", "--out", str(out), "--steps", str(steps), *ARGS],
+                       cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r
+
+
+def _log(out) -> list[dict]:
+    return [{k: v for k, v in json.loads(line).items() if k != "time"}
+            for line in (out / "log.jsonl").read_text().splitlines()]
+
+
+def _weights(out) -> dict:
+    return torch.load(out / "last.pt", map_location="cpu", weights_only=False)["heads"]
+
+
+@pytest.mark.slow
+def test_training_validates_is_deterministic_and_resumes(tmp_path, shared_data):
+    a, b = tmp_path / "a", tmp_path / "b"
+    first = _train(a, 20)
+    assert "train:" in first.stderr and "sample" in first.stderr            # the progress bar
+    log = _log(a)
+    assert [r["step"] for r in log] == [10, 20, 20] and log[-1]["final"]
+    assert all(0 < r["val_within5"] <= 1 for r in log) and "top1_chain_within5" in log[0]
+
+    shutil.copytree(a / "cache", b / "cache")                                 # same scenes, not re-encoded
+    _train(b, 20)
+    assert _log(b) == log                                                     # same seed, same figures
+    wa, wb = _weights(a), _weights(b)
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+
+    resumed = _train(a, 30)
+    assert "resumed from" in resumed.stdout and "at step 20" in resumed.stdout
+    assert [r["step"] for r in _log(a)] == [10, 20, 20, 30, 30]
+    assert torch.load(a / "last.pt", map_location="cpu", weights_only=False)["step"] == 30
+    assert any(not torch.equal(wa[k], w) for k, w in _weights(a).items())    # it went on training
