@@ -20,19 +20,20 @@ def models():
     return load_models(threads=1)
 
 
-def test_manifest_matches_files():
-    manifest = json.loads((ARTIFACTS / "manifest.json").read_text())
+def assert_manifest_matches_files(artifacts):
+    manifest = json.loads((artifacts / "manifest.json").read_text())
     for name, digest in manifest["sha256"].items():
-        assert hashlib.sha256((ARTIFACTS / name).read_bytes()).hexdigest() == digest, name
+        assert hashlib.sha256((artifacts / name).read_bytes()).hexdigest() == digest, name
     assert manifest["backbone"]["licence"] == "Apache-2.0"
+    return manifest
 
 
-def test_heads_onnx_match_torch(models):
+def assert_heads_onnx_match_torch(models, checkpoint):
+    """The ONNX heads of ``models`` compute what the torch heads of ``checkpoint`` do, on random input."""
     from model_export.nets import Heads
 
-    assert models.heads is not None, "trained heads must ship in model_export/artifacts"
     heads = Heads()
-    heads.load_state_dict(torch.load(ARTIFACTS / "heads.pt", map_location="cpu", weights_only=False)["heads"])
+    heads.load_state_dict(torch.load(checkpoint, map_location="cpu", weights_only=False)["heads"])
     heads.eval()
     rng = np.random.default_rng(0)
     for level, (h, w) in enumerate([(15, 20), (30, 40), (60, 80)]):
@@ -49,6 +50,15 @@ def test_heads_onnx_match_torch(models):
     with torch.no_grad():
         ref = heads.conf(torch.from_numpy(c), torch.from_numpy(px), torch.from_numpy(corr)).numpy()
     assert np.abs(onnx - ref).max() < 1e-4
+
+
+def test_manifest_matches_files():
+    assert_manifest_matches_files(ARTIFACTS)
+
+
+def test_heads_onnx_match_torch(models):
+    assert models.heads is not None, "trained heads must ship in model_export/artifacts"
+    assert_heads_onnx_match_torch(models, ARTIFACTS / "heads.pt")
 
 
 def test_backbone_onnx_matches_torch(models, icl_frames):

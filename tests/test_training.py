@@ -1,5 +1,6 @@
-"""The training command end to end, tiny: progress bar, periodic validation in the log, deterministic
-for a seed, and resumable from its checkpoint. (Trains on TUM, ICL and one generated room, never the
+"""The training and export commands end to end, tiny: progress bar, periodic validation in the log,
+deterministic for a seed, resumable from its checkpoint, and exported to ONNX that the server loads
+and that computes what the checkpoint does. (Trains on TUM, ICL and one generated room, never the
 evaluation scene; about two minutes, most of it encoding the scenes once.)"""
 import json
 import shutil
@@ -9,17 +10,22 @@ import sys
 import pytest
 import torch
 
+from pipeline.models import load_models
 from tests.conftest import REPO
+from tests.test_model_export import assert_heads_onnx_match_torch, assert_manifest_matches_files
 
 ARGS = ["--synthetic-scenes", "1", "--frames-per-scene", "12", "--val-every", "10", "--threads", "1",
         "--minutes", "30", "--seed", "3"]
 
 
-def _train(out, steps: int) -> subprocess.CompletedProcess:
-    r = subprocess.run([sys.executable, "-m", "model_export.train", "--out", str(out), "--steps", str(steps), *ARGS],
-                       cwd=REPO, capture_output=True, text=True, timeout=900)
+def _run(*args: str) -> subprocess.CompletedProcess:
+    r = subprocess.run([sys.executable, "-m", *args], cwd=REPO, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     return r
+
+
+def _train(out, steps: int) -> subprocess.CompletedProcess:
+    return _run("model_export.train", "--out", str(out), "--steps", str(steps), *ARGS)
 
 
 def _log(out) -> list[dict]:
@@ -32,7 +38,7 @@ def _weights(out) -> dict:
 
 
 @pytest.mark.slow
-def test_training_validates_is_deterministic_and_resumes(tmp_path, shared_data):
+def test_training_validates_is_deterministic_resumes_and_exports(tmp_path, shared_data):
     a, b = tmp_path / "a", tmp_path / "b"
     first = _train(a, 20)
     assert "train:" in first.stderr and "sample" in first.stderr            # the progress bar
@@ -51,3 +57,11 @@ def test_training_validates_is_deterministic_and_resumes(tmp_path, shared_data):
     assert [r["step"] for r in _log(a)] == [10, 20, 20, 30, 30]
     assert torch.load(a / "last.pt", map_location="cpu", weights_only=False)["step"] == 30
     assert any(not torch.equal(wa[k], w) for k, w in _weights(a).items())    # it went on training
+
+    export = tmp_path / "export"
+    _run("model_export.export", "--checkpoint", str(a / "last.pt"), "--out", str(export))
+    manifest = assert_manifest_matches_files(export)
+    assert manifest["heads"]["trained_steps"] == 30
+    models = load_models(export, threads=1)
+    assert models.heads is not None and models.fine is not None
+    assert_heads_onnx_match_torch(models, a / "last.pt")
