@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .metrics import query_records
+
 AGREE_M = 0.02      # the methods' camera centres all within this of each other
 OFF_M = 0.05        # ... and their mean this far from the truth
 
@@ -26,10 +28,7 @@ def consensus(result: dict, methods: list[str], agree_m: float = AGREE_M, off_m:
     share within ``off_m``, the median centre error); from a ``dsmloc bench --json`` result."""
     agreed, disputed, best = [], [], []
     for q in result["queries"]:
-        missing = [m for m in methods if m not in q["methods"]]
-        if missing:
-            raise ValueError(f"query {q['name']}: the result has no {missing[0]!r}")
-        got = [q["methods"][m] for m in methods]
+        got = query_records(q, methods)
         best.append(min((np.linalg.norm(np.subtract(g["position"], g["true_position"])) for g in got
                          if g["position"] is not None), default=np.inf))
         if any(g["position"] is None for g in got):

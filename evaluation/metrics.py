@@ -103,6 +103,15 @@ def summarize(errors: Sequence[tuple[float, float]], latencies_s: Sequence[float
     return out
 
 
+def query_records(query: dict, methods: Sequence[str]) -> list[dict]:
+    """The per-method records of one query of a ``dsmloc bench --json`` result, in ``methods``' order;
+    ValueError naming the first method the run lacks."""
+    missing = [m for m in methods if m not in query["methods"]]
+    if missing:
+        raise ValueError(f"query {query['name']}: the result has no {missing[0]!r}")
+    return [query["methods"][m] for m in methods]
+
+
 def coordinate_accuracy(pred_world: np.ndarray, true_world: np.ndarray) -> np.ndarray:
     """Per-cell scene-coordinate errors in metres, over the cells whose truth is known.
 

@@ -15,8 +15,7 @@ import sys
 from math import comb
 from pathlib import Path
 
-from .metrics import POSE_THRESHOLDS
-
+from .metrics import POSE_THRESHOLDS, query_records
 
 
 def sign_test(k: int, n: int) -> float:
@@ -38,10 +37,7 @@ def paired(result: dict, a: str, b: str, thresholds=POSE_THRESHOLDS) -> list[dic
     for t_m, r_deg in thresholds:
         only_a = only_b = 0
         for q in result["queries"]:
-            missing = [m for m in (a, b) if m not in q["methods"]]
-            if missing:
-                raise ValueError(f"query {q['name']}: the result has no {missing[0]!r}")
-            ga, gb = within(q["methods"][a], t_m, r_deg), within(q["methods"][b], t_m, r_deg)
+            ga, gb = (within(rec, t_m, r_deg) for rec in query_records(q, (a, b)))
             only_a += ga and not gb
             only_b += gb and not ga
         rows.append({"t_cm": 100 * t_m, "r_deg": r_deg, "only_a": only_a, "only_b": only_b,

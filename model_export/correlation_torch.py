@@ -31,7 +31,7 @@ def _transform_elementwise(pts, t):
 
 
 def _project_elementwise(pts, t, k):
-    """As pipeline.correlation._project_elementwise: float64, one elementwise operation at a time."""
+    """As pipeline.camera.project_elementwise: float64, one elementwise operation at a time."""
     c = _transform_elementwise(pts, t)
     ok = torch.isfinite(c[2]) & (c[2] > 1e-6)
     zs = torch.where(ok, c[2], torch.ones_like(c[2]))

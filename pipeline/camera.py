@@ -157,6 +157,26 @@ def transform(points: np.ndarray, t: np.ndarray) -> np.ndarray:
     return points @ t[:3, :3].T.astype(points.dtype) + t[:3, 3].astype(points.dtype)
 
 
+def transform_elementwise(pts, t: np.ndarray) -> list:
+    """x, y, z (float64) of points under the 4x4 ``t``, one elementwise operation at a time (see
+    :func:`project_elementwise`)."""
+    x, y, z = (pts[..., i].astype(np.float64) for i in range(3))
+    return [t[i, 0] * x + t[i, 1] * y + t[i, 2] * z + t[i, 3] for i in range(3)]
+
+
+def project_elementwise(pts, t: np.ndarray, k: Intrinsics):
+    """Pixel (u, v) of world points in the camera with world-to-camera ``t``, in float64 with one
+    elementwise operation at a time: bit-identical in numpy and torch, so both implementations round
+    a point at a pixel border the same way (a matrix product may sum in another order). ``ok``: in
+    front of the camera (z > 1e-6 m)."""
+    c = transform_elementwise(pts, t)
+    ok = np.isfinite(c[2]) & (c[2] > 1e-6)
+    zs = np.where(ok, c[2], 1.0)
+    u = k.fx * np.where(ok, c[0], 0.0) / zs + k.cx
+    v = k.fy * np.where(ok, c[1], 0.0) / zs + k.cy
+    return u, v, ok
+
+
 def nearest_rotation(m: np.ndarray) -> np.ndarray:
     """The rotation closest to a 3x3 matrix (Frobenius norm): U V^T of its SVD, det +1."""
     u, _, vt = np.linalg.svd(np.asarray(m, dtype=np.float64))

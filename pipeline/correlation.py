@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import Intrinsics, invert_pose, transform
+from .camera import Intrinsics, invert_pose, project_elementwise, transform, transform_elementwise
 from .features import STRIDES
 
 TOP_K = 16
@@ -67,7 +67,7 @@ def temporal_fusion(feats: np.ndarray, pts_world: np.ndarray, temporal: Temporal
     ``feats`` (..., C) and ``pts_world`` (..., 3) of the same scene cells."""
     fp = temporal.feats[level]
     hp, wp, c = fp.shape
-    u, v, front = _project_elementwise(pts_world, invert_pose(temporal.pose), level_intrinsics(temporal.intrinsics, level))
+    u, v, front = project_elementwise(pts_world, invert_pose(temporal.pose), level_intrinsics(temporal.intrinsics, level))
     iu, iv = np.rint(u), np.rint(v)
     seen = front & (iu >= 0) & (iu < wp) & (iv >= 0) & (iv < hp) & np.isfinite(u) & np.isfinite(v)
     idx = np.where(seen, np.nan_to_num(iv, nan=0).astype(np.int64) * wp + np.nan_to_num(iu, nan=0).astype(np.int64), 0)
@@ -110,27 +110,10 @@ def normaliser(views: list[SceneView], level: int, world_to_ref: np.ndarray) -> 
     return Normaliser(mean.astype(np.float32), std, std / 2 ** level)
 
 
-def _transform_elementwise(pts, t: np.ndarray) -> list:
-    x, y, z = (pts[..., i].astype(np.float64) for i in range(3))
-    return [t[i, 0] * x + t[i, 1] * y + t[i, 2] * z + t[i, 3] for i in range(3)]
-
-
-def _project_elementwise(pts, t: np.ndarray, k: Intrinsics):
-    """Pixel (u, v) of world points in the camera with world-to-camera ``t``, in float64 with one
-    elementwise operation at a time: bit-identical in numpy and torch, so both implementations round
-    a point at a pixel border the same way (a matrix product may sum in another order)."""
-    c = _transform_elementwise(pts, t)
-    ok = np.isfinite(c[2]) & (c[2] > 1e-6)
-    zs = np.where(ok, c[2], 1.0)
-    u = k.fx * np.where(ok, c[0], 0.0) / zs + k.cx
-    v = k.fy * np.where(ok, c[1], 0.0) / zs + k.cy
-    return u, v, ok
-
-
 def _pixel_keys(pts_world: np.ndarray, world_to_ref: np.ndarray, k: Intrinsics) -> np.ndarray:
     """Integer key of the rounded reference-camera pixel of each world point; unique negative keys for
     points that cannot be projected, so they are never merged."""
-    u, v, ok = _project_elementwise(pts_world, world_to_ref, k)
+    u, v, ok = project_elementwise(pts_world, world_to_ref, k)
     u = np.clip(np.rint(u), -1e6, 1e6).astype(np.int64)
     v = np.clip(np.rint(v), -1e6, 1e6).astype(np.int64)
     keys = (v + 2_000_000) * 4_000_001 + (u + 2_000_000)
@@ -200,7 +183,7 @@ def window_cells(pts_world: np.ndarray, view: SceneView, level: int, window: int
     hs, ws = view.xyz[level].shape[:2]
     r = window // 2
     dy, dx = (a.reshape(-1) for a in np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij"))
-    u, v, front = _project_elementwise(pts_world, invert_pose(view.pose), level_intrinsics(view.intrinsics, level))
+    u, v, front = project_elementwise(pts_world, invert_pose(view.pose), level_intrinsics(view.intrinsics, level))
     cu = np.clip(np.nan_to_num(np.rint(u), nan=-10 * ws), -10 * ws, 10 * ws).astype(np.int64)
     cv = np.clip(np.nan_to_num(np.rint(v), nan=-10 * hs), -10 * hs, 10 * hs).astype(np.int64)
     iy, ix = cv[:, None] + dy, cu[:, None] + dx
@@ -221,7 +204,7 @@ def fine_volume(query: np.ndarray, views: list[SceneView], world_to_ref: np.ndar
     h, w, c = query.shape
     ph, pw = prev_ref.shape[:2]
     assert (2 * ph, 2 * pw) == (h, w), "prev estimate must be the level above"
-    prev_world = np.stack(_transform_elementwise(prev_ref.reshape(-1, 3), invert_pose(world_to_ref)), -1)
+    prev_world = np.stack(transform_elementwise(prev_ref.reshape(-1, 3), invert_pose(world_to_ref)), -1)
     flat_idx, ok_all = [], []
     hs, ws = views[0].xyz[level].shape[:2]
     for n, v in enumerate(views):

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .camera import Intrinsics, invert_pose
+from .camera import Intrinsics, invert_pose, project_elementwise
 from .features import INPUT_HW
 
 
@@ -69,11 +69,9 @@ def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px:
 def reprojection_errors(pose_c2w: np.ndarray, pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics) -> np.ndarray:
     """Pixel distance between each 2D point and its world point projected with the pose (inf behind
     the camera)."""
-    w2c = invert_pose(pose_c2w)
-    c = np.asarray(pts3d, np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
-    z = np.where(c[:, 2] > 1e-9, c[:, 2], np.nan)
-    uv = np.stack([k.fx * c[:, 0] / z + k.cx, k.fy * c[:, 1] / z + k.cy], axis=1)
-    return np.nan_to_num(np.linalg.norm(uv - np.asarray(pts2d, np.float64), axis=1), nan=np.inf)
+    u, v, front = project_elementwise(np.asarray(pts3d), invert_pose(pose_c2w), k)
+    pts2d = np.asarray(pts2d, np.float64)
+    return np.where(front, np.hypot(u - pts2d[:, 0], v - pts2d[:, 1]), np.inf)
 
 
 def refine_pose(pose_c2w: np.ndarray, pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics,

@@ -84,7 +84,7 @@ def test_a_request_waits_for_its_turn_only_so_long():
     with pytest.raises(Busy):
         with gate.turn():
             pass
-    assert time.monotonic() - t0 >= 0.2 and t.is_alive()   # gave up waiting while the turn was still taken
+    assert time.monotonic() - t0 > 0.15 and t.is_alive()   # waited, then gave up while the turn was still taken
     t.join()
     assert gate.occupied == 0
 

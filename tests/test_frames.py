@@ -1,4 +1,5 @@
 """pipeline.frames: decoding, validation (one InputError per bad field) and depth reprojection."""
+import json
 import math
 import struct
 import zlib
@@ -299,14 +300,28 @@ def test_reproject_upsampling_keeps_edges_and_leaves_no_holes():
     assert np.array_equal(out, expected)
 
 
+def _trace_angle_deg(r: np.ndarray) -> float:
+    return math.degrees(math.acos(min(1.0, (np.trace(r) - 1) / 2)))
+
+
 def test_rotation_error_ignores_scale_of_ground_truth_rotations(shared_data):
     """7-Scenes' pose files hold rotations scaled by 0.9998-0.99996: an exact estimate must score 0°,
-    where the trace formula on the raw product reads up to 1.33° (the kitchen's frame 998)."""
-    truth = np.loadtxt(shared_data / "7scenes_redkitchen" / "frame-000998.pose.txt")
+    where the trace formula on the raw product read 0.97-1.33° (median 1.11°) over the kitchen-revisit
+    queries (the figures pipeline/camera.py and docs/benchmarks.md quote). Rotations of the other
+    scenes are orthonormal to 1e-7, so their scores never moved."""
+    kitchen = shared_data / "7scenes_redkitchen"
+    queries = json.loads((kitchen / "split.json").read_text())["query"]
+    phantom = []
+    for name in queries:
+        truth = np.loadtxt(kitchen / f"{name}.pose.txt")
+        exact = parse_pose(truth)
+        phantom.append(_trace_angle_deg(exact[:3, :3] @ truth[:3, :3].T))
+        assert pose_errors(exact, truth) == pytest.approx((0.0, 0.0), abs=1e-4)
+    assert (round(min(phantom), 2), round(float(np.median(phantom)), 2), round(max(phantom), 2)) == (0.97, 1.11, 1.33)
+    for f in (shared_data / "icl_livingroom1").glob("*.pose.txt"):
+        assert np.abs(np.linalg.svd(np.loadtxt(f)[:3, :3], compute_uv=False) - 1).max() < 1e-7, f.name
+    truth = np.loadtxt(kitchen / "frame-000998.pose.txt")
     exact = parse_pose(truth)
-    r = truth[:3, :3]
-    assert math.degrees(math.acos((np.trace(exact[:3, :3] @ r.T) - 1) / 2)) > 1.3   # the phantom
-    assert pose_errors(exact, truth) == pytest.approx((0.0, 0.0), abs=1e-4)
     turned = exact.copy()
     turned[:3, :3] = cv2.Rodrigues(np.array([0.0, math.radians(3.0), 0.0]))[0] @ exact[:3, :3]
     assert pose_errors(turned, truth)[1] == pytest.approx(3.0, abs=1e-3)

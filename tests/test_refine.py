@@ -68,8 +68,12 @@ def _true_centres(frame) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def fine():
-    models = load_models(threads=1)
+def models():
+    return load_models(threads=1)
+
+
+@pytest.fixture(scope="module")
+def fine(models):
     assert models.fine is not None, "fine.onnx must ship in model_export/artifacts"
     return models.fine
 
@@ -92,11 +96,10 @@ def test_fine_matcher_places_real_points_inside_their_cells(icl_frames, icl_view
     assert np.median(errors["fine"]) < 0.8 * np.median(errors["cell"])
 
 
-def test_refined_pose_stays_on_the_truth(icl_frames, icl_views, fine):
+def test_refined_pose_stays_on_the_truth(icl_frames, icl_views, models, fine):
     """The map's RANSAC pose, refined on all frames' correspondences, stays within a centimetre of the
     truth on exact data (where the map's pose is already that close)."""
     query, views = icl_views
-    models = load_models(threads=1)
     dense = regress(query, views, DenseConfig(learned=True), models.heads)
     use = dense.support & (dense.confidence >= 0.3)
     centres = cell_centres(60, 80)
