@@ -14,20 +14,7 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
-
-def revisit_split(poses: list[np.ndarray], n_map: int, max_dist: float = 0.5, max_deg: float = 30.0,
-                  map_every: int = 1) -> dict:
-    from pipeline.camera import pose_errors
-
-    names = [f"frame-{i:06d}" for i in range(len(poses))]
-    map_idx = list(range(0, n_map, map_every))
-    queries = [names[j] for j in range(n_map, len(poses))
-               if any((e := pose_errors(poses[i], poses[j]))[0] < max_dist and e[1] < max_deg for i in map_idx)]
-    return {"description": f"revisit: map = every {map_every} of frames 0-{n_map - 1}, queries = later frames "
-                           f"within {max_dist} m and {max_deg} deg of some map frame",
-            "map": [names[i] for i in map_idx], "query": queries}
+from .protocols import revisit_split
 
 
 def main(argv=None):

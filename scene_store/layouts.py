@@ -99,6 +99,11 @@ class LazyFrames(Sequence):
     def names(self) -> list[str]:
         return [r.name for r in self._refs]
 
+    @property
+    def poses(self) -> list[np.ndarray]:
+        """The pose files' 4x4 matrices as read, without reading any image."""
+        return [r.pose.copy() for r in self._refs]
+
 
 @dataclass
 class SceneLayout:

@@ -123,3 +123,31 @@ def test_paired_comparison_counts_discordant_queries_and_tests_them():
     assert (ten["only_a"], ten["only_b"]) == (0, 1)             # 6 cm and 6° are within 10 cm, 10°
     with pytest.raises(ValueError, match="'c'"):
         paired(result, "a", "c")
+
+
+def test_drift_finds_one_rigid_motion_between_the_worlds_and_nothing_where_there_is_none():
+    from evaluation.drift import drift, fit_rigid
+
+    rng = np.random.default_rng(0)
+    a = np.radians(2.0)
+    r0 = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    t0 = np.array([0.01, -0.02, 0.005])
+    est = rng.uniform(-1.5, 1.5, (200, 3))
+    r, t = fit_rigid(est, est @ r0.T + t0)
+    assert np.allclose(r, r0, atol=1e-12) and np.allclose(t, t0, atol=1e-12)
+
+    def result(truths):
+        qs = [{"name": f"q{i}", "methods": {"m": {"position": p.tolist(), "true_position": tr.tolist()}}}
+              for i, (p, tr) in enumerate(zip(est, truths))]
+        qs.append({"name": "lost", "methods": {"m": {"position": None, "true_position": [0, 0, 0]}}})
+        return {"queries": qs}
+
+    noise = rng.normal(0, 0.005, est.shape)
+    drifted = drift(result(est @ r0.T + t0 + noise), "m")
+    assert drifted["fitted_on"] == 200 and drifted["queries"] == 201
+    assert drifted["rotation_deg"] == pytest.approx(2.0, abs=0.05)
+    assert drifted["median_cm"][0] > 2.0 and drifted["median_cm"][1] < 1.0     # the 2° turn is gone
+    assert drifted["within_pct"][1] == pytest.approx(100 * 200 / 201)          # "lost" stays a miss
+    consistent = drift(result(est + noise), "m")
+    assert consistent["rotation_deg"] < 0.1
+    assert consistent["median_cm"][1] == pytest.approx(consistent["median_cm"][0], rel=0.05)

@@ -1,0 +1,84 @@
+"""How much of a benchmark's error is one rigid motion between the map's world and the queries' truth.
+
+A tracker that drifts (KinectFusion on 7-Scenes) writes the map's poses and the later queries' poses
+in slightly different worlds. A localizer places each query in the *map's* world, so every query then
+shows the same error, turned by the query's place in the room. Fitting one rotation and translation
+from the estimated to the true camera centres (least squares, over the localized queries within
+``max_m``) measures that part: on a consistent benchmark the fit is near the identity and removes
+nothing; where the worlds differ it is a degree or more and the share within 5 cm jumps. It uses the
+truth, so it is a diagnosis of the benchmark, never a correction a localizer could apply.
+
+    python -m evaluation.drift docs/results/kitchen-revisit.json --methods dsm,top1,sparse
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.camera import nearest_rotation, rotation_angle_deg
+
+from .metrics import query_records
+
+MAX_M = 0.5         # queries further off than this are gross failures, left out of the fit
+WITHIN_M = 0.05
+
+
+def fit_rigid(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R, t minimising sum |R src_i + t - dst_i|^2 over (n, 3) point sets (Kabsch), n >= 3."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    r = nearest_rotation((dst - cd).T @ (src - cs))
+    return r, cd - r @ cs
+
+
+def drift(result: dict, method: str, max_m: float = MAX_M, within_m: float = WITHIN_M) -> dict:
+    """The rigid fit of ``method``'s camera centres onto the true ones in a ``dsmloc bench --json``
+    result, and the centre errors before and after it (all queries; an unlocalized one stays a miss)."""
+    est, true = [], []
+    for q in result["queries"]:
+        (rec,) = query_records(q, [method])
+        est.append(rec["position"] if rec["position"] is not None else [np.nan] * 3)
+        true.append(rec["true_position"])
+    est, true = np.array(est, np.float64), np.array(true, np.float64)
+    before = np.linalg.norm(est - true, axis=1)
+    before[~np.isfinite(before)] = np.inf
+    used = before <= max_m
+    if used.sum() < 3:
+        raise ValueError(f"{method}: only {int(used.sum())} queries within {max_m} m, too few to fit")
+    r, t = fit_rigid(est[used], true[used])
+    after = np.linalg.norm(est @ r.T + t - true, axis=1)
+    after[~np.isfinite(after)] = np.inf
+    return {"method": method, "queries": len(est), "fitted_on": int(used.sum()),
+            "rotation_deg": rotation_angle_deg(r), "translation_cm": 100 * float(np.linalg.norm(t)),
+            "median_cm": (100 * float(np.median(before)), 100 * float(np.median(after))),
+            "within_pct": (100 * float(np.mean(before <= within_m)), 100 * float(np.mean(after <= within_m)))}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("result", type=Path, help="a dsmloc bench --json file")
+    p.add_argument("--methods", default="dsm,top1,sparse", help="comma-separated methods of that run")
+    p.add_argument("--within-cm", type=float, default=100 * WITHIN_M)
+    args = p.parse_args(argv)
+    try:
+        result = json.loads(args.result.read_text())
+        fits = [drift(result, m, within_m=args.within_cm / 100) for m in args.methods.split(",") if m]
+    except (OSError, ValueError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    w = f"{args.within_cm:g}"
+    print(f"| method | fitted on | rotation ° | translation cm | median cm: as is -> after the fit "
+          f"| centre within {w} cm %: as is -> after the fit |")
+    print("|---|---:|---:|---:|---|---|")
+    for f in fits:
+        print(f"| {f['method']} | {f['fitted_on']} of {f['queries']} | {f['rotation_deg']:.2f} | "
+              f"{f['translation_cm']:.1f} | {f['median_cm'][0]:.2f} -> {f['median_cm'][1]:.2f} | "
+              f"{f['within_pct'][0]:.1f} -> {f['within_pct'][1]:.1f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

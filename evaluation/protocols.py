@@ -1,0 +1,91 @@
+"""Split rules: which frames are registered as the scene and which are localized against it.
+
+* ``revisit_split`` is the kitchen-revisit rule of ``../shared/data/README.md`` (map = the first part
+  of a walk, queries = later frames within 0.5 m and 30 degrees of some map frame), used to build
+  the generated tuning rooms (``evaluation.synthetic``).
+* ``self_check_split`` asks how well a scene's *map* agrees with itself, before any query is looked
+  at: the map's later half is registered and its earlier half, a separate pass over the same places,
+  is localized against it and scored against its own pose files. A localizer cannot be more
+  consistent with the queries' truth than the map's poses are with each other, so this bounds what a
+  benchmark on that map can show. It uses map frames only, so it is as legitimate on an evaluation
+  scene as registering the scene is.
+
+    python -m evaluation.protocols self-check ../shared/data/7scenes_redkitchen --out SPLIT.json
+    dsmloc bench ../shared/data/7scenes_redkitchen --split SPLIT.json --methods top1,dsm,sparse ...
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+REVISIT_M, REVISIT_DEG = 0.5, 30.0
+
+
+def near_some(pose: np.ndarray, others: list[np.ndarray], max_dist: float = REVISIT_M,
+              max_deg: float = REVISIT_DEG) -> bool:
+    """Whether a camera lies within ``max_dist`` metres and ``max_deg`` degrees of any of ``others``."""
+    from pipeline.camera import pose_errors
+
+    return any((e := pose_errors(o, pose))[0] < max_dist and e[1] < max_deg for o in others)
+
+
+def revisit_split(poses: list[np.ndarray], n_map: int, max_dist: float = REVISIT_M, max_deg: float = REVISIT_DEG,
+                  map_every: int = 1) -> dict:
+    """Frames named ``frame-XXXXXX`` by index: map = every ``map_every`` of the first ``n_map``."""
+    names = [f"frame-{i:06d}" for i in range(len(poses))]
+    map_idx = list(range(0, n_map, map_every))
+    map_poses = [poses[i] for i in map_idx]
+    queries = [names[j] for j in range(n_map, len(poses)) if near_some(poses[j], map_poses, max_dist, max_deg)]
+    return {"description": f"revisit: map = every {map_every} of frames 0-{n_map - 1}, queries = later frames "
+                           f"within {max_dist} m and {max_deg} deg of some map frame",
+            "map": [names[i] for i in map_idx], "query": queries}
+
+
+def self_check_split(map_names: list[str], poses: dict[str, np.ndarray], gap: int = 10,
+                     max_dist: float = REVISIT_M) -> dict:
+    """Register the later half of ``map_names`` (in walk order); query the earlier half's frames, less
+    the last ``gap`` before the registered ones (they are the same moment of the walk), that lie
+    within ``max_dist`` metres and the revisit angle of a registered frame."""
+    half = len(map_names) // 2
+    registered = map_names[half:]
+    reg_poses = [poses[n] for n in registered]
+    queries = [n for n in map_names[:max(half - gap, 0)] if near_some(poses[n], reg_poses, max_dist)]
+    return {"description": f"self-check of a map: registered = its last {len(registered)} frames, queries = "
+                           f"its first {max(half - gap, 0)} frames within {max_dist} m and {REVISIT_DEG} deg "
+                           f"of a registered frame, scored against their own pose files",
+            "map": registered, "query": queries}
+
+
+def main(argv=None) -> int:
+    from scene_store.layouts import read_layout
+
+    from .bench import load_split
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="rule", required=True)
+    sc = sub.add_parser("self-check", help="split a scene's map frames into registered and held-out halves")
+    sc.add_argument("data_dir", type=Path)
+    sc.add_argument("--split", type=Path, help="whose map to check (default: DATA_DIR/split.json, or every "
+                                               "frame of the folder in walk order if it has none)")
+    sc.add_argument("--gap", type=int, default=10, help="map frames left out between the halves")
+    sc.add_argument("--within", type=float, default=REVISIT_M, help="metres from a registered frame (default 0.5)")
+    sc.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+    frames = read_layout(args.data_dir).frames
+    split_path = args.split or args.data_dir / "split.json"
+    map_names = load_split(split_path)[0] if args.split or split_path.is_file() else frames.names
+    poses = dict(zip(frames.names, frames.poses))
+    missing = [n for n in map_names if n not in poses]
+    if missing:
+        ap.error(f"{len(missing)} map frame(s) not in {args.data_dir} (first: {missing[0]})")
+    split = self_check_split(map_names, poses, args.gap, args.within)
+    args.out.write_text(json.dumps(split, indent=1) + "\n")
+    print(f"{args.out}: {len(split['map'])} registered frames, {len(split['query'])} queries")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
