@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.camera import nearest_rotation, rotation_angle_deg
+from pipeline.camera import nearest_rotation, rotation_angle_deg, rotation_from_quaternion_wxyz
 
 from .metrics import query_records
 
-MAX_M = 0.5         # queries further off than this are gross failures, left out of the fit
+MAX_M = 0.25        # queries further off than this are gross failures, left out of the fit
 WITHIN_M = 0.05
 
 
@@ -34,14 +34,24 @@ def fit_rigid(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return r, cd - r @ cs
 
 
-def drift(result: dict, method: str, max_m: float = MAX_M, within_m: float = WITHIN_M) -> dict:
+def drift(result: dict, method: str, max_m: float = MAX_M, within_m: float = WITHIN_M,
+          true_poses: dict[str, np.ndarray] | None = None) -> dict:
     """The rigid fit of ``method``'s camera centres onto the true ones in a ``dsmloc bench --json``
-    result, and the centre errors before and after it (all queries; an unlocalized one stays a miss)."""
-    est, true = [], []
+    result, and the centre errors before and after it (all queries; an unlocalized one stays a miss).
+    ``extent_m``: the RMS spread of the fitted true centres along their principal axes; where the
+    second and third are a few centimetres (queries along one short stretch), rotation and translation
+    trade off and the fitted angle means little, though the errors after the fit still do.
+    ``true_poses`` (query name -> 4x4 from the pose files), with estimates that record
+    ``rotation_wxyz``: also whether the fitted motion turns the cameras, i.e. whether applying its
+    rotation to the estimated orientations brings them nearer the truth, against the best single turn."""
+    est, true, turns = [], [], []
     for q in result["queries"]:
         (rec,) = query_records(q, [method])
         est.append(rec["position"] if rec["position"] is not None else [np.nan] * 3)
         true.append(rec["true_position"])
+        if rec.get("rotation_wxyz") is not None and true_poses is not None and q["name"] in true_poses:
+            turns.append((rotation_from_quaternion_wxyz(rec["rotation_wxyz"]),
+                          nearest_rotation(true_poses[q["name"]][:3, :3])))
     est, true = np.array(est, np.float64), np.array(true, np.float64)
     before = np.linalg.norm(est - true, axis=1)
     before[~np.isfinite(before)] = np.inf
@@ -49,12 +59,21 @@ def drift(result: dict, method: str, max_m: float = MAX_M, within_m: float = WIT
     if used.sum() < 3:
         raise ValueError(f"{method}: only {int(used.sum())} queries within {max_m} m, too few to fit")
     r, t = fit_rigid(est[used], true[used])
+    centred = true[used] - true[used].mean(axis=0)
+    extent = np.linalg.svd(centred, compute_uv=False) / np.sqrt(len(centred))
     after = np.linalg.norm(est @ r.T + t - true, axis=1)
     after[~np.isfinite(after)] = np.inf
-    return {"method": method, "queries": len(est), "fitted_on": int(used.sum()),
-            "rotation_deg": rotation_angle_deg(r), "translation_cm": 100 * float(np.linalg.norm(t)),
+    out = {"method": method, "queries": len(est), "fitted_on": int(used.sum()),
+            "extent_m": extent.tolist(), "rotation_deg": rotation_angle_deg(r), "translation_cm": 100 * float(np.linalg.norm(t)),
             "median_cm": (100 * float(np.median(before)), 100 * float(np.median(after))),
             "within_pct": (100 * float(np.mean(before <= within_m)), 100 * float(np.mean(after <= within_m)))}
+    if turns:   # is the fitted motion a turn of the cameras too, or an offset that varies over the room?
+        best = nearest_rotation(sum(t @ e.T for e, t in turns))
+        out["orientations"] = {
+            "best_turn_deg": rotation_angle_deg(best),
+            "median_deg": [float(np.median([rotation_angle_deg(g @ e @ t.T) for e, t in turns]))
+                           for g in (np.eye(3), best, r)]}   # as is, best turn, the centres' fitted rotation
+    return out
 
 
 def main(argv=None) -> int:
@@ -62,21 +81,38 @@ def main(argv=None) -> int:
     p.add_argument("result", type=Path, help="a dsmloc bench --json file")
     p.add_argument("--methods", default="dsm,top1,sparse", help="comma-separated methods of that run")
     p.add_argument("--within-cm", type=float, default=100 * WITHIN_M)
+    p.add_argument("--data-dir", type=Path, help="the scene folder, for the true orientations (default: the "
+                                                 "result's own data_dir, if it exists here)")
     args = p.parse_args(argv)
     try:
         result = json.loads(args.result.read_text())
-        fits = [drift(result, m, within_m=args.within_cm / 100) for m in args.methods.split(",") if m]
+        data_dir = args.data_dir or Path(result.get("config", {}).get("data_dir", ""))
+        true_poses = None
+        if str(data_dir) and data_dir.is_dir():
+            from scene_store.layouts import read_layout
+
+            frames = read_layout(data_dir).frames
+            true_poses = dict(zip(frames.names, frames.poses))
+        fits = [drift(result, m, within_m=args.within_cm / 100, true_poses=true_poses)
+                for m in args.methods.split(",") if m]
     except (OSError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     w = f"{args.within_cm:g}"
-    print(f"| method | fitted on | rotation ° | translation cm | median cm: as is -> after the fit "
+    print(f"| method | fitted on | extent m | rotation ° | translation cm | median cm: as is -> after the fit "
           f"| centre within {w} cm %: as is -> after the fit |")
-    print("|---|---:|---:|---:|---|---|")
+    print("|---|---:|---|---:|---:|---|---|")
     for f in fits:
-        print(f"| {f['method']} | {f['fitted_on']} of {f['queries']} | {f['rotation_deg']:.2f} | "
+        print(f"| {f['method']} | {f['fitted_on']} of {f['queries']} | "
+              f"{' / '.join(f'{e:.2f}' for e in f['extent_m'])} | {f['rotation_deg']:.2f} | "
               f"{f['translation_cm']:.1f} | {f['median_cm'][0]:.2f} -> {f['median_cm'][1]:.2f} | "
               f"{f['within_pct'][0]:.1f} -> {f['within_pct'][1]:.1f} |")
+    for f in fits:
+        if "orientations" in f:
+            o = f["orientations"]
+            print(f"{f['method']}: orientation errors, median {o['median_deg'][0]:.2f}°; {o['median_deg'][1]:.2f}° "
+                  f"after the best single turn ({o['best_turn_deg']:.2f}°); {o['median_deg'][2]:.2f}° after the "
+                  f"centres' fitted rotation")
     return 0
 
 

@@ -137,7 +137,8 @@ def test_drift_finds_one_rigid_motion_between_the_worlds_and_nothing_where_there
     assert np.allclose(r, r0, atol=1e-12) and np.allclose(t, t0, atol=1e-12)
 
     def result(truths):
-        qs = [{"name": f"q{i}", "methods": {"m": {"position": p.tolist(), "true_position": tr.tolist()}}}
+        qs = [{"name": f"q{i}", "methods": {"m": {"position": p.tolist(), "true_position": tr.tolist(),
+                                                  "rotation_wxyz": [1.0, 0.0, 0.0, 0.0]}}}
               for i, (p, tr) in enumerate(zip(est, truths))]
         qs.append({"name": "lost", "methods": {"m": {"position": None, "true_position": [0, 0, 0]}}})
         return {"queries": qs}
@@ -148,6 +149,11 @@ def test_drift_finds_one_rigid_motion_between_the_worlds_and_nothing_where_there
     assert drifted["rotation_deg"] == pytest.approx(2.0, abs=0.05)
     assert drifted["median_cm"][0] > 2.0 and drifted["median_cm"][1] < 1.0     # the 2° turn is gone
     assert drifted["within_pct"][1] == pytest.approx(100 * 200 / 201)          # "lost" stays a miss
+    assert "orientations" not in drifted                                        # no true poses given
+    # The centres moved, the cameras did not turn: the centres' 2° rotation would spoil the orientations.
+    o = drift(result(est @ r0.T + t0 + noise), "m", true_poses={f"q{i}": np.eye(4) for i in range(200)})["orientations"]
+    assert o["best_turn_deg"] < 1e-6 and o["median_deg"][:2] == pytest.approx([0, 0], abs=1e-6)
+    assert o["median_deg"][2] == pytest.approx(2.0, abs=0.05)
     consistent = drift(result(est + noise), "m")
     assert consistent["rotation_deg"] < 0.1
     assert consistent["median_cm"][1] == pytest.approx(consistent["median_cm"][0], rel=0.05)
