@@ -2,11 +2,13 @@
 
 A tracker that drifts (KinectFusion on 7-Scenes) writes the map's poses and the later queries' poses
 in slightly different worlds. A localizer places each query in the *map's* world, so every query then
-shows the same error, turned by the query's place in the room. Fitting one rotation and translation
-from the estimated to the true camera centres (least squares, over the localized queries within
-``max_m``) measures that part: on a consistent benchmark the fit is near the identity and removes
-nothing; where the worlds differ it is a degree or more and the share within 5 cm jumps. It uses the
-truth, so it is a diagnosis of the benchmark, never a correction a localizer could apply.
+shows nearly the same error as its neighbours, changing smoothly over the room. One rotation and
+translation fitted from the estimated to the true camera centres (least squares, over the localized
+queries within ``max_m``) measures the smooth part: on a consistent benchmark the fit is near the
+identity and removes nothing; where the worlds differ the share within 5 cm jumps. The fit's rotation
+need not be a turn of the cameras (a field of offsets is not a rigid motion); with the true poses the
+command checks whether it is. It uses the truth, so it is a diagnosis of the benchmark, never a
+correction a localizer could apply.
 
     python -m evaluation.drift docs/results/kitchen-revisit.json --methods dsm,top1,sparse
 """
@@ -63,15 +65,15 @@ def drift(result: dict, method: str, max_m: float = MAX_M, within_m: float = WIT
     extent = np.linalg.svd(centred, compute_uv=False) / np.sqrt(len(centred))
     after = np.linalg.norm(est @ r.T + t - true, axis=1)
     after[~np.isfinite(after)] = np.inf
-    out = {"method": method, "queries": len(est), "fitted_on": int(used.sum()),
-            "extent_m": extent.tolist(), "rotation_deg": rotation_angle_deg(r), "translation_cm": 100 * float(np.linalg.norm(t)),
-            "median_cm": (100 * float(np.median(before)), 100 * float(np.median(after))),
-            "within_pct": (100 * float(np.mean(before <= within_m)), 100 * float(np.mean(after <= within_m)))}
+    out = {"method": method, "queries": len(est), "fitted_on": int(used.sum()), "extent_m": extent.tolist(),
+           "rotation_deg": rotation_angle_deg(r), "translation_cm": 100 * float(np.linalg.norm(t)),
+           "median_cm": (100 * float(np.median(before)), 100 * float(np.median(after))),
+           "within_pct": (100 * float(np.mean(before <= within_m)), 100 * float(np.mean(after <= within_m)))}
     if turns:   # is the fitted motion a turn of the cameras too, or an offset that varies over the room?
-        best = nearest_rotation(sum(t @ e.T for e, t in turns))
+        best = nearest_rotation(sum(r_true @ r_est.T for r_est, r_true in turns))
         out["orientations"] = {
             "best_turn_deg": rotation_angle_deg(best),
-            "median_deg": [float(np.median([rotation_angle_deg(g @ e @ t.T) for e, t in turns]))
+            "median_deg": [float(np.median([rotation_angle_deg(g @ r_est @ r_true.T) for r_est, r_true in turns]))
                            for g in (np.eye(3), best, r)]}   # as is, best turn, the centres' fitted rotation
     return out
 
