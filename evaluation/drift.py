@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.camera import nearest_rotation, rotation_angle_deg, rotation_from_quaternion_wxyz
+from pipeline.errors import DsmlocError
 
 from .metrics import query_records
 
@@ -88,16 +89,17 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     try:
         result = json.loads(args.result.read_text())
-        data_dir = args.data_dir or Path(result.get("config", {}).get("data_dir", ""))
+        recorded = result.get("config", {}).get("data_dir")
+        data_dir = args.data_dir or (Path(recorded) if recorded else None)
         true_poses = None
-        if str(data_dir) and data_dir.is_dir():
+        if data_dir is not None and data_dir.is_dir():
             from scene_store.layouts import read_layout
 
             frames = read_layout(data_dir).frames
             true_poses = dict(zip(frames.names, frames.poses))
         fits = [drift(result, m, within_m=args.within_cm / 100, true_poses=true_poses)
                 for m in args.methods.split(",") if m]
-    except (OSError, ValueError, KeyError) as e:
+    except (DsmlocError, OSError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     w = f"{args.within_cm:g}"

@@ -17,9 +17,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
+
+from pipeline.camera import pose_errors
+from pipeline.errors import DsmlocError
 
 REVISIT_M, REVISIT_DEG = 0.5, 30.0
 
@@ -27,8 +31,6 @@ REVISIT_M, REVISIT_DEG = 0.5, 30.0
 def near_some(pose: np.ndarray, others: list[np.ndarray], max_dist: float = REVISIT_M,
               max_deg: float = REVISIT_DEG) -> bool:
     """Whether a camera lies within ``max_dist`` metres and ``max_deg`` degrees of any of ``others``."""
-    from pipeline.camera import pose_errors
-
     return any((e := pose_errors(o, pose))[0] < max_dist and e[1] < max_deg for o in others)
 
 
@@ -50,11 +52,11 @@ def self_check_split(map_names: list[str], poses: dict[str, np.ndarray], gap: in
     the last ``gap`` before the registered ones (they are the same moment of the walk), that lie
     within ``max_dist`` metres and the revisit angle of a registered frame."""
     half = len(map_names) // 2
-    registered = map_names[half:]
+    registered, earlier = map_names[half:], map_names[:max(half - gap, 0)]
     reg_poses = [poses[n] for n in registered]
-    queries = [n for n in map_names[:max(half - gap, 0)] if near_some(poses[n], reg_poses, max_dist)]
+    queries = [n for n in earlier if near_some(poses[n], reg_poses, max_dist)]
     return {"description": f"self-check of a map: registered = its last {len(registered)} frames, queries = "
-                           f"its first {max(half - gap, 0)} frames within {max_dist} m and {REVISIT_DEG} deg "
+                           f"its first {len(earlier)} frames within {max_dist} m and {REVISIT_DEG} deg "
                            f"of a registered frame, scored against their own pose files",
             "map": registered, "query": queries}
 
@@ -74,9 +76,13 @@ def main(argv=None) -> int:
     sc.add_argument("--within", type=float, default=REVISIT_M, help="metres from a registered frame (default 0.5)")
     sc.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
-    frames = read_layout(args.data_dir).frames
-    split_path = args.split or args.data_dir / "split.json"
-    map_names = load_split(split_path)[0] if args.split or split_path.is_file() else frames.names
+    try:
+        frames = read_layout(args.data_dir).frames
+        split_path = args.split or args.data_dir / "split.json"
+        map_names = load_split(split_path)[0] if args.split or split_path.is_file() else frames.names
+    except (DsmlocError, OSError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     poses = dict(zip(frames.names, frames.poses))
     missing = [n for n in map_names if n not in poses]
     if missing:
@@ -84,6 +90,10 @@ def main(argv=None) -> int:
     split = self_check_split(map_names, poses, args.gap, args.within)
     args.out.write_text(json.dumps(split, indent=1) + "\n")
     print(f"{args.out}: {len(split['map'])} registered frames, {len(split['query'])} queries")
+    if split["query"]:   # how far the queries are from what they are matched to (harder further off)
+        reg = [poses[n] for n in split["map"]]
+        dist = [min(pose_errors(r, poses[n])[0] for r in reg) for n in split["query"]]
+        print(f"queries: a median {np.median(dist):.2f} m from the nearest registered frame")
     return 0
 
 

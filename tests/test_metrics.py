@@ -1,4 +1,5 @@
 """evaluation.metrics: the scoring on hand-made cases whose answers are worked out by hand."""
+import json
 import math
 
 import numpy as np
@@ -125,7 +126,7 @@ def test_paired_comparison_counts_discordant_queries_and_tests_them():
         paired(result, "a", "c")
 
 
-def test_drift_finds_one_rigid_motion_between_the_worlds_and_nothing_where_there_is_none():
+def test_drift_finds_one_rigid_motion_between_the_worlds_and_nothing_where_there_is_none(tmp_path):
     from evaluation.drift import drift, fit_rigid
 
     rng = np.random.default_rng(0)
@@ -155,5 +156,11 @@ def test_drift_finds_one_rigid_motion_between_the_worlds_and_nothing_where_there
     assert o["best_turn_deg"] < 1e-6 and o["median_deg"][:2] == pytest.approx([0, 0], abs=1e-6)
     assert o["median_deg"][2] == pytest.approx(2.0, abs=0.05)
     consistent = drift(result(est + noise), "m")
+    # a result without a recorded scene folder is scored on its centres alone (not on the current folder)
+    from evaluation.drift import main
+
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(result(est + noise)))
+    assert main([str(path), "--methods", "m"]) == 0
     assert consistent["rotation_deg"] < 0.1
     assert consistent["median_cm"][1] == pytest.approx(consistent["median_cm"][0], rel=0.05)

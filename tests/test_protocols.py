@@ -48,8 +48,10 @@ def test_self_check_registers_the_later_half_and_queries_an_earlier_pass():
 
 
 @pytest.mark.parametrize("scene, committed, counts", [
-    ("7scenes_redkitchen", "7scenes_redkitchen_map_self_check.json", "100 registered frames, 63 queries"),
-    ("icl_livingroom1", "icl_livingroom1_self_check.json", "106 registered frames, 45 queries"),   # no split.json
+    ("7scenes_redkitchen", "7scenes_redkitchen_map_self_check.json",
+     "100 registered frames, 63 queries\nqueries: a median 0.37 m from the nearest registered frame"),
+    ("icl_livingroom1", "icl_livingroom1_self_check.json",                       # no split.json: every frame
+     "106 registered frames, 45 queries\nqueries: a median 0.40 m from the nearest registered frame"),
 ])
 def test_the_committed_self_check_splits_are_what_the_command_makes(shared_data, tmp_path, scene, committed, counts):
     out = tmp_path / "split.json"
@@ -59,3 +61,10 @@ def test_the_committed_self_check_splits_are_what_the_command_makes(shared_data,
     assert counts in r.stdout
     committed = REPO / "evaluation/splits" / committed
     assert json.loads(out.read_text()) == json.loads(committed.read_text())
+
+
+def test_self_check_of_a_folder_that_is_no_scene_says_so(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "evaluation.protocols", "self-check", str(tmp_path),
+                        "--out", str(tmp_path / "split.json")], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "error: archive: neither 7-Scenes layout" in r.stderr
+    assert not (tmp_path / "split.json").exists()
