@@ -17,6 +17,9 @@ Usage (the kitchen-revisit protocol of ``shared/data/README.md``)::
   depth is not registered and is reprojected (7-Scenes: RGB 525, depth 585; ``camera-intrinsics.txt``
   there is the *depth* camera's). Without ``--rgb-intrinsics`` the folder's intrinsics file is taken as
   the image camera's, with registered depth (ICL-NUIM, TUM).
+* ``--poses DIR``: every frame's pose, map and query alike, is read from ``DIR/<name>.pose.txt``
+  (4x4 camera-to-world) instead of the layout's own: kitchen-revisit-sfm registers the map with, and
+  scores the queries against, the SfM pseudo ground truth in ``7scenes_redkitchen/sfm_poses``.
 * Deterministic: nothing here draws random numbers; PnP-RANSAC runs with its fixed seed (0) and FAISS
   is exact (Flat). Latencies of course vary with the machine's load.
 * ``--plots DIR`` (needs matplotlib) writes ``coordinate_cdf.png`` (share of query cells within each
@@ -100,6 +103,7 @@ def _finite_or_none(x):
 def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS, *,
                   rgb_intrinsics: Intrinsics | None = None, depth_intrinsics: Intrinsics | None = None,
                   depth_scale: float | None = None, split: Path | str | None = None,
+                  poses: Path | str | None = None,
                   limit_queries: int | None = None, every: int = 1, store_dir: Path | str | None = None,
                   models: Models | None = None, threads: int = 2, keep_maps: bool | str = False,
                   log: Callable[[str], None] | None = None) -> dict:
@@ -109,7 +113,9 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
     without trained heads) is reported under ``summary[m]["skipped"]``, an unknown name is a
     ``ValueError`` (raised before any work). ``rgb_intrinsics`` / ``depth_intrinsics``: see the module
     docstring. ``depth_scale``: depth units per metre (default: the layout's, 1000 for 7-Scenes).
-    ``split``: default ``data_dir/split.json``. Queries are subsampled with stride ``every``, then cut to
+    ``split``: default ``data_dir/split.json``. ``poses``: a folder of ``<name>.pose.txt`` that replaces
+    the layout's poses for every frame used (a ``ValueError`` names the first one missing or malformed).
+    Queries are subsampled with stride ``every``, then cut to
     the first ``limit_queries``. ``models``: preloaded models (else ``load_models(threads=threads)``).
     ``log``: progress lines (e.g. ``print``), or None for silence. ``keep_maps``: also keep the predicted
     finest coordinate maps and the true ones (for :mod:`evaluation.plots`): True = of every query, a
@@ -147,6 +153,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
         raise ValueError(f"{len(missing)} split frame(s) not usable in {data_dir} (first: {missing[0]}); "
                          f"layout errors: {dict(layout.errors).get(missing[0], 'not found')}")
 
+    truth = _read_poses(Path(poses), map_names + query_names) if poses is not None else {}
     models = models or load_models(threads=threads)
     runnable, summary = [], {}
     for m in methods:
@@ -161,7 +168,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
         store = SceneStore(Path(store_dir) if store_dir is not None else Path(tmp))
         scene = store.create_scene(f"bench {data_dir.name}")
         registration = _register(store, scene.id, layout, map_names, index, image_k, depth_intrinsics, scale,
-                                 models, say)
+                                 models, say, truth)
         per_query = []
         acc = {m: {"errors": [], "lat": [], "coord": [], "maps": {}} for m in runnable}
         true_maps = {}
@@ -169,9 +176,9 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
         sequences = {m: Sequences(idle_s=1e9) for m in runnable if "@" in m}
         for qi, name in enumerate(query_names):
             lf = layout.frames[index[name]]
-            truth = make_frame(lf.image, lf.depth, lf.pose, image_k, depth_intrinsics, scale, name=name)
-            true_xyz = coordinate_pyramid(truth.depth_m, truth.intrinsics, truth.pose)[-1]
-            true_pose = np.asarray(lf.pose, np.float64)  # pose.txt as written is the truth
+            true_pose = np.asarray(truth.get(name, lf.pose), np.float64)  # the pose file as written is the truth
+            query = make_frame(lf.image, lf.depth, true_pose, image_k, depth_intrinsics, scale, name=name)
+            true_xyz = coordinate_pyramid(query.depth_m, query.intrinsics, query.pose)[-1]
             rgb = decode_image(lf.image)  # RGB only: the localizer never sees the query's depth or pose
             keep = keep_maps is True or keep_maps == name
             if keep:
@@ -193,7 +200,8 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
     config = {"data_dir": str(data_dir), "split": str(split_path), "methods": list(methods),
               "rgb_intrinsics": image_k.as_dict(),
               "depth_intrinsics": depth_intrinsics.as_dict() if depth_intrinsics else None,
-              "depth_scale": scale, "every": every, "limit_queries": limit_queries, "n_map": len(map_names),
+              "depth_scale": scale, "poses": str(poses) if poses is not None else None, "every": every,
+              "limit_queries": limit_queries, "n_map": len(map_names),
               "n_queries": len(query_names), "threads": threads, "models_manifest": models.manifest,
               "git_commit": _git_commit()}
     arrays = {"coord_errors": {m: acc[m]["coord"] for m in runnable}}
@@ -210,14 +218,30 @@ def json_ready(result: dict) -> dict:
     return _finite_or_none({k: v for k, v in result.items() if not k.startswith("_")})
 
 
+def _read_poses(folder: Path, names: list[str]) -> dict[str, np.ndarray]:
+    """``folder/<name>.pose.txt`` (4x4 camera-to-world) for every name."""
+    out = {}
+    for name in names:
+        path = folder / f"{name}.pose.txt"
+        try:
+            pose = np.loadtxt(path, dtype=np.float64)
+        except (OSError, ValueError) as e:
+            raise ValueError(f"--poses {folder}: cannot read {path.name}: {e}") from None
+        if pose.shape != (4, 4) or not np.isfinite(pose).all():
+            raise ValueError(f"--poses {folder}: {path.name} is not a finite 4x4 matrix")
+        out[name] = pose
+    return out
+
+
 def _register(store: SceneStore, scene_id: str, layout, names: list[str], index: dict, image_k: Intrinsics,
-              depth_k: Intrinsics | None, scale: float, models: Models, say) -> dict:
-    """The service's registration path, frame by frame, timed (seconds) per stage and end to end."""
+              depth_k: Intrinsics | None, scale: float, models: Models, say, poses: dict | None = None) -> dict:
+    """The service's registration path, frame by frame, timed (seconds) per stage and end to end;
+    ``poses`` replaces the layout's poses by name."""
     t_frame, t_make, t_record, t_store = [], [], [], []
     for i, name in enumerate(names):
         lf = layout.frames[index[name]]  # reading the files is not registration: outside the timing
         t0 = time.perf_counter()
-        frame = make_frame(lf.image, lf.depth, lf.pose, image_k, depth_k, scale, name=name)
+        frame = make_frame(lf.image, lf.depth, (poses or {}).get(name, lf.pose), image_k, depth_k, scale, name=name)
         t1 = time.perf_counter()
         rec = frame_record(frame, models.backbone)
         t2 = time.perf_counter()
@@ -310,6 +334,9 @@ def build_parser(prog: str = "python -m evaluation.bench", description: str | No
                    help="depth camera, pixels, if the depth is not registered to the image")
     p.add_argument("--depth-scale", type=float, help="depth units per metre (default: the layout's, 1000)")
     p.add_argument("--split", type=Path, help="split file (default: DATA_DIR/split.json)")
+    p.add_argument("--poses", type=Path, metavar="DIR",
+                   help="read every frame's pose from DIR/<name>.pose.txt instead (e.g. the kitchen's sfm_poses: "
+                        "kitchen-revisit-sfm)")
     p.add_argument("--limit-queries", type=int, metavar="N", help="use only the first N queries (after --every)")
     p.add_argument("--every", type=int, default=1, metavar="K", help="use every K-th query (default: all)")
     p.add_argument("--store-dir", type=Path, help="register into this store instead of a temporary one")
@@ -347,7 +374,7 @@ def run_from_args(args: argparse.Namespace, methods: Sequence[str]) -> dict:
         models = load_models(args.artifacts, threads=args.threads)
     return run_benchmark(
         args.data_dir, methods, rgb_intrinsics=rgb_k, depth_intrinsics=depth_k, depth_scale=args.depth_scale,
-        split=args.split, limit_queries=args.limit_queries, every=args.every, store_dir=args.store_dir,
+        split=args.split, poses=args.poses, limit_queries=args.limit_queries, every=args.every, store_dir=args.store_dir,
         threads=args.threads, keep_maps=keep_maps, models=models,
         log=None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
 

@@ -19,8 +19,9 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-POSE_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.05, 5.0), (0.02, 2.0), (0.10, 10.0))
-"""(metres, degrees) pairs reported as shares of queries; the first is the headline figure."""
+POSE_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.01, 1.0), (0.02, 2.0), (0.05, 5.0), (0.10, 10.0))
+"""(metres, degrees) pairs reported as shares of queries, tightest first: on a consistent truth
+(kitchen-revisit-sfm) the (1 cm, 1°) share is the one that separates methods."""
 
 COORD_THRESHOLDS_M: tuple[float, ...] = (0.05, 0.10)
 """Scene-coordinate error thresholds in metres for the share of query cells predicted that well."""

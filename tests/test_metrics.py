@@ -118,7 +118,8 @@ def test_paired_comparison_counts_discordant_queries_and_tests_them():
         {"name": "a-only-rot", "methods": {"a": rec(0.04), "b": rec(0.04, r_deg=6.0)}},
         {"name": "b-only", "methods": {"a": rec(None, None, localized=False), "b": rec(0.01)}},
     ]}
-    five, two, ten = paired(result, "a", "b")
+    one, two, five, ten = paired(result, "a", "b")
+    assert (one["only_a"], one["only_b"]) == (0, 0)             # 1 cm is not strictly within 1 cm
     assert (five["only_a"], five["only_b"]) == (2, 1) and five["p"] == 1.0
     assert (two["only_a"], two["only_b"]) == (1, 1)             # within 2 cm: "both" (a) and "b-only" (b)
     assert (ten["only_a"], ten["only_b"]) == (0, 1)             # 6 cm and 6° are within 10 cm, 10°
