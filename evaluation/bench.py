@@ -53,6 +53,7 @@ from scene_store.layouts import read_layout
 from scene_store.store import SceneStore
 
 from .metrics import COORD_THRESHOLDS_M, coord_key, coordinate_accuracy, format_table, share_within, summarize
+from .profile import format_profile, peak_rss_mb
 
 DEFAULT_METHODS = ("top1", "dsm")
 
@@ -209,7 +210,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
         arrays["coord_maps"] = {m: acc[m]["maps"] for m in runnable}
         arrays["true_coords"] = true_maps
     return {"config": config, "registration": registration, "summary": summary, "queries": per_query,
-            "_arrays": arrays}
+            "peak_rss_mb": peak_rss_mb(), "_arrays": arrays}
 
 
 def json_ready(result: dict) -> dict:
@@ -393,8 +394,13 @@ def write_outputs(args: argparse.Namespace, result: dict) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return run_cli(args, [m.strip() for m in args.methods.split(",") if m.strip()], report)
+    parser = build_parser()
+    parser.add_argument("--profile", action="store_true",
+                        help="also print p50/p90 of every stage per method, the ratio to sparse, the "
+                             "registration rate and the peak RSS (evaluation/profile.py)")
+    args = parser.parse_args(argv)
+    render = (lambda r: report(r) + "\n\n" + format_profile(r)) if args.profile else report
+    return run_cli(args, [m.strip() for m in args.methods.split(",") if m.strip()], render)
 
 
 def run_cli(args: argparse.Namespace, methods: Sequence[str], render: Callable[[dict], str],
