@@ -20,6 +20,9 @@ volume; ``tests/test_correlation_parity.py`` checks that.
 """
 from __future__ import annotations
 
+import functools
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +32,7 @@ from .features import STRIDES
 
 TOP_K = 16
 _PRESELECT = 3          # candidates kept before de-duplication, as a multiple of K
+THREADS = min(2, os.cpu_count() or 1)   # blocks of the finer levels' work run in parallel
 
 
 @dataclass
@@ -120,29 +124,73 @@ def _pixel_keys(pts_world: np.ndarray, world_to_ref: np.ndarray, k: Intrinsics) 
     return np.where(ok, keys, -1 - np.arange(keys.size).reshape(keys.shape))
 
 
-def select_top_k(corr: np.ndarray, keys: np.ndarray, k: int = TOP_K, sort: bool = True):
+def _top_columns(corr: np.ndarray, t: int) -> np.ndarray:
+    """(P, t) column indices of the t largest entries of each row of ``corr`` (P, M), in column order.
+
+    ``np.partition`` finds each row's t-th largest value and a comparison selects the columns, which
+    is several times cheaper than ``np.argpartition`` (no index array to permute). Ties at that value
+    go to the lowest columns (``argpartition`` picks among them arbitrarily)."""
+    p, m = corr.shape
+    if t >= m:
+        return np.broadcast_to(np.arange(m), (p, m))
+    thr = np.partition(corr, m - t, axis=1)[:, m - t:m - t + 1]     # the t-th largest of each row
+    take = corr >= thr
+    over = np.flatnonzero(take.sum(axis=1) > t)                    # ties at the threshold: rare
+    if over.size:
+        above = corr[over] > thr[over]
+        tied = take[over] & ~above
+        room = t - above.sum(axis=1, keepdims=True)
+        take[over] = above | (tied & (np.cumsum(tied, axis=1) <= room))
+    return np.flatnonzero(take).reshape(p, t) - (np.arange(p) * m)[:, None]
+
+
+def _order_desc(c: np.ndarray) -> np.ndarray:
+    """Per row, the positions of ``c`` (P, t) float32 sorted by value, largest first, ties in position
+    order: ``np.argsort(-c, kind="stable")``, as one sort of int64 keys (the float's order-preserving
+    integer image, then the position), which is 2-3x cheaper than the stable argsort."""
+    bits = max(1, (c.shape[1] - 1).bit_length())
+    u = (c + np.float32(0)).view(np.int32).astype(np.int64)     # + 0 turns -0.0 into +0.0
+    u = np.where(u < 0, u ^ 0x7FFFFFFF, u)                        # monotone in the float's value
+    return np.sort((-u << bits) | np.arange(c.shape[1]), axis=1) & ((1 << bits) - 1)
+
+
+def _duplicates(kk: np.ndarray) -> np.ndarray:
+    """(P, t) bool: candidate j of a row has the key of a candidate i < j of that row (rows best first).
+
+    One sort of ``key * t + position`` per row puts equal keys side by side, the best-ranked first:
+    O(t log t) per row instead of the O(t^2) comparison of every pair."""
+    p, t = kk.shape
+    s = np.sort(kk * t + np.arange(t), axis=1)     # keys < 1.3e13 in size (pads 1e15): no int64 overflow
+    key = s // t
+    dup = np.zeros((p, t), bool)
+    np.put_along_axis(dup, s[:, 1:] - key[:, 1:] * t, key[:, 1:] == key[:, :-1], axis=1)
+    return dup
+
+
+def select_top_k(corr: np.ndarray, keys: np.ndarray, k: int = TOP_K, sort: bool = True, group: int = 1):
     """Indices (P, k) of the k best distinct candidates per row of ``corr`` (P, M), best first, and
-    their validity. ``corr`` is -inf where a candidate does not exist; ``keys`` is (M,) or (P, M).
+    their validity. ``corr`` is -inf where a candidate does not exist; ``keys`` is (M,), or (P / group, M)
+    where every ``group`` consecutive rows share one row of keys (the children of one coarse cell).
 
     With ``sort=False`` (the paper's ablation) the same k candidates are returned in their storage
     order (scene frame, then pixel) instead of best first."""
     p, m = corr.shape
     if keys.ndim == 1:
-        keys = np.broadcast_to(keys, (p, m))
+        keys = keys[None]
+        group = p
     if m < k:  # tiny scenes: pad with non-existent candidates
         corr = np.concatenate([corr, np.full((p, k - m), -np.inf, corr.dtype)], axis=1)
-        keys = np.concatenate([keys, -10 ** 15 - np.arange(k - m) - np.zeros((p, 1), np.int64)], axis=1)
+        keys = np.concatenate([keys, -10 ** 15 - np.arange(k - m) - np.zeros((len(keys), 1), np.int64)], axis=1)
         m = k
     t = min(m, _PRESELECT * k)
-    idx = np.argpartition(-corr, t - 1, axis=1)[:, :t] if t < m else np.broadcast_to(np.arange(m), (p, m))
+    idx = _top_columns(corr, t)
     c = np.take_along_axis(corr, idx, axis=1)
-    order = np.argsort(-c, axis=1, kind="stable")
+    order = _order_desc(c)
     idx = np.take_along_axis(idx, order, axis=1)
     c = np.take_along_axis(c, order, axis=1)
-    kk = np.take_along_axis(keys, idx, axis=1)
-    earlier = np.tri(t, t, -1, dtype=bool)          # earlier[j, i] = i < j
-    dup = ((kk[:, :, None] == kk[:, None, :]) & earlier).any(axis=2) | ~np.isfinite(c)
-    keep = np.argsort(dup, axis=1, kind="stable")[:, :k]
+    kk = keys[np.arange(p)[:, None] // group, idx]
+    dup = _duplicates(kk) | ~np.isfinite(c)
+    keep = np.sort((dup.astype(np.int64) << 32) | np.arange(t), axis=1)[:, :k] & 0xFFFFFFFF   # stable: non-dups first
     sel, valid = np.take_along_axis(idx, keep, axis=1), ~np.take_along_axis(dup, keep, axis=1)
     if not sort:  # the same K candidates, in storage order: what the sorting contributes, isolated
         order = np.argsort(np.where(valid, sel, np.iinfo(np.int64).max), axis=1, kind="stable")
@@ -150,20 +198,45 @@ def select_top_k(corr: np.ndarray, keys: np.ndarray, k: int = TOP_K, sort: bool 
     return sel, valid
 
 
-def _gather(corr, cand_corr_idx, cand_xyz, valid, shape, k):
-    corr_k = np.where(valid, np.take_along_axis(corr, cand_corr_idx, axis=1), 0.0).astype(np.float32)
-    return corr_k.reshape(*shape, k), cand_xyz.reshape(*shape, k, 3), valid.reshape(*shape, k)
+@dataclass
+class SceneLevel:
+    """The N retrieved frames' cells at one level, stacked once per query and level: every lookup of
+    the correlation stage is then one gather by flat cell index, and the per-cell work (the move to the
+    reference frame, the de-duplication key) is done once per scene cell instead of once per
+    (query cell, candidate). Row ``n * hs * ws + y * ws + x`` is cell (y, x) of frame n; the last row
+    is the sentinel that every window cell outside an image points at (no depth, zero feature)."""
+
+    feats: np.ndarray           # (n + 1, C) float32 (float16 on disk, converted once here)
+    xyz_ref: np.ndarray         # (n + 1, 3) float32, reference camera frame, NaN = no depth
+    keys: np.ndarray            # (n + 1,) int64 reference-pixel keys (see _pixel_keys)
+    ok: np.ndarray              # (n + 1,) bool: the cell has a 3D point
+    hw: tuple[int, int]         # (hs, ws) of every frame at this level
+
+    @property
+    def sentinel(self) -> int:
+        return len(self.ok) - 1
+
+
+def scene_level(views: list[SceneView], level: int, world_to_ref: np.ndarray) -> SceneLevel:
+    hs, ws, c = views[0].feats[level].shape
+    n = len(views) * hs * ws
+    feats = np.zeros((n + 1, c), np.float32)
+    xyz = np.full((n + 1, 3), np.nan, np.float32)
+    for i, v in enumerate(views):
+        feats[i * hs * ws:(i + 1) * hs * ws] = np.asarray(v.feats[level]).reshape(-1, c)
+        xyz[i * hs * ws:(i + 1) * hs * ws] = np.asarray(v.xyz[level]).reshape(-1, 3)
+    ok = np.isfinite(xyz[:, 0])
+    keys = _pixel_keys(xyz, world_to_ref, level_intrinsics(views[0].intrinsics, level))
+    return SceneLevel(feats, transform(xyz, world_to_ref), keys, ok, (hs, ws))
 
 
 def coarse_volume(query: np.ndarray, views: list[SceneView], world_to_ref: np.ndarray,
                   k: int = TOP_K, sort: bool = True) -> CostVolume:
     """Level 0: every query cell against every valid scene cell of the retrieved frames."""
     h, w, c = query.shape
-    feats = np.concatenate([v.feats[0].reshape(-1, c) for v in views]).astype(np.float32)
-    xyz = np.concatenate([v.xyz[0].reshape(-1, 3) for v in views])
-    ok = np.isfinite(xyz[:, 0])
-    keys = _pixel_keys(xyz[ok], world_to_ref, level_intrinsics(views[0].intrinsics, 0))
-    feats, xyz = feats[ok], transform(xyz[ok], world_to_ref)
+    scene = scene_level(views, 0, world_to_ref)
+    cells = np.flatnonzero(scene.ok)
+    feats, xyz, keys = scene.feats[cells], scene.xyz_ref[cells], scene.keys[cells]
     norm = normaliser(views, 0, world_to_ref)
     corr = query.reshape(-1, c) @ feats.T if len(feats) else np.zeros((h * w, 0), np.float32)
     sel, valid = select_top_k(corr, keys, k, sort)
@@ -171,9 +244,9 @@ def coarse_volume(query: np.ndarray, views: list[SceneView], world_to_ref: np.nd
         sel = np.minimum(sel, max(len(feats) - 1, 0))
     cand = (xyz[sel] - norm.mean) / norm.scale if len(feats) else np.zeros((h * w, k, 3), np.float32)
     cand = np.where(valid[..., None], cand, 0.0).astype(np.float32)
-    corr_k, coords, valid = _gather(corr if len(feats) else np.zeros((h * w, k), np.float32),
-                                    sel, cand, valid, (h, w), k)
-    return CostVolume(corr_k, coords, valid, norm, 0)
+    corr_k = np.where(valid, np.take_along_axis(corr, sel, axis=1), 0.0).astype(np.float32) if len(feats) \
+        else np.zeros((h * w, k), np.float32)
+    return CostVolume(corr_k.reshape(h, w, k), cand.reshape(h, w, k, 3), valid.reshape(h, w, k), norm, 0)
 
 
 def window_cells(pts_world: np.ndarray, view: SceneView, level: int, window: int) -> tuple[np.ndarray, np.ndarray]:
@@ -197,41 +270,58 @@ def upsample(prev: np.ndarray) -> np.ndarray:
 
 
 def fine_volume(query: np.ndarray, views: list[SceneView], world_to_ref: np.ndarray, level: int,
-                prev_ref: np.ndarray, window: int = 7, k: int = TOP_K, sort: bool = True) -> CostVolume:
+                prev_ref: np.ndarray, window: int = 7, k: int = TOP_K, sort: bool = True,
+                threads: int | None = None) -> CostVolume:
     """Level >= 1: correlate each query cell with a window x window patch of every retrieved frame,
     centred on the projection of the upsampled estimate ``prev_ref`` ((h/2, w/2, 3), reference frame).
+
+    Each coarse cell's window is gathered once for its four children; the coarse cells are split
+    into ``threads`` (default :data:`THREADS`) blocks that run in parallel (numpy releases the GIL in the gathers, the matrix
+    products and the partitions), each with its own, cache-sized temporaries.
     """
     h, w, c = query.shape
     ph, pw = prev_ref.shape[:2]
     assert (2 * ph, 2 * pw) == (h, w), "prev estimate must be the level above"
+    scene = scene_level(views, level, world_to_ref)
+    hs, ws = scene.hw
     prev_world = np.stack(transform_elementwise(prev_ref.reshape(-1, 3), invert_pose(world_to_ref)), -1)
-    flat_idx, ok_all = [], []
-    hs, ws = views[0].xyz[level].shape[:2]
+    cells = []
     for n, v in enumerate(views):
         idx, inside = window_cells(prev_world, v, level, window)
-        flat_idx.append(n * hs * ws + idx)
-        ok_all.append(inside)
-    flat_idx = np.concatenate(flat_idx, axis=1)                        # (P', N d^2)
-    inside = np.concatenate(ok_all, axis=1)
-    feats = np.concatenate([v.feats[level].reshape(-1, c) for v in views])
-    xyz = np.concatenate([v.xyz[level].reshape(-1, 3) for v in views])
-    gx = xyz[flat_idx]                                                 # (P', M, 3) world
-    exists = inside & np.isfinite(gx[..., 0])
-    gx_ref = transform(gx, world_to_ref)
-    gf = feats[flat_idx].astype(np.float32, copy=False)                # (P', M, C)
+        cells.append(np.where(inside, n * hs * ws + idx, scene.sentinel))
+    cells = np.concatenate(cells, axis=1)                               # (P', N d^2) rows of scene.*
     children = query.reshape(ph, 2, pw, 2, c).transpose(0, 2, 1, 3, 4).reshape(ph * pw, 4, c)
-    corr = np.matmul(children, gf.transpose(0, 2, 1))                  # (P', 4, M)
-    corr = np.where(exists[:, None, :], corr, -np.inf).reshape(ph * pw * 4, -1)
-    keys = _pixel_keys(gx, world_to_ref, level_intrinsics(views[0].intrinsics, level))
-    keys = np.where(exists, keys, -1 - np.arange(keys.size).reshape(keys.shape))
-    keys = np.repeat(keys, 4, axis=0)
-    sel, valid = select_top_k(corr, keys, k, sort)
     norm = normaliser(views, level, world_to_ref)
-    parent = np.repeat(np.arange(ph * pw), 4)
-    cand = gx_ref[parent[:, None], sel]                                # (P, K, 3)
-    prev_rep = prev_ref.reshape(-1, 3)[parent]
-    cand = np.where(valid[..., None], (cand - prev_rep[:, None, :]) / norm.rel_scale, 0.0)
-    corr_k = np.where(valid, np.take_along_axis(corr, sel, axis=1), 0.0).astype(np.float32)
+    prev_flat = prev_ref.reshape(-1, 3)
+
+    def block(lo: int, hi: int):
+        cb = cells[lo:hi]
+        corr = np.matmul(children[lo:hi], np.take(scene.feats, cb, axis=0).transpose(0, 2, 1))  # (b, 4, M)
+        corr = np.where(scene.ok[cb][:, None, :], corr, -np.inf).reshape(4 * (hi - lo), -1)
+        sel, valid = select_top_k(corr, scene.keys[cb], k, sort, group=4)
+        parent = np.arange(4 * (hi - lo)) // 4
+        cand = scene.xyz_ref[cb[parent[:, None], sel]]                   # (4b, K, 3)
+        cand = np.where(valid[..., None], (cand - prev_flat[lo + parent][:, None, :]) / norm.rel_scale, 0.0)
+        corr_k = np.where(valid, np.take_along_axis(corr, sel, axis=1), 0.0)
+        return corr_k.astype(np.float32), cand.astype(np.float32), valid
+
+    parts = _blocks(block, ph * pw, THREADS if threads is None else threads)
+    corr_k, cand, valid = (np.concatenate([p[i] for p in parts]) for i in range(3))
     # rows are ordered (parent, child); put them back in raster order of this level
     raster = lambda a: a.reshape(ph, pw, 2, 2, *a.shape[1:]).swapaxes(1, 2).reshape(h, w, *a.shape[1:])
-    return CostVolume(raster(corr_k), raster(cand.astype(np.float32)), raster(valid), norm, level)
+    return CostVolume(raster(corr_k), raster(cand), raster(valid), norm, level)
+
+
+def _blocks(fn, n: int, threads: int) -> list:
+    """``fn(lo, hi)`` over ``threads`` contiguous blocks of range(n), in order."""
+    bounds = np.linspace(0, n, max(1, min(threads, n)) + 1).astype(int)
+    spans = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+    if len(spans) == 1:
+        return [fn(*spans[0])]
+    futures = [_pool().submit(fn, a, b) for a, b in spans[1:]]
+    return [fn(*spans[0])] + [f.result() for f in futures]
+
+
+@functools.lru_cache(maxsize=1)
+def _pool() -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max_workers=THREADS, thread_name_prefix="correlation")

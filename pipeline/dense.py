@@ -48,12 +48,11 @@ def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Head
     levels, coarse first: a cheap first estimate, scored by the top-1 margin instead of Net_conf
     (which is trained at the finest level only)."""
     levels = len(pyr.feats) if levels is None else levels
-    # float16 on disk; one conversion of the N views' levels in use is far cheaper than converting
-    # gathered windows (a first estimate at the coarsest level converts 1/21 of the cells)
-    views = [replace(v, feats=[np.asarray(f, np.float32) for f in v.feats[:levels]]) for v in views]
+    # the views' features stay float16 (memory-mapped) here: each level's are converted to float32
+    # once, as they are stacked (correlation.scene_level), far cheaper than converting gathered windows
     if temporal is not None:   # a video frame: the scene features, blended with the previous frame's
-        views = [replace(v, feats=[temporal_fusion(f, x, temporal, lv) for lv, (f, x) in enumerate(zip(v.feats, v.xyz))])
-                 for v in views]
+        views = [replace(v, feats=[temporal_fusion(np.asarray(f, np.float32), x, temporal, lv)
+                                   for lv, (f, x) in enumerate(zip(v.feats[:levels], v.xyz))]) for v in views]
     world_to_ref = invert_pose(views[0].pose)
     t_corr = t_head = 0.0
     est = None
