@@ -50,24 +50,26 @@ def test_query_equal_to_a_scene_frame_matches_itself(icl_views):
 # --------------------------------------------------------------------------------------------------
 # The vectorised stage against a straightforward reference, one query cell at a time, on random data
 # --------------------------------------------------------------------------------------------------
-from pipeline.camera import Intrinsics, project_elementwise, transform  # noqa: E402
+from pipeline.camera import Intrinsics, project_elementwise, transform, transform_elementwise  # noqa: E402
 from pipeline.correlation import (_PRESELECT, SceneView, _pixel_keys, level_intrinsics,  # noqa: E402
                                   normaliser)
 from pipeline.features import STRIDES  # noqa: E402
 
 
 def _random_scene(rng, n_views=3, levels=2):
-    """Views of a bumpy surface about 2 m ahead, from nearby poses; random unit features (float16, as
-    stored), some cells without depth; a query pyramid of random unit features."""
+    """Views of a bumpy surface about 2 m ahead, from nearby poses (the last one a near repeat of the
+    first, so that candidates share reference pixels); random unit features (float16, as stored), some
+    cells without depth; a query pyramid of random unit features."""
     k = Intrinsics(520.0, 520.0, 319.5, 239.5)
     views = []
     for i in range(n_views):
-        a = rng.normal(0, 0.05, 3)
+        a = rng.normal(0, 0.05 if i < n_views - 1 else 0.0, 3)
         rot = np.array([[1, -a[2], a[1]], [a[2], 1, -a[0]], [-a[1], a[0], 1]])
         u_, _, vt = np.linalg.svd(rot)
         pose = np.eye(4)
         pose[:3, :3] = u_ @ vt
-        pose[:3, 3] = rng.normal(0, 0.1, 3)
+        # the last frame nearly repeats the first: its points fall on the same reference pixels
+        pose[:3, 3] = rng.normal(0, 0.1, 3) if i < n_views - 1 else views[0].pose[:3, 3] + 0.002
         feats, xyz = [], []
         for lv in range(levels):
             s = STRIDES[lv]
@@ -90,6 +92,9 @@ def _random_scene(rng, n_views=3, levels=2):
     return query, views
 
 
+DROPPED = []      # how many finite candidates the reference dropped as duplicates (the case must have some)
+
+
 def _reference_pick(corr, keys, k):
     """The definition: the _PRESELECT*k best (ties: lowest column), best first, each key's first only."""
     t = min(len(corr), _PRESELECT * k)
@@ -98,6 +103,8 @@ def _reference_pick(corr, keys, k):
     for j in order:
         if np.isfinite(corr[j]) and keys[j] not in seen:
             out.append(j)
+        elif np.isfinite(corr[j]) and len(out) < k:
+            DROPPED.append(j)
         seen.add(keys[j])
     return out[:k]
 
@@ -125,11 +132,11 @@ def _reference_volume(query, views, w2r, level, prev_ref, window, k):
                 corr = cand_f @ query[y, x]
             else:
                 prev = prev_ref[y // 2, x // 2]
-                pw = transform(prev.astype(np.float64)[None], np.linalg.inv(w2r))
+                pw = np.stack(transform_elementwise(prev[None], invert_pose(w2r)), -1)
                 corr, xs = [], []
                 for n, v in enumerate(views):
                     hs, ws = v.xyz[level].shape[:2]
-                    u, vv, front = project_elementwise(pw, np.linalg.inv(v.pose), level_intrinsics(v.intrinsics, level))
+                    u, vv, front = project_elementwise(pw, invert_pose(v.pose), level_intrinsics(v.intrinsics, level))
                     cu, cv = int(np.rint(u[0])), int(np.rint(vv[0]))
                     for dy in range(-r, r + 1):
                         for dx in range(-r, r + 1):
@@ -163,14 +170,15 @@ def test_volumes_match_a_reference_one_cell_at_a_time(window):
     assert np.allclose(a.corr, corr, atol=1e-6)
     assert np.allclose(a.coords, coords, atol=1e-5)
     est = (a.norm.mean + a.norm.scale * a.coords[..., 0, :]).astype(np.float32)
+    DROPPED.clear()
+    corr, coords, valid = _reference_volume(query[1], views, w2r, 1, est, window, 16)
     for threads in (1, 2):
         b = fine_volume(query[1], views, w2r, 1, est, window=window, threads=threads)
-        corr, coords, valid = _reference_volume(query[1], views, w2r, 1, est, window, 16)
         assert np.array_equal(b.valid, valid)
-        assert 0 < (~valid).mean() < 0.5            # some cells keep fewer than K: duplicates, image borders
         assert np.allclose(b.corr, corr, atol=1e-6)
         assert np.allclose(b.coords[valid], coords[valid], atol=1e-5)
         assert not b.coords[~valid].any() and not b.corr[~valid].any()
+    assert len(DROPPED) > 100               # the de-duplication was exercised
 
 
 def test_top_k_ties_go_to_the_lowest_column_and_dedup_keeps_the_best():
