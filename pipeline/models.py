@@ -23,16 +23,32 @@ class Models:
 
 
 def _session(path: Path, threads: int):
+    """An onnxruntime session whose worker threads sleep between runs instead of spinning: a query
+    alternates short model runs with numpy and poselib work, and on 2 cores the spinning threads
+    took the CPU from that work (a kitchen dsm query 2.0x slower, every stage, in an A/B in one
+    process: docs/benchmarks.md, "Speed")."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
 
+def single_threaded_blas() -> None:
+    """One OpenBLAS thread for the whole process. The pipeline's matrix products are small (the
+    largest, 300 x 64 x 1500, takes 0.3 ms on one core) and the correlation stage runs its own
+    parallel blocks (pipeline/correlation.py): BLAS threads on top of those and of onnxruntime's only
+    wait for each other; under load a 0.3 ms product took 15-20 ms with two."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1, user_api="blas")
+
+
 def load_models(artifacts: Path = ARTIFACTS, threads: int = 2) -> Models:
+    single_threaded_blas()
     artifacts = Path(artifacts)
     manifest_path = artifacts / "manifest.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
