@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
+from functools import lru_cache
 
 from scene_store.layouts import SceneLayout
 from scene_store.store import FrameRecord, JobInfo, SceneStore
@@ -14,11 +16,23 @@ from .frames import RGBDFrame, make_frame
 from .scene_coords import coordinate_pyramid
 
 
+@lru_cache(maxsize=1)
+def _keypoint_worker() -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="register-sift")
+
+
+def _keypoints(frame: RGBDFrame):
+    kp, k_model = sparse.extract(frame.rgb, frame.intrinsics)
+    return sparse.lift(kp, frame.depth_m, k_model, frame.pose)
+
+
 def frame_record(frame: RGBDFrame, backbone: Backbone) -> FrameRecord:
+    """SIFT, two thirds of a frame's CPU time, runs in a worker thread beside the backbone and the
+    coordinate pyramid (OpenCV and onnxruntime release the GIL)."""
+    keypoints = _keypoint_worker().submit(_keypoints, frame)
     pyr = backbone(frame.rgb, frame.intrinsics)
     xyz = coordinate_pyramid(frame.depth_m, frame.intrinsics, frame.pose)
-    kp, k_model = sparse.extract(frame.rgb, frame.intrinsics)
-    kp_xyz, kp_desc = sparse.lift(kp, frame.depth_m, k_model, frame.pose)
+    kp_xyz, kp_desc = keypoints.result()
     h, w = frame.rgb.shape[:2]
     return FrameRecord(pyr.feats, xyz, pyr.descriptor, frame.pose, pyr.intrinsics, w, h, frame.name,
                        kp_xyz, kp_desc)
