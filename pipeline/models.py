@@ -37,18 +37,22 @@ def _session(path: Path, threads: int):
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
 
-def single_threaded_blas() -> None:
-    """One OpenBLAS thread for the whole process. The pipeline's matrix products are small (the
-    largest, 300 x 64 x 1500, takes 0.3 ms on one core) and the correlation stage runs its own
-    parallel blocks (pipeline/correlation.py): BLAS threads on top of those and of onnxruntime's only
-    wait for each other; under load a 0.3 ms product took 15-20 ms with two."""
+def single_threaded_libraries() -> None:
+    """One OpenBLAS thread and one FAISS (OpenMP) thread for the whole process. The pipeline's matrix
+    products are small (the largest, 300 x 64 x 1500, takes 0.3 ms on one core), the correlation
+    stage runs its own parallel blocks (pipeline/correlation.py) and a retrieval is one query
+    vector: extra threads there only wait for each other, and on 2 shared cores the wait is long
+    (a 0.3 ms product took 15-20 ms with two BLAS threads; a FAISS search of 200 frames 10-20 ms
+    with two OpenMP threads, 0.1 ms with one)."""
+    import faiss
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(1, user_api="blas")
+    faiss.omp_set_num_threads(1)
 
 
 def load_models(artifacts: Path = ARTIFACTS, threads: int = 2) -> Models:
-    single_threaded_blas()
+    single_threaded_libraries()
     artifacts = Path(artifacts)
     manifest_path = artifacts / "manifest.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
