@@ -5,7 +5,8 @@ Usage (after a benchmark that kept its store, e.g. ``python -m evaluation.bench 
     python -m evaluation.scale ../shared/data/7scenes_redkitchen --source S \\
         --rgb-intrinsics 525,525,320,240 --sizes 200,1000,3000,10000 --work /tmp/scale --json scale.json
 
-* **Growing the scene, cheaply.** The source scene's frames are copied, record by record, through
+* **Growing the scene, cheaply.** One scene per size in the ``--work`` store (kept: a rerun measures
+  the same scenes again). The source scene's frames are copied, record by record, through
   :meth:`SceneStore.add_frame` (the real files and rows) without running the backbone again. Copy c
   is the source scene moved by ``c * 50 m`` along x (poses and 3D points alike), so copies are
   distinct places, and its retrieval descriptors are blended with a fixed random unit vector
@@ -177,10 +178,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     base = _records(source, scene_id)
     work = SceneStore(args.work)
-    grown = next((s for s in work.list_scenes() if s.name == f"scale of {scene_id}"), None) \
-        or work.create_scene(f"scale of {scene_id}")
     rows = []
     for size in sorted(int(s) for s in args.sizes.split(",")):
+        name = f"scale {size} of {scene_id}"       # one scene per size: a rerun measures it again as it is
+        grown = next((s for s in work.list_scenes() if s.name == name), None) or work.create_scene(name)
         n = grow(work, grown.id, base, size)
         cmd = [sys.executable, "-m", "evaluation.scale", str(args.data_dir), "--source", str(args.source),
                "--work", str(args.work), "--methods", args.methods, "--queries", str(args.queries),
