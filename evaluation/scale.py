@@ -99,7 +99,7 @@ def grow(store: SceneStore, scene_id: str, base: list[FrameRecord], size: int, l
 
 
 def measure(data_dir: Path, store_dir: Path, scene_id: str, methods: Sequence[str], n_queries: int,
-            rgb_k, depth_k, poses: Path | None) -> dict:
+            rgb_k, depth_k, poses: Path | None, index_spec: str = "Flat") -> dict:
     """Localize ``n_queries`` evenly spaced split queries with each method in this process; latency
     percentiles, stage medians, errors, and this process's RSS (current and peak, MiB)."""
     from pipeline.frames import decode_image
@@ -115,7 +115,7 @@ def measure(data_dir: Path, store_dir: Path, scene_id: str, methods: Sequence[st
     names = query_names[::step][:n_queries]
     index = {name: i for i, name in enumerate(layout.frames.names)}
     truth = _read_poses(poses, names) if poses else {}
-    store = SceneStore(store_dir)
+    store = SceneStore(store_dir, index_spec)
     models = load_models()
     rss_loaded = _proc_status_mb("VmRSS")
     out = {"frames": len(store.list_frames(scene_id)), "queries": len(names), "rss_after_load_mb": rss_loaded,
@@ -155,6 +155,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--rgb-intrinsics", metavar="FX,FY,CX,CY")
     p.add_argument("--depth-intrinsics", metavar="FX,FY,CX,CY", help="unused; accepted as for the bench")
     p.add_argument("--poses", type=Path, metavar="DIR", help="truth poses, as for the bench")
+    p.add_argument("--index-spec", default="Flat", help="FAISS index_factory spec of the grown scenes (as "
+                   "DSMLOC_INDEX_SPEC), e.g. HNSW32; scenes are named by it, so specs do not share scenes")
     p.add_argument("--json", type=Path, metavar="OUT.json")
     p.add_argument("--measure-only", metavar="SCENE_ID", help=argparse.SUPPRESS)   # the child process
     return p
@@ -168,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     methods = [m for m in args.methods.split(",") if m]
     if args.measure_only:
         print(json.dumps(measure(args.data_dir, args.work, args.measure_only, methods, args.queries, rgb_k, None,
-                                 args.poses)))
+                                 args.poses, args.index_spec)))
         return 0
     source = SceneStore(args.source)
     scenes = [s for s in source.list_scenes() if s.frames]
@@ -177,15 +179,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {args.source} holds {len(scenes)} scenes with frames; name one with --scene", file=sys.stderr)
         return 2
     base = _records(source, scene_id)
-    work = SceneStore(args.work)
+    work = SceneStore(args.work, args.index_spec)
     rows = []
     for size in sorted(int(s) for s in args.sizes.split(",")):
-        name = f"scale {size} of {scene_id}"       # one scene per size: a rerun measures it again as it is
+        name = f"scale {size} of {scene_id} ({args.index_spec})"   # one scene per size: a rerun measures it as it is
         grown = next((s for s in work.list_scenes() if s.name == name), None) or work.create_scene(name)
         n = grow(work, grown.id, base, size)
         cmd = [sys.executable, "-m", "evaluation.scale", str(args.data_dir), "--source", str(args.source),
                "--work", str(args.work), "--methods", args.methods, "--queries", str(args.queries),
-               "--measure-only", grown.id]
+               "--index-spec", args.index_spec, "--measure-only", grown.id]
         if args.rgb_intrinsics:
             cmd += ["--rgb-intrinsics", args.rgb_intrinsics]
         if args.poses:
@@ -200,7 +202,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"{r['stage_p50_ms'].get('covisible_retrieval', 0):.0f}), median {r['median_t_cm']:.2f} cm, "
                   f"{r['pct_5cm_5deg']:.0f} % within 5 cm/5°" for m, r in row["methods"].items()), flush=True)
     if args.json:
-        args.json.write_text(json.dumps({"source": str(args.source), "scene": scene_id, "rows": rows}, indent=1))
+        args.json.write_text(json.dumps({"source": str(args.source), "scene": scene_id, "index_spec": args.index_spec,
+                                         "rows": rows}, indent=1))
         print(f"wrote {args.json}")
     return 0
 
