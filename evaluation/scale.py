@@ -15,12 +15,14 @@ Usage (after a benchmark that kept its store, e.g. ``python -m evaluation.bench 
   per-frame index rewrite of ``add_frame`` (a copy of the whole FAISS index per frame) is
   suspended while copying and the index is rebuilt once from the database, as the store does itself
   when the two disagree; that keeps a 10 000-frame scene a few minutes' work.
-* **Measuring.** Each size is measured in a fresh process (``measure`` below), which loads the models,
-  opens the store and localizes the same queries (``--queries`` of the split, evenly spaced) with each
-  method: p50 / p90 of the query latency and of its stages, the poses' errors against the layout's
-  (or ``--poses``) truth, and the process's resident memory, current and peak (``VmRSS`` / ``VmHWM``
-  of ``/proc/self/status``: file-backed, memory-mapped pages count while they are resident).
-* Latencies depend on the machine's load: compare sizes within one run.
+* **Measuring.** Each size is measured alone in a fresh process (``measure`` below), which loads the
+  models, opens the store and localizes the same queries (``--queries`` of the split, evenly spaced)
+  with each method: p50 / p90 of the query latency and of its stages, the poses' errors against the
+  layout's (or ``--poses``) truth, and the process's resident memory, current and peak (``VmRSS`` /
+  ``VmHWM`` of ``/proc/self/status``: file-backed, memory-mapped pages count while resident). Then
+  one more process localizes every query in every size's scene in turn ("interleaved"), so that the
+  sizes share the machine's load: on a shared machine that is the latency trend to read; the
+  processes apart are minutes apart and their loads are not the same.
 """
 from __future__ import annotations
 
@@ -98,10 +100,12 @@ def grow(store: SceneStore, scene_id: str, base: list[FrameRecord], size: int, l
     return n
 
 
-def measure(data_dir: Path, store_dir: Path, scene_id: str, methods: Sequence[str], n_queries: int,
-            rgb_k, depth_k, poses: Path | None, index_spec: str = "Flat") -> dict:
-    """Localize ``n_queries`` evenly spaced split queries with each method in this process; latency
-    percentiles, stage medians, errors, and this process's RSS (current and peak, MiB)."""
+def measure(data_dir: Path, store_dir: Path, scene_ids: Sequence[str], methods: Sequence[str], n_queries: int,
+            rgb_k, poses: Path | None, index_spec: str = "Flat") -> dict:
+    """Localize ``n_queries`` evenly spaced split queries with each method in this process, in every
+    scene of ``scene_ids``; with several scenes, query by query in a rotating order, so that every
+    scene sees the same machine load. Per scene and method: latency percentiles, stage medians and
+    errors; and this process's RSS (current and peak, MiB), meaningful for one scene at a time."""
     from pipeline.frames import decode_image
     from pipeline.localize import localize
     from pipeline.models import load_models
@@ -118,29 +122,45 @@ def measure(data_dir: Path, store_dir: Path, scene_id: str, methods: Sequence[st
     store = SceneStore(store_dir, index_spec)
     models = load_models()
     rss_loaded = _proc_status_mb("VmRSS")
-    out = {"frames": len(store.list_frames(scene_id)), "queries": len(names), "rss_after_load_mb": rss_loaded,
-           "methods": {}}
+    k = rgb_k or layout.intrinsics
     images = [(name, decode_image(layout.frames[index[name]].image)) for name in names]
-    localize(images[0][1], rgb_k or layout.intrinsics, store, scene_id, models, methods[0])   # warm-up
+    for sid in scene_ids:
+        localize(images[0][1], k, store, sid, models, methods[0])      # warm-up: index, camera table
+    acc = {(sid, m): ([], {}, []) for sid in scene_ids for m in methods}
     for m in methods:
-        lat, stages, errs = [], {}, []
-        for name, rgb in images:
-            t = time.perf_counter()
-            res = localize(rgb, rgb_k or layout.intrinsics, store, scene_id, models, m)
-            lat.append(1e3 * (time.perf_counter() - t))
-            for s, ms in res.timings_ms.items():
-                stages.setdefault(s, []).append(ms)
-            true_pose = truth.get(name, layout.frames[index[name]].pose)
-            errs.append(pose_errors(res.pose_c2w if res.localized else None, true_pose))
-        e = np.array(errs, np.float64)
-        out["methods"][m] = {
-            "latency_p50_ms": float(np.percentile(lat, 50)), "latency_p90_ms": float(np.percentile(lat, 90)),
-            "stage_p50_ms": {s: float(np.median(v)) for s, v in stages.items() if s != "total"},
-            "median_t_cm": float(100 * np.median(e[:, 0])), "median_r_deg": float(np.median(e[:, 1])),
-            "pct_5cm_5deg": float(100 * np.mean((e[:, 0] < 0.05) & (e[:, 1] < 5)))}
+        for qi, (name, rgb) in enumerate(images):
+            r = qi % len(scene_ids)
+            for sid in list(scene_ids[r:]) + list(scene_ids[:r]):
+                lat, stages, errs = acc[(sid, m)]
+                t = time.perf_counter()
+                res = localize(rgb, k, store, sid, models, m)
+                lat.append(1e3 * (time.perf_counter() - t))
+                for st, ms in res.timings_ms.items():
+                    stages.setdefault(st, []).append(ms)
+                errs.append(pose_errors(res.pose_c2w if res.localized else None,
+                                        truth.get(name, layout.frames[index[name]].pose)))
+    out = {"queries": len(names), "rss_after_load_mb": rss_loaded, "scenes": {}}
+    for sid in scene_ids:
+        row = {"frames": len(store.list_frames(sid)), "methods": {}}
+        for m in methods:
+            lat, stages, errs = acc[(sid, m)]
+            e = np.array(errs, np.float64)
+            row["methods"][m] = {
+                "latency_p50_ms": float(np.percentile(lat, 50)), "latency_p90_ms": float(np.percentile(lat, 90)),
+                "stage_p50_ms": {st: float(np.median(v)) for st, v in stages.items() if st != "total"},
+                "median_t_cm": float(100 * np.median(e[:, 0])), "median_r_deg": float(np.median(e[:, 1])),
+                "pct_5cm_5deg": float(100 * np.mean((e[:, 0] < 0.05) & (e[:, 1] < 5)))}
+        out["scenes"][sid] = row
     out["rss_mb"] = _proc_status_mb("VmRSS")
     out["peak_rss_mb"] = _proc_status_mb("VmHWM")
     return out
+
+
+def _describe(r: dict) -> str:
+    return "; ".join(f"{m} p50 {x['latency_p50_ms']:.0f} ms p90 {x['latency_p90_ms']:.0f} ms (retrieval "
+                     f"{x['stage_p50_ms'].get('retrieval', 0):.0f}, co-visible "
+                     f"{x['stage_p50_ms'].get('covisible_retrieval', 0):.0f}), median {x['median_t_cm']:.2f} cm, "
+                     f"{x['pct_5cm_5deg']:.0f} % within 5 cm/5°" for m, x in r["methods"].items())
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -169,7 +189,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rgb_k = parse_intrinsics(args.rgb_intrinsics, "--rgb-intrinsics")
     methods = [m for m in args.methods.split(",") if m]
     if args.measure_only:
-        print(json.dumps(measure(args.data_dir, args.work, args.measure_only, methods, args.queries, rgb_k, None,
+        print(json.dumps(measure(args.data_dir, args.work, args.measure_only.split(","), methods, args.queries, rgb_k,
                                  args.poses, args.index_spec)))
         return 0
     source = SceneStore(args.source)
@@ -180,30 +200,35 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     base = _records(source, scene_id)
     work = SceneStore(args.work, args.index_spec)
-    rows = []
-    for size in sorted(int(s) for s in args.sizes.split(",")):
-        name = f"scale {size} of {scene_id} ({args.index_spec})"   # one scene per size: a rerun measures it as it is
-        grown = next((s for s in work.list_scenes() if s.name == name), None) or work.create_scene(name)
-        n = grow(work, grown.id, base, size)
+    rows, ids = [], []
+
+    def child(scene_ids: list[str]) -> dict:
         cmd = [sys.executable, "-m", "evaluation.scale", str(args.data_dir), "--source", str(args.source),
                "--work", str(args.work), "--methods", args.methods, "--queries", str(args.queries),
-               "--index-spec", args.index_spec, "--measure-only", grown.id]
+               "--index-spec", args.index_spec, "--measure-only", ",".join(scene_ids)]
         if args.rgb_intrinsics:
             cmd += ["--rgb-intrinsics", args.rgb_intrinsics]
         if args.poses:
             cmd += ["--poses", str(args.poses)]
-        row = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True,
-                                        cwd=Path(__file__).resolve().parents[1]).stdout.splitlines()[-1])
-        rows.append(row)
-        print(f"{n:6d} frames: rss {row['rss_mb']:.0f} MiB (peak {row['peak_rss_mb']:.0f}, after loading "
-              f"{row['rss_after_load_mb']:.0f}); " + "; ".join(
-                  f"{m} p50 {r['latency_p50_ms']:.0f} ms p90 {r['latency_p90_ms']:.0f} ms "
-                  f"(retrieval {r['stage_p50_ms'].get('retrieval', 0):.0f}, co-visible "
-                  f"{r['stage_p50_ms'].get('covisible_retrieval', 0):.0f}), median {r['median_t_cm']:.2f} cm, "
-                  f"{r['pct_5cm_5deg']:.0f} % within 5 cm/5°" for m, r in row["methods"].items()), flush=True)
+        return json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True,
+                                         cwd=Path(__file__).resolve().parents[1]).stdout.splitlines()[-1])
+
+    for size in sorted(int(s) for s in args.sizes.split(",")):
+        name = f"scale {size} of {scene_id} ({args.index_spec})"   # one scene per size: a rerun measures it as it is
+        grown = next((s for s in work.list_scenes() if s.name == name), None) or work.create_scene(name)
+        n = grow(work, grown.id, base, size)
+        row = child([grown.id])                  # alone in a fresh process: its memory
+        rows.append(row | {"size": n})
+        ids.append(grown.id)
+        print(f"{n:6d} frames alone: rss {row['rss_mb']:.0f} MiB (peak {row['peak_rss_mb']:.0f}, after loading "
+              f"{row['rss_after_load_mb']:.0f}); {_describe(row['scenes'][grown.id])}", flush=True)
+    interleaved = child(ids) if len(ids) > 1 else None   # every size, query by query: the latency trend
+    if interleaved:
+        for sid, r in interleaved["scenes"].items():
+            print(f"{r['frames']:6d} frames interleaved: {_describe(r)}", flush=True)
     if args.json:
         args.json.write_text(json.dumps({"source": str(args.source), "scene": scene_id, "index_spec": args.index_spec,
-                                         "rows": rows}, indent=1))
+                                         "alone": rows, "interleaved": interleaved}, indent=1))
         print(f"wrote {args.json}")
     return 0
 
