@@ -1,6 +1,7 @@
 """Registration: validated RGB-D frames -> what the store keeps (computed once, never per query)."""
 from __future__ import annotations
 
+import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
@@ -18,7 +19,9 @@ from .scene_coords import coordinate_pyramid
 
 @lru_cache(maxsize=1)
 def _keypoint_worker() -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="register-sift")
+    """Shared by every registering thread (uploads and import jobs), one worker per core, so that
+    concurrent registrations do not queue their SIFT behind each other."""
+    return ThreadPoolExecutor(max_workers=os.cpu_count() or 2, thread_name_prefix="register-sift")
 
 
 def _keypoints(frame: RGBDFrame):
