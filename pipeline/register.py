@@ -73,21 +73,37 @@ def import_layout(store: SceneStore, backbone: Backbone, job: JobInfo, layout: S
                                                    "form field"})
         store.update_job(job)
         return job
-    for i, name in enumerate(layout.frames.names):
+    names = layout.frames.names
+
+    def prepared(i: int):
+        """Frame ``i`` read and validated, or the refusal to record for it (in order)."""
         try:
             raw = layout.frames[i]
-            frame = make_frame(raw.image, raw.depth, raw.pose, k, depth_intrinsics, scale, name, max_pixels)
-            frame_id, _ = register(store, backbone, job.scene_id, frame)
-            job.frame_ids.append(frame_id)
-        except NotFoundError:          # the scene was deleted while importing: nothing left to do
-            job.status = "failed"
-            job.errors.append({"frame": name, "error": "scene was deleted during the import"})
-            store.update_job(job)
-            return job
+            return make_frame(raw.image, raw.depth, raw.pose, k, depth_intrinsics, scale, names[i], max_pixels), None
         except DsmlocError as e:
-            job.errors.append({"frame": name, "error": str(e)})
-        job.done += 1
-        store.update_job(job)
+            return None, e
+
+    # the next frame is read and validated while this one is registered: decoding overlaps the
+    # backbone, SIFT and the fsynced write
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="import-read") as ahead:
+        upcoming = ahead.submit(prepared, 0) if names else None
+        for i, name in enumerate(names):
+            frame, refusal = upcoming.result()
+            upcoming = ahead.submit(prepared, i + 1) if i + 1 < len(names) else None
+            try:
+                if refusal is not None:
+                    raise refusal
+                frame_id, _ = register(store, backbone, job.scene_id, frame)
+                job.frame_ids.append(frame_id)
+            except NotFoundError:          # the scene was deleted while importing: nothing left to do
+                job.status = "failed"
+                job.errors.append({"frame": name, "error": "scene was deleted during the import"})
+                store.update_job(job)
+                return job
+            except DsmlocError as e:
+                job.errors.append({"frame": name, "error": str(e)})
+            job.done += 1
+            store.update_job(job)
     job.status = "done" if job.frame_ids or not job.total else "failed"
     store.update_job(job)
     return job
