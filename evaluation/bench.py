@@ -57,9 +57,13 @@ from .metrics import COORD_THRESHOLDS_M, coord_key, coordinate_accuracy, format_
 DEFAULT_METHODS = ("top1", "dsm")
 
 
-def parse_intrinsics(text: str | None, field: str) -> Intrinsics | None:
-    """``"fx,fy,cx,cy"`` (pixels) -> :class:`Intrinsics`; None stays None."""
+def parse_intrinsics(text: str | None, field: str, distortion: str | None = None,
+                     distortion_field: str = "--distortion") -> Intrinsics | None:
+    """``"fx,fy,cx,cy"`` (pixels) and optional ``"k1,k2,p1,p2[,k3[,k4,k5,k6]]"`` -> :class:`Intrinsics`;
+    None stays None."""
     if text is None:
+        if distortion is not None:
+            raise InputError(distortion_field, f"needs {field} (the coefficients belong to that camera)")
         return None
     try:
         values = [float(x) for x in text.split(",")]
@@ -67,7 +71,15 @@ def parse_intrinsics(text: str | None, field: str) -> Intrinsics | None:
         raise InputError(field, f"expected fx,fy,cx,cy (four numbers in pixels), got {text!r}") from None
     if len(values) != 4:
         raise InputError(field, f"expected fx,fy,cx,cy (four numbers in pixels), got {text!r}")
-    return Intrinsics.parse(values, field)
+    k = Intrinsics.parse(values, field)
+    if distortion is None:
+        return k
+    try:
+        coeffs = [float(x) for x in distortion.split(",")]
+    except ValueError:
+        raise InputError(distortion_field, f"expected comma-separated numbers k1,k2,p1,p2[,k3...], got "
+                                           f"{distortion!r}") from None
+    return Intrinsics.parse({**k.as_dict(), "distortion": coeffs}, distortion_field)
 
 
 def load_split(path: Path) -> tuple[list[str], list[str]]:
@@ -332,6 +344,11 @@ def build_parser(prog: str = "python -m evaluation.bench", description: str | No
                    help="image camera, pixels (default: the folder's intrinsics file, depth registered)")
     p.add_argument("--depth-intrinsics", metavar="FX,FY,CX,CY",
                    help="depth camera, pixels, if the depth is not registered to the image")
+    p.add_argument("--distortion", metavar="K1,K2,P1,P2[,K3[,K4,K5,K6]]",
+                   help="OpenCV lens distortion of the image camera (needs --rgb-intrinsics); images are "
+                        "undistorted to the pinhole with the same fx, fy, cx, cy")
+    p.add_argument("--depth-distortion", metavar="K1,K2,P1,P2[,K3...]",
+                   help="lens distortion of a separate depth camera (needs --depth-intrinsics)")
     p.add_argument("--depth-scale", type=float, help="depth units per metre (default: the layout's, 1000)")
     p.add_argument("--split", type=Path, help="split file (default: DATA_DIR/split.json)")
     p.add_argument("--poses", type=Path, metavar="DIR",
@@ -363,8 +380,9 @@ def run_from_args(args: argparse.Namespace, methods: Sequence[str]) -> dict:
         require_matplotlib()
     elif args.plot_query is not None:
         raise ValueError("--plot-query needs --plots DIR")
-    rgb_k = parse_intrinsics(args.rgb_intrinsics, "--rgb-intrinsics")
-    depth_k = parse_intrinsics(args.depth_intrinsics, "--depth-intrinsics")
+    rgb_k = parse_intrinsics(args.rgb_intrinsics, "--rgb-intrinsics", args.distortion, "--distortion")
+    depth_k = parse_intrinsics(args.depth_intrinsics, "--depth-intrinsics", args.depth_distortion,
+                               "--depth-distortion")
     keep_maps: bool | str = False if args.plots is None else (args.plot_query or True)
     models = None
     if args.artifacts is not None:

@@ -2,7 +2,8 @@
 
 * Poses are camera-to-world 4x4 matrices, OpenCV axes (x right, y down, z forward), metres.
 * Intrinsics are ``fx, fy, cx, cy`` in pixels, OpenCV's pixel-centre convention: the centre of the
-  top-left pixel is (0, 0). Resizing an image by ``s`` therefore maps ``u`` to ``(u + 0.5) * s - 0.5``;
+  top-left pixel is (0, 0), with optional OpenCV ``distortion`` coefficients (:mod:`pipeline.lens`
+  undoes them once, so every stage after it sees a pinhole camera). Resizing an image by ``s`` therefore maps ``u`` to ``(u + 0.5) * s - 0.5``;
   :meth:`Intrinsics.scaled` applies exactly that, so pooled grids and full images stay consistent
   (the reference DSM code ignores the half pixel, a known small bias we avoid).
 """
@@ -14,6 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError
+from .lens import check_monotonic, parse_distortion
+
+KEYS = ("fx", "fy", "cx", "cy", "distortion")
 
 
 @dataclass(frozen=True)
@@ -22,19 +26,33 @@ class Intrinsics:
     fy: float
     cx: float
     cy: float
+    distortion: tuple[float, ...] = ()    # OpenCV k1, k2, p1, p2[, k3[, k4, k5, k6]]; () = pinhole
+
+    def __post_init__(self):
+        object.__setattr__(self, "distortion", tuple(float(c) for c in self.distortion))
 
     @classmethod
     def parse(cls, obj, field: str = "intrinsics") -> "Intrinsics":
-        """Validate a ``{"fx","fy","cx","cy"}`` mapping (or a 4-sequence) from a request or a file."""
+        """Validate a ``{"fx","fy","cx","cy"[,"distortion"]}`` mapping (or a 4-sequence) from a request
+        or a file. An unknown key is an error: a misspelt or unsupported field silently ignored would
+        give a pose computed for another camera."""
+        coeffs = ()
         if isinstance(obj, dict):
+            unknown = [str(k) for k in obj if k not in KEYS]
+            if unknown:
+                raise InputError(field, f"unknown key(s) {', '.join(unknown)}; expected fx, fy, cx, cy and "
+                                        "optionally distortion")
             missing = [k for k in ("fx", "fy", "cx", "cy") if k not in obj]
             if missing:
                 raise InputError(field, f"missing key(s) {', '.join(missing)}; expected fx, fy, cx, cy")
             values = [obj["fx"], obj["fy"], obj["cx"], obj["cy"]]
+            if obj.get("distortion") is not None:
+                coeffs = parse_distortion(obj["distortion"], field)
         elif isinstance(obj, (list, tuple)) and len(obj) == 4:
             values = list(obj)
         else:
-            raise InputError(field, 'expected a JSON object {"fx":..,"fy":..,"cx":..,"cy":..}')
+            raise InputError(field, 'expected a JSON object {"fx":..,"fy":..,"cx":..,"cy":..} (and optionally '
+                                    '"distortion": [k1, k2, p1, p2, ...])')
         out = []
         for name, v in zip(("fx", "fy", "cx", "cy"), values):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
@@ -48,7 +66,7 @@ class Intrinsics:
             out.append(v)
         if out[0] <= 0 or out[1] <= 0:
             raise InputError(field, f"fx and fy must be positive, got fx={out[0]}, fy={out[1]}")
-        return cls(*out)
+        return cls(*out, distortion=coeffs)
 
     def check_plausible(self, width: int, height: int, field: str = "intrinsics") -> "Intrinsics":
         """Reject intrinsics that cannot belong to a ``width`` x ``height`` image (focal lengths beyond
@@ -61,18 +79,27 @@ class Intrinsics:
         if abs(self.cx) > 10 * width or abs(self.cy) > 10 * height:
             raise InputError(field, f"principal point ({self.cx:g}, {self.cy:g}) is far outside the "
                                     f"{width}x{height} image")
+        check_monotonic(self.distortion, self.fx, self.fy, self.cx, self.cy, width, height, field)
         return self
+
+    def pinhole(self) -> "Intrinsics":
+        """The same camera without its lens distortion: what :func:`pipeline.lens.undistort` makes."""
+        return Intrinsics(self.fx, self.fy, self.cx, self.cy)
 
     def scaled(self, sx: float, sy: float | None = None) -> "Intrinsics":
         """Intrinsics of the same camera after resizing the image by ``sx`` (and ``sy``)."""
         sy = sx if sy is None else sy
-        return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5)
+        return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
+                          self.distortion)   # coefficients act on normalised coordinates: unchanged
 
     def matrix(self) -> np.ndarray:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
 
     def as_dict(self) -> dict:
-        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
+        out = {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
+        if self.distortion:
+            out["distortion"] = list(self.distortion)
+        return out
 
 
 def parse_pose(obj, field: str = "pose", tol: float = 1e-3) -> np.ndarray:

@@ -21,6 +21,7 @@ from numbers import Real
 import cv2
 import numpy as np
 
+from . import lens
 from .camera import Intrinsics, parse_pose
 from .errors import InputError
 
@@ -302,9 +303,12 @@ def make_frame(image: bytes, depth: bytes, pose, intrinsics, depth_intrinsics=No
 
     * ``image``: JPEG/PNG/WebP/BMP bytes; ``depth``: single-channel 16-bit PNG bytes.
     * ``pose``: camera-to-world 4x4 (nested lists or array), metres.
-    * ``intrinsics``: of the image, an :class:`Intrinsics` or ``{"fx","fy","cx","cy"}`` in pixels.
+    * ``intrinsics``: of the image, an :class:`Intrinsics` or ``{"fx","fy","cx","cy"}`` in pixels,
+      optionally with ``distortion``: the frame is then undistorted (:mod:`pipeline.lens`) and the
+      returned frame is a pinhole one with the same fx, fy, cx, cy.
     * ``depth_intrinsics``: None means the depth is registered to the image (it must then have the same
-      size); given, the depth map is treated as its own camera and reprojected (any size).
+      size, and shares the image's lens); given, the depth map is treated as its own camera (with its
+      own ``distortion``, if any) and reprojected (any size).
     * ``depth_scale``: depth units per metre (1000 = mm, 5000 = TUM).
 
     Cheap checks (intrinsics, pose, scale) run before any decoding.
@@ -324,8 +328,13 @@ def make_frame(image: bytes, depth: bytes, pose, intrinsics, depth_intrinsics=No
                                   "a registered depth map must match the image size (give "
                                   "depth_intrinsics to reproject an unregistered one)")
     depth_m = depth_to_metres(raw, scale)
-    if depth_k is not None and not (depth_k == image_k and raw.shape == (h, w)):
-        depth_m = reproject_depth(depth_m, depth_k, image_k, (h, w))
+    rgb = lens.undistort(rgb, image_k)
+    if depth_k is None or (depth_k == image_k and raw.shape == (h, w)):
+        depth_m = lens.undistort(depth_m, image_k, nearest=True)
+    else:
+        depth_m = reproject_depth(lens.undistort(depth_m, depth_k, nearest=True), depth_k.pinhole(),
+                                  image_k.pinhole(), (h, w))
+    image_k = image_k.pinhole()
     share = float((depth_m > 0).mean())
     if share < MIN_VALID_DEPTH:
         raise InputError("depth", f"only {100 * share:.2f} % of the pixels have depth "

@@ -13,7 +13,7 @@ import numpy as np
 
 from scene_store.store import SceneStore
 
-from . import refine, retrieval, sparse
+from . import lens, refine, retrieval, sparse
 from .camera import Intrinsics
 from .correlation import Temporal
 from .dense import DenseConfig, DenseResult, regress
@@ -131,8 +131,10 @@ class Prepared:
 def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
             conf: MethodConfig) -> Prepared:
     """Backbone and retrieval. With ``conf.covisible`` the appearance-retrieved frames only serve a
-    first, coarse estimate, and the frames matched in the end are the ones that see its points."""
+    first, coarse estimate, and the frames matched in the end are the ones that see its points. A lens's
+    distortion is undone first, as it was for the scene's frames (:mod:`pipeline.lens`)."""
     t0 = time.perf_counter()
+    rgb, intrinsics = lens.undistort(rgb, intrinsics), intrinsics.pinhole()
     pyr = models.backbone(rgb, intrinsics)
     t1 = time.perf_counter()
     if scene_id is None:

@@ -203,9 +203,9 @@ def _read_k_matrix(path: Path) -> Intrinsics:
     return _intrinsics_from(path.name, k[0, 0], k[1, 1], k[0, 2], k[1, 2])
 
 
-def _intrinsics_from(source: str, fx, fy, cx, cy) -> Intrinsics:
+def _intrinsics_from(source: str, fx, fy, cx, cy, distortion=None) -> Intrinsics:
     try:
-        return Intrinsics.parse({"fx": fx, "fy": fy, "cx": cx, "cy": cy})
+        return Intrinsics.parse({"fx": fx, "fy": fy, "cx": cx, "cy": cy, "distortion": distortion})
     except InputError as e:
         raise InputError("archive", f"{source}: {e.message}") from None
 
@@ -289,7 +289,8 @@ def _read_tum(folder: Path, files: dict[str, Path], max_dt: float) -> SceneLayou
 
 
 def _read_tum_yaml(folder: Path) -> tuple[Intrinsics | None, float]:
-    """Intrinsics and DepthMapFactor from the first ``*.yaml``/``*.yml`` (sorted) that has Camera.fx.
+    """Intrinsics (with the lens's ``Camera.k1, k2, p1, p2[, k3]`` when given) and DepthMapFactor from
+    the first ``*.yaml``/``*.yml`` (sorted) that has Camera.fx.
 
     ORB-SLAM style files (``Camera.fx: 535.4``, ``Camera1.fx`` in v3); parsed with regexes so we need no
     YAML library (and OpenCV's ``%YAML:1.0`` header trips PyYAML anyway).
@@ -306,7 +307,13 @@ def _read_tum_yaml(folder: Path) -> tuple[Intrinsics | None, float]:
         if len(values) < 4:
             missing = ", ".join(f"Camera.{k}" for k in ("fx", "fy", "cx", "cy") if k not in values)
             raise InputError("archive", f"{path.name}: missing {missing}")
-        intrinsics = _intrinsics_from(path.name, **values)
+        lens = {}
+        for key in ("k1", "k2", "p1", "p2", "k3"):
+            m = re.search(rf"^\s*Camera1?\.{key}\s*:\s*{_NUMBER}\s*(?:#.*)?$", text, re.MULTILINE)
+            if m:
+                lens[key] = float(m.group(1))
+        distortion = [lens.get(k, 0.0) for k in ("k1", "k2", "p1", "p2", "k3")[:5 if "k3" in lens else 4]]
+        intrinsics = _intrinsics_from(path.name, **values, distortion=distortion if lens else None)
         m = re.search(rf"^\s*DepthMapFactor\s*:\s*{_NUMBER}", text, re.MULTILINE)
         scale = float(m.group(1)) if m else TUM_DEPTH_SCALE
         if not (math.isfinite(scale) and scale > 0):

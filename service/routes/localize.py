@@ -22,7 +22,8 @@ from ..schemas import DenseMap, LocalizeResponse, Pose, RetrievedFrame
 router = APIRouter(tags=["localize"])
 
 _IMAGE = File(description="the query photo, PNG or JPEG")
-_INTRINSICS = Form(description='JSON {"fx","fy","cx","cy"} of the photo, pixels')
+_INTRINSICS = Form(description='JSON {"fx","fy","cx","cy"} of the photo, pixels, and optionally "distortion": '
+                                 'OpenCV [k1, k2, p1, p2], [k1, k2, p1, p2, k3] or the 8-term rational form')
 _RETURN = Form(False, description="also return the dense scene-coordinate map and its confidence")
 _METHOD = Form("dsm", description="dsm (learned heads, default), top1 (best-correlated candidate, no heads) "
                                   "or sparse (SIFT matching)")

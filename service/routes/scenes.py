@@ -63,7 +63,8 @@ def add_frame(scene_id: str,
               image: UploadFile = File(description="PNG or JPEG"),
               depth: UploadFile = File(description="16-bit single-channel PNG"),
               pose: str = Form(description="JSON 4x4 camera-to-world, row-major nested lists, metres, OpenCV axes"),
-              intrinsics: str = Form(description='JSON {"fx","fy","cx","cy"} of the image, pixels'),
+              intrinsics: str = Form(description='JSON {"fx","fy","cx","cy"} of the image, pixels, and '
+                                                'optionally "distortion" (OpenCV k1, k2, p1, p2[, k3[, k4, k5, k6]])'),
               depth_intrinsics: str | None = Form(None, description="JSON intrinsics of the depth camera when "
                                                                      "depth is not registered to the image"),
               depth_scale: float = Form(1000.0, description="depth units per metre (1000 = mm, 5000 = TUM)"),
