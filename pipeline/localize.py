@@ -46,11 +46,16 @@ class MethodConfig:
     # TUM), so exact data gets the tight threshold it prefers and a real camera the loose one
     refine_residual_scale: float = 2.5
     refine_min_px: float = 3.0
+    refine_dense: bool = True       # the refinement uses the cells' sub-cell correspondences ...
+    guided: bool = False            # ... and/or SIFT keypoints matched near where the map's pose puts
+    guided_radius_px: float = 12.0  # the scene's keypoints (sparse.matches_by_projection), in this disc
 
 
 METHODS: dict[str, MethodConfig] = {
-    "dsm": MethodConfig(DenseConfig(learned=True), min_confidence=0.3),
-    "top1": MethodConfig(DenseConfig(learned=False)),
+    # dense methods refine on their cells' sub-cell matches and on keypoints matched near the map's
+    # pose; chosen on TUM fr3 cabinet (tuning scene): (1 cm, 1°) 51.7 -> 58.6 % (docs/benchmarks.md)
+    "dsm": MethodConfig(DenseConfig(learned=True), min_confidence=0.3, guided=True),
+    "top1": MethodConfig(DenseConfig(learned=False), guided=True),
     "sparse": MethodConfig(DenseConfig(learned=False), matcher="sparse", pnp_threshold_px=8.0),
 }
 
@@ -223,9 +228,15 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
     cells = np.zeros(use.shape, bool)
     cells[use] = pnp.inliers
     h, w = use.shape
-    pix2, pts2 = refine.correspondences(dense.coords_world, p.pyr.feats[-1], p.views, models.fine,
-                                        refine.spread(cells, conf.refine_cells), cell_centres(h, w),
-                                        conf.refine_window)
+    pix2, pts2 = np.zeros((0, 2)), np.zeros((0, 3))
+    if conf.refine_dense:
+        pix2, pts2 = refine.correspondences(dense.coords_world, p.pyr.feats[-1], p.views, models.fine,
+                                            refine.spread(cells, conf.refine_cells), cell_centres(h, w),
+                                            conf.refine_window)
+    if conf.guided:
+        kp, _ = sparse.extract(p.rgb, p.intrinsics)
+        pix3, pts3 = sparse.matches_by_projection(kp, p.views, pnp.pose_c2w, p.pyr.intrinsics, conf.guided_radius_px)
+        pix2, pts2 = np.concatenate([pix2, pix3]), np.concatenate([pts2, pts3])
     noise = np.median(reprojection_errors(pnp.pose_c2w, pix[pnp.inliers], pts[pnp.inliers], p.pyr.intrinsics))
     threshold = float(np.clip(conf.refine_residual_scale * noise, conf.refine_min_px, conf.pnp_threshold_px))
     return refine_pose(pnp.pose_c2w, pix2, pts2, p.pyr.intrinsics, threshold, conf.refine_loss), float(noise)

@@ -48,8 +48,17 @@ def extract(rgb: np.ndarray, k: Intrinsics) -> tuple[Keypoints, Intrinsics]:
     return Keypoints(xy, desc), k
 
 
+LIFT_MIN_VALID = 5      # of the 3x3 depth pixels around a keypoint
+LIFT_MAX_SPREAD = 0.05  # (max - min) / median of those: more is a depth edge, where no depth is the point's
+
+
 def lift(kp: Keypoints, depth_m: np.ndarray, k_model: Intrinsics, pose_c2w: np.ndarray):
     """World points (m, 3) of the keypoints that have depth, and their descriptors.
+
+    The depth is the median of the valid pixels of the 3x3 window around the keypoint; a keypoint whose
+    window straddles a depth edge (spread beyond ``LIFT_MAX_SPREAD``) or has fewer than
+    ``LIFT_MIN_VALID`` valid pixels is dropped: a corner keypoint lifted with the background's depth
+    is an outlier PnP must fight, and a single Kinect pixel is noisier than nine.
 
     ``depth_m`` is at the uploaded image's resolution (any size); keypoints and ``k_model`` are at the
     backbone resolution."""
@@ -57,10 +66,19 @@ def lift(kp: Keypoints, depth_m: np.ndarray, k_model: Intrinsics, pose_c2w: np.n
     th, tw = INPUT_HW
     u = np.rint((kp.xy[:, 0] + 0.5) * w / tw - 0.5).astype(int)
     v = np.rint((kp.xy[:, 1] + 0.5) * h / th - 0.5).astype(int)
-    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    inside = (u >= 1) & (u < w - 1) & (v >= 1) & (v < h - 1)
+    du, dv = np.meshgrid(np.arange(-1, 2), np.arange(-1, 2))
+    win = depth_m[np.clip(v[:, None] + dv.reshape(-1), 0, h - 1), np.clip(u[:, None] + du.reshape(-1), 0, w - 1)]
+    win = np.where(np.isfinite(win) & (win > 0), win, np.nan).astype(np.float32)
+    n_valid = np.isfinite(win).sum(axis=1)
+    ok = inside & (n_valid >= LIFT_MIN_VALID)
     z = np.zeros(len(u), np.float32)
-    z[inside] = depth_m[v[inside], u[inside]]
-    ok = inside & (z > 0) & np.isfinite(z)
+    if ok.any():
+        sub = win[ok]
+        med = np.nanmedian(sub, axis=1)
+        spread = (np.nanmax(sub, axis=1) - np.nanmin(sub, axis=1)) / med
+        z[ok] = np.where(spread <= LIFT_MAX_SPREAD, med, 0)
+    ok &= z > 0
     x = (kp.xy[ok, 0] - k_model.cx) / k_model.fx * z[ok]
     y = (kp.xy[ok, 1] - k_model.cy) / k_model.fy * z[ok]
     pts = np.stack([x, y, z[ok]], axis=1).astype(np.float32)
@@ -74,3 +92,46 @@ def mutual_matches(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     matcher = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True)
     m = matcher.match(a.astype(np.float32), b.astype(np.float32))
     return np.array([(x.queryIdx, x.trainIdx) for x in m], int).reshape(-1, 2)
+
+
+def matches_by_projection(kp: Keypoints, views, pose_c2w: np.ndarray, k: Intrinsics, radius_px: float,
+                          ratio: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+    """Query keypoints matched to each retrieved frame's keypoints *near where a first pose puts them*:
+    every scene keypoint's world point is projected into the query with ``pose_c2w``, and a pair is
+    kept when the two are each other's best RootSIFT match among the keypoints within ``radius_px`` of
+    that projection, and the query keypoint's best is clearly better than its second best (``ratio``).
+
+    Why: matching the whole image (:func:`mutual_matches`) loses every keypoint whose descriptor has
+    a twin elsewhere (tiles, cupboard doors); with the dense pose the candidates are a handful of
+    keypoints in a small disc, so the same descriptors give more and cleaner correspondences, each at
+    SIFT's sub-pixel position. Returns (pixels (m, 2), world points (m, 3)) over all views."""
+    from .camera import invert_pose, project_elementwise
+
+    if len(kp.xy) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 3))
+    w2c = invert_pose(pose_c2w)
+    qd = kp.desc.astype(np.float32)
+    q2 = (qd ** 2).sum(axis=1)
+    cols = np.arange(len(qd))
+    pix, pts = [], []
+    for v in views:
+        if v.kp_xyz is None or len(v.kp_xyz) == 0:
+            continue
+        xyz = np.asarray(v.kp_xyz, np.float64)
+        d = np.asarray(v.kp_desc, np.float32)
+        u, vv, front = project_elementwise(xyz, w2c, k)
+        near = ((u[:, None] - kp.xy[None, :, 0]) ** 2 + (vv[:, None] - kp.xy[None, :, 1]) ** 2 < radius_px ** 2)
+        near &= front[:, None]
+        dist = np.where(near, (d ** 2).sum(axis=1)[:, None] + q2[None] - 2 * d @ qd.T, np.inf)   # (m, n)
+        best = np.argmin(dist, axis=0)
+        first = dist[best, cols]
+        dist[best, cols] = np.inf
+        second = dist.min(axis=0)
+        dist[best, cols] = first
+        good = np.isfinite(first) & (np.sqrt(np.maximum(first, 0)) < ratio * np.sqrt(np.maximum(second, 0)))
+        good &= np.argmin(dist, axis=1)[best] == cols          # mutual within the disc
+        pix.append(kp.xy[good])
+        pts.append(xyz[best[good]])
+    if not pix:
+        return np.zeros((0, 2)), np.zeros((0, 3))
+    return np.concatenate(pix).astype(np.float64), np.concatenate(pts)
