@@ -13,15 +13,33 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+SHARED_DATA = Path(os.environ.get("DSMLOC_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
+"""``../shared/data`` beside the clone; ``DSMLOC_SHARED_DATA`` points elsewhere (an empty folder shows what a
+clone without the data runs)."""
+SHARED_SCENES = ("7scenes_redkitchen", "tum_fr3_cabinet", "icl_livingroom1")
+
+
+def need_shared(path: Path) -> Path:
+    """``path`` (under ``../shared``), or skip the calling test with a reason naming the missing folder.
+    The one gate for the shared data: every test that reads it comes through here (or ``shared_data``)."""
+    if not path.exists():
+        pytest.skip(f"needs the shared data: {path} not found (a clone without ../shared/data tests "
+                    "the product on generated scenes only)")
+    return path
 
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
-    """``/work/shared/data`` (7scenes_redkitchen, tum_fr3_cabinet, icl_livingroom1); skips if absent."""
-    if not SHARED_DATA.is_dir():
-        pytest.skip(f"real data not found at {SHARED_DATA}")
+    """``../shared/data`` (7scenes_redkitchen, tum_fr3_cabinet, icl_livingroom1); skips if any is absent."""
+    for scene in SHARED_SCENES:
+        need_shared(SHARED_DATA / scene)
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def shared_tools() -> Path:
+    """``../shared/tools`` (outside programs that use the API: api_client.py, bad_input.py); skips if absent."""
+    return need_shared(SHARED_DATA.parent / "tools")
 
 
 @pytest.fixture(scope="session")
@@ -60,9 +78,7 @@ def icl_views(icl_frames):
 # HTTP fixtures: the real app (TestClient, lifespan runs), the real store on disk, the real ONNX models
 # ------------------------------------------------------------------------------------------------
 REPO = Path(__file__).resolve().parents[1]
-ICL_DIR = SHARED_DATA / "icl_livingroom1"
 TUM_DIR = SHARED_DATA / "tum_fr3_cabinet"
-TOOLS_DIR = SHARED_DATA.parent / "tools"
 ICL_MAP = list(range(0, 181, 6))       # the frames registered in the session's ICL scene (31 frames)
 ICL_QUERIES = [3, 45, 99, 153]         # never registered: honest queries, each 3 frames from a map frame
 
@@ -217,6 +233,7 @@ def tum_archive(dest: Path, fmt: str, names: list[str] | None = None) -> Path:
     import tarfile
     import zipfile
 
+    need_shared(TUM_DIR)
     members = {}
     for p in sorted(TUM_DIR.rglob("*")):
         if p.is_file():

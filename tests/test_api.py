@@ -223,7 +223,7 @@ def test_import_tum_tar_gz(api, tum_scene):
     assert r.status_code == 200 and r.json()["scene_id"] == tum_scene.id, r.text
 
 
-def test_import_tum_zip_subset(fresh, tmp_path):
+def test_import_tum_zip_subset(fresh, tmp_path, shared_data):
     """A zip of the TUM layout whose rgb.txt lists 8 images (depth.txt and groundtruth.txt list all
     58: association by timestamp picks the 8)."""
     stamps = [p.stem for p in sorted((TUM_DIR / "rgb").iterdir())][::7][:8]

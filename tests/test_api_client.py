@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from conftest import REPO, TOOLS_DIR
+from conftest import REPO
 
 
 def icl_folder(shared_data, dest):
@@ -25,10 +25,10 @@ def icl_folder(shared_data, dest):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", [[], ["--sequence"]], ids=["photos", "sequence"])
-def test_outside_api_client_localizes_icl(server_factory, shared_data, tmp_path, mode):
+def test_outside_api_client_localizes_icl(server_factory, shared_data, shared_tools, tmp_path, mode):
     server = server_factory(tmp_path / "store")
     data = icl_folder(shared_data, tmp_path / "icl")
-    p = subprocess.run([sys.executable, str(TOOLS_DIR / "api_client.py"), server.url, str(data),
+    p = subprocess.run([sys.executable, str(shared_tools / "api_client.py"), server.url, str(data),
                         "--method", "dsm", "--max-queries", "6", *mode],
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout + p.stderr + server.log.read_text()[-3000:]

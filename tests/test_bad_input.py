@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import TOOLS_DIR, make_client, Api
+from conftest import make_client, Api
 
 I4 = np.eye(4).tolist()
 
@@ -354,10 +354,10 @@ def test_oversized_uploads_are_413(tmp_path, icl):
 
 # ---------------------------------------------------------------------------------------- outside tool
 @pytest.mark.slow
-def test_outside_bad_input_tool(server_factory, tmp_path):
+def test_outside_bad_input_tool(server_factory, tmp_path, shared_tools):
     """/work/shared/tools/bad_input.py against a real uvicorn server: exit 0 = every case a clean 4xx."""
     server = server_factory(tmp_path / "store")
-    p = subprocess.run([sys.executable, str(TOOLS_DIR / "bad_input.py"), server.url],
+    p = subprocess.run([sys.executable, str(shared_tools / "bad_input.py"), server.url],
                        capture_output=True, text=True, timeout=180)
     assert p.returncode == 0, p.stdout + p.stderr + server.log.read_text()[-3000:]
     assert "13/13 bad inputs rejected cleanly" in p.stdout, p.stdout

@@ -241,7 +241,7 @@ def test_kill9_while_uploading_loses_at_most_the_frame_in_flight(server_factory,
 
 
 @pytest.mark.slow
-def test_kill9_during_import_marks_the_job_interrupted(server_factory, tmp_path):
+def test_kill9_during_import_marks_the_job_interrupted(server_factory, tmp_path, shared_data):
     data = tmp_path / "store"
     server = server_factory(data)
     archive = tum_archive(tmp_path, "tar.gz")
