@@ -41,16 +41,18 @@ def import_layout(store: SceneStore, backbone: Backbone, job: JobInfo, layout: S
     Precedence: explicit ``intrinsics`` / ``depth_intrinsics`` / ``depth_scale`` (form fields) over
     what the data holds. With form intrinsics and no depth intrinsics the depth is taken as
     registered to the image. Without form intrinsics the layout's own (a 7-Scenes
-    ``camera-intrinsics.txt``, a TUM yaml) are used for the image.
+    ``camera-intrinsics.txt``, a TUM yaml, a COLMAP frame's own camera) are used for the image, and
+    the layout's depth intrinsics (ScanNet) for the depth unless the form gives them.
     """
     k = intrinsics or layout.intrinsics
+    dk = depth_intrinsics or layout.depth_intrinsics   # ScanNet's intrinsic_depth.txt
     scale = depth_scale or layout.depth_scale or 1000.0
     job.errors = [{"frame": n, "error": m} for n, m in layout.errors]
     job.total = len(layout.frames) + len(layout.errors)
     job.done = len(layout.errors)
     job.status = "running"
     store.update_job(job)
-    if k is None:
+    if k is None and not (layout.frames.own_intrinsics and len(layout.frames)):   # COLMAP: a camera per frame
         job.status = "failed"
         job.errors.append({"frame": None, "error": "intrinsics: the archive has none; give the intrinsics "
                                                    "form field"})
@@ -59,7 +61,8 @@ def import_layout(store: SceneStore, backbone: Backbone, job: JobInfo, layout: S
     for i, name in enumerate(layout.frames.names):
         try:
             raw = layout.frames[i]
-            frame = make_frame(raw.image, raw.depth, raw.pose, k, depth_intrinsics, scale, name, max_pixels)
+            frame = make_frame(raw.image, raw.depth, raw.pose, intrinsics or raw.intrinsics or k, dk, scale, name,
+                               max_pixels)
             frame_id, _ = register(store, backbone, job.scene_id, frame)
             job.frame_ids.append(frame_id)
         except NotFoundError:          # the scene was deleted while importing: nothing left to do

@@ -1,4 +1,5 @@
-"""Reading scene data in the 7-Scenes and TUM RGB-D layouts, from a folder or an uploaded archive.
+"""Reading scene data in the 7-Scenes, TUM RGB-D, ScanNet (exported) and COLMAP (text model + depth)
+layouts, from a folder or an uploaded archive.
 
 The reader only *finds* frames and returns their raw bytes and poses; each frame is then validated by
 :func:`pipeline.frames.make_frame`, the same path as an HTTP upload. A frame with a missing piece (no
@@ -49,7 +50,8 @@ SEVEN_SCENES_DEPTH_SCALE = 1000.0  # millimetres
 TUM_DEPTH_SCALE = 5000.0  # 1/5 mm
 
 _NOT_A_LAYOUT = ("neither 7-Scenes layout (frame-XXXXXX.color/.depth/.pose) nor TUM layout "
-                 "(rgb.txt, depth.txt, groundtruth.txt) found")
+                 "(rgb.txt, depth.txt, groundtruth.txt) nor ScanNet export (color/, depth/, pose/) nor "
+                 "COLMAP text model (cameras.txt, images.txt, depth/) found")
 _SEVEN_SCENES_FILE = re.compile(r"(frame-(\d+))\.(color\.(?:jpg|jpeg|png)|depth\.png|pose\.txt)",
                                 re.IGNORECASE)
 _NUMBER = r"([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)"
@@ -62,6 +64,7 @@ class LayoutFrame:
     image: bytes
     depth: bytes
     pose: np.ndarray  # 4x4 camera-to-world, metres (not yet checked for rigidity)
+    intrinsics: Intrinsics | None = None  # this frame's own (COLMAP: per camera); None = the layout's
 
 
 @dataclass
@@ -70,6 +73,7 @@ class _FrameRef:
     image_path: Path
     depth_path: Path
     pose: np.ndarray
+    intrinsics: Intrinsics | None = None
 
 
 class LazyFrames(Sequence):
@@ -91,13 +95,18 @@ class LazyFrames(Sequence):
         ref = self._refs[i]
         try:
             return LayoutFrame(ref.name, ref.image_path.read_bytes(), ref.depth_path.read_bytes(),
-                               ref.pose.copy())
+                               ref.pose.copy(), ref.intrinsics)
         except OSError as e:
             raise InputError("archive", f"{ref.name}: cannot read {e.filename}: {e.strerror}") from None
 
     @property
     def names(self) -> list[str]:
         return [r.name for r in self._refs]
+
+    @property
+    def own_intrinsics(self) -> bool:
+        """Whether every frame carries its own intrinsics (so the layout needs none)."""
+        return all(r.intrinsics is not None for r in self._refs)
 
     @property
     def poses(self) -> list[np.ndarray]:
@@ -107,11 +116,12 @@ class LazyFrames(Sequence):
 
 @dataclass
 class SceneLayout:
-    kind: str  # "7scenes" or "tum"
+    kind: str  # "7scenes", "tum", "scannet" or "colmap"
     frames: LazyFrames
     intrinsics: Intrinsics | None  # as found in the data; see the module docstring for precedence
-    depth_scale: float | None  # depth units per metre: 1000 (7-Scenes), 5000 or DepthMapFactor (TUM)
+    depth_scale: float | None  # depth units per metre: 1000 (7-Scenes, ScanNet, COLMAP), 5000 or DepthMapFactor (TUM)
     errors: list[tuple[str, str]] = field(default_factory=list)  # (frame name, message)
+    depth_intrinsics: Intrinsics | None = None  # the depth camera's, when the data says (ScanNet); None = registered
 
 
 # --------------------------------------------------------------------------------------------------
@@ -119,9 +129,10 @@ class SceneLayout:
 # --------------------------------------------------------------------------------------------------
 
 def read_layout(folder: Path, max_dt: float = DEFAULT_MAX_DT) -> SceneLayout:
-    """Find the frames of a 7-Scenes or TUM layout in ``folder`` (not recursive).
+    """Find the frames of a 7-Scenes, TUM, ScanNet or COLMAP layout in ``folder``.
 
-    7-Scenes is tried first (any ``frame-XXXXXX.*`` file), then TUM. ``max_dt`` (seconds) bounds the
+    7-Scenes is tried first (any ``frame-XXXXXX.*`` file), then TUM, then ScanNet (``color/``, ``depth/``,
+    ``pose/`` folders), then COLMAP (``cameras.txt`` + ``images.txt`` here or in ``sparse/0/``). ``max_dt`` (seconds) bounds the
     TUM timestamp association. Raises ``InputError("archive", ...)`` when neither layout is present
     or a calibration file is malformed.
     """
@@ -138,6 +149,12 @@ def read_layout(folder: Path, max_dt: float = DEFAULT_MAX_DT) -> SceneLayout:
     if present:
         missing = ", ".join(n for n in tum_files if n not in files)
         raise InputError("archive", f"{_NOT_A_LAYOUT}: TUM layout incomplete, missing {missing}")
+    dirs = {p.name for p in folder.iterdir() if p.is_dir()}
+    if {"color", "depth", "pose"} <= dirs:
+        return _read_scannet(folder)
+    model = _colmap_model_dir(folder)
+    if model is not None:
+        return _read_colmap(folder, model)
     raise InputError("archive", _NOT_A_LAYOUT)
 
 
@@ -313,6 +330,235 @@ def _read_tum_yaml(folder: Path) -> tuple[Intrinsics | None, float]:
             raise InputError("archive", f"{path.name}: DepthMapFactor must be positive, got {scale}")
         return intrinsics, scale
     return None, TUM_DEPTH_SCALE
+
+
+# --------------------------------------------------------------------------------------------------
+# ScanNet (the SensReader export) and COLMAP (text model + a depth folder)
+# --------------------------------------------------------------------------------------------------
+
+SCANNET_DEPTH_SCALE = 1000.0  # millimetres
+COLMAP_DEPTH_SCALE = 1000.0  # the depth/ PNGs we accept: uint16 millimetres (form field depth_scale overrides)
+_IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+def _numbered(folder: Path, suffixes: tuple[str, ...]) -> dict[int, Path]:
+    """``N.ext`` files of ``folder`` by frame number N (ScanNet's ``color/0.jpg``, ``pose/0.txt``)."""
+    out = {}
+    for p in folder.iterdir():
+        if p.is_file() and p.stem.isdigit() and p.suffix.lower() in suffixes:
+            out.setdefault(int(p.stem), p)
+    return out
+
+
+def _read_matrix_file(path: Path, what: str) -> np.ndarray:
+    """A 3x3 or 4x4 pinhole matrix file (ScanNet's ``intrinsic_*.txt`` are 4x4) -> its 3x3 part."""
+    try:
+        m = np.array(_numbers(path.read_text(errors="replace")), dtype=np.float64)
+    except ValueError:
+        raise InputError("archive", f"{what}: not a matrix of numbers") from None
+    if m.size not in (9, 16):
+        raise InputError("archive", f"{what}: expected a 3x3 or 4x4 matrix, got {m.size} numbers")
+    m = m.reshape(3, 3) if m.size == 9 else m.reshape(4, 4)[:3, :3]
+    if not np.all(np.isfinite(m)) or np.abs(m[2] - [0, 0, 1]).max() > 1e-9 or abs(m[0, 1]) > 1e-9 \
+            or abs(m[1, 0]) > 1e-9:
+        raise InputError("archive", f"{what}: not a pinhole matrix [[fx 0 cx] [0 fy cy] [0 0 1]]")
+    return m
+
+
+def _read_scannet(folder: Path) -> SceneLayout:
+    """ScanNet's exported layout (``SensReader --export_color_images --export_depth_images --export_poses
+    --export_intrinsics``): ``color/N.jpg``, ``depth/N.png`` (uint16 mm, the depth camera's own 640x480),
+    ``pose/N.txt`` (4x4 camera-to-world; ``-inf`` where tracking was lost), ``intrinsic/intrinsic_color.txt``
+    and ``intrinsic_depth.txt`` (4x4). The depth camera is taken to sit at the colour camera (ScanNet's
+    ``extrinsic_depth.txt`` is the identity); its depth is reprojected into the colour image."""
+    colors = _numbered(folder / "color", _IMAGE_SUFFIXES)
+    depths = _numbered(folder / "depth", (".png",))
+    poses = _numbered(folder / "pose", (".txt",))
+    errors: list[tuple[str, str]] = []
+    refs = []
+    for n in sorted(set(colors) | set(depths) | set(poses)):
+        name = str(n)
+        missing = [w for w, d in (("color/N.jpg", colors), ("depth/N.png", depths), ("pose/N.txt", poses))
+                   if n not in d]
+        if missing:
+            errors.append((name, f"missing {', '.join(m.replace('N', name) for m in missing)}"))
+            continue
+        pose_file = f"pose/{poses[n].name}"
+        try:
+            values = _numbers(poses[n].read_text(errors="replace"))
+        except ValueError:
+            errors.append((name, f"{pose_file}: not a 4x4 matrix of numbers"))
+            continue
+        if len(values) != 16:
+            errors.append((name, f"{pose_file}: expected 16 numbers (4x4), got {len(values)}"))
+            continue
+        if not all(math.isfinite(v) for v in values):
+            errors.append((name, f"{pose_file}: pose is not finite (ScanNet writes -inf where tracking was lost)"))
+            continue
+        refs.append(_FrameRef(name, colors[n], depths[n], np.array(values).reshape(4, 4)))
+    intrinsics = depth_intrinsics = None
+    for fname in ("intrinsic_color.txt", "intrinsic_depth.txt"):
+        path = folder / "intrinsic" / fname
+        if path.is_file():
+            m = _read_matrix_file(path, f"intrinsic/{fname}")
+            k = _intrinsics_from(f"intrinsic/{fname}", m[0, 0], m[1, 1], m[0, 2], m[1, 2])
+            if fname == "intrinsic_color.txt":
+                intrinsics = k
+            else:
+                depth_intrinsics = k
+    return SceneLayout("scannet", LazyFrames(refs), intrinsics, SCANNET_DEPTH_SCALE, errors, depth_intrinsics)
+
+
+COLMAP_MODELS = {
+    # name: (parameter names, fx fy cx cy from params, OpenCV distortion [k1 k2 p1 p2 (k3 k4 k5 k6)] from params)
+    "SIMPLE_PINHOLE": (("f", "cx", "cy"), lambda p: (p[0], p[0], p[1], p[2]), lambda p: []),
+    "PINHOLE": (("fx", "fy", "cx", "cy"), lambda p: tuple(p[:4]), lambda p: []),
+    "SIMPLE_RADIAL": (("f", "cx", "cy", "k"), lambda p: (p[0], p[0], p[1], p[2]), lambda p: [p[3], 0.0, 0.0, 0.0]),
+    "RADIAL": (("f", "cx", "cy", "k1", "k2"), lambda p: (p[0], p[0], p[1], p[2]),
+               lambda p: [p[3], p[4], 0.0, 0.0]),
+    "OPENCV": (("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"), lambda p: tuple(p[:4]), lambda p: list(p[4:8])),
+    "FULL_OPENCV": (("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"),
+                    lambda p: tuple(p[:4]), lambda p: list(p[4:12])),
+}
+"""COLMAP's camera models that OpenCV's pinhole + Brown-Conrady model expresses exactly (the fisheye and
+thin-prism ones do not, and are refused by name)."""
+
+
+def colmap_camera(model: str, params: Sequence[float]) -> tuple[Intrinsics, list[float]]:
+    """A COLMAP camera -> (pinhole intrinsics in this project's pixel convention, OpenCV distortion
+    coefficients ``[k1, k2, p1, p2(, k3, k4, k5, k6)]``; ``[]`` for the pinhole models).
+
+    COLMAP puts the top-left pixel's *corner* at (0, 0), so its centre is (0.5, 0.5); here the centre is
+    (0, 0): ``cx = cx_colmap - 0.5``. Raises ``ValueError`` with a message for unknown models or a wrong
+    parameter count."""
+    if model not in COLMAP_MODELS:
+        raise ValueError(f"camera model {model} is not supported (supported: {', '.join(COLMAP_MODELS)})")
+    names, pinhole, distortion = COLMAP_MODELS[model]
+    if len(params) != len(names):
+        raise ValueError(f"camera model {model} has {len(names)} parameters ({' '.join(names)}), got {len(params)}")
+    fx, fy, cx, cy = pinhole(params)
+    k = _intrinsics_from(f"camera model {model}", fx, fy, cx - 0.5, cy - 0.5)
+    return k, [float(c) for c in distortion(params)]
+
+
+_COLMAP_BINARY = ("cameras.bin", "images.bin")
+
+
+def _colmap_model_dir(folder: Path) -> Path | None:
+    """Where ``cameras.txt`` and ``images.txt`` are: the folder itself, ``sparse/0/`` or ``sparse/``
+    (COLMAP's workspace layout). A binary model alone is refused with the command that converts it."""
+    for d in (folder, folder / "sparse" / "0", folder / "sparse"):
+        if (d / "cameras.txt").is_file() and (d / "images.txt").is_file():
+            return d
+    for d in (folder, folder / "sparse" / "0", folder / "sparse"):
+        if any((d / n).is_file() for n in _COLMAP_BINARY):
+            raise InputError("archive", f"{_NOT_A_LAYOUT}: COLMAP binary model found; export it as text "
+                                        "(colmap model_converter --output_type TXT)")
+    return None
+
+
+def _colmap_cameras(path: Path) -> dict[str, tuple[Intrinsics, list[float], str] | str]:
+    """CAMERA_ID -> (intrinsics, distortion, model), or an error message for that camera."""
+    cams: dict[str, tuple[Intrinsics, list[float], str] | str] = {}
+    for lineno, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        cols = line.split()
+        if not cols or cols[0].startswith("#"):
+            continue
+        where = f"cameras.txt:{lineno}"
+        if len(cols) < 4:
+            cams.setdefault(cols[0], f"{where}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]")
+            continue
+        try:
+            params = [float(c) for c in cols[4:]]
+            if not all(math.isfinite(v) for v in params):
+                raise ValueError("parameters must be finite numbers")
+            k, dist = colmap_camera(cols[1], params)
+        except ValueError as e:
+            msg = str(e) if "camera model" in str(e) or "finite" in str(e) else "parameters must be numbers"
+            cams[cols[0]] = f"{where}: {msg}"
+        except InputError as e:
+            cams[cols[0]] = f"{where}: {e.message}"
+        else:
+            cams[cols[0]] = (k, dist, cols[1])
+    return cams
+
+
+def _colmap_pose(cols: list[str]) -> np.ndarray | None:
+    """``QW QX QY QZ TX TY TZ`` (world-to-camera) -> 4x4 camera-to-world; None if not 7 finite numbers."""
+    try:
+        qw, qx, qy, qz, tx, ty, tz = (float(c) for c in cols)
+    except ValueError:
+        return None
+    q, t = np.array([qw, qx, qy, qz]), np.array([tx, ty, tz])
+    if not np.all(np.isfinite(q)) or not np.all(np.isfinite(t)) or np.linalg.norm(q) < 1e-6:
+        return None
+    r = rotation_from_quaternion_wxyz(q)
+    pose = np.eye(4)
+    pose[:3, :3] = r.T
+    pose[:3, 3] = -r.T @ t
+    return pose
+
+
+def _colmap_depth(folder: Path, name: str) -> Path | None:
+    """``depth/<name with its suffix replaced by .png>`` (subfolders of the image name kept)."""
+    return _inside(folder, str(Path("depth") / Path(name).with_suffix(".png")))
+
+
+def _read_colmap(folder: Path, model: Path) -> SceneLayout:
+    """A COLMAP text model (``cameras.txt``, ``images.txt``; ``points3D.txt`` is not needed) in the folder
+    or in ``sparse/0/``, images in ``images/`` (or beside the model), and depth maps the user adds in
+    ``depth/``: one uint16 PNG per image, in millimetres, registered to that image (same size, same
+    camera), named after the image with ``.png`` (``images/a/0001.jpg`` -> ``depth/a/0001.png``).
+
+    ``images.txt`` holds two lines per image: ``IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME`` (the
+    world-to-camera rotation as a quaternion and translation) and its 2D points (ignored, may be empty).
+    Every frame carries its own camera's intrinsics. Distorted cameras (SIMPLE_RADIAL, RADIAL, OPENCV,
+    FULL_OPENCV with non-zero coefficients) are refused per frame: this import does not undistort."""
+    cams = _colmap_cameras(model / "cameras.txt")
+    errors: list[tuple[str, str]] = []
+    refs = []
+    lines = iter(enumerate((model / "images.txt").read_text(errors="replace").splitlines(), 1))
+    for lineno, line in lines:
+        cols = line.split()
+        if not cols or cols[0].startswith("#"):
+            continue
+        next(lines, None)  # the image's POINTS2D line, possibly empty
+        if len(cols) < 10:
+            errors.append((f"images.txt:{lineno}", "expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME"))
+            continue
+        name = " ".join(cols[9:])
+        pose = _colmap_pose(cols[1:8])
+        if pose is None:
+            errors.append((name, f"images.txt:{lineno}: expected QW QX QY QZ TX TY TZ (finite, non-zero quaternion)"))
+            continue
+        cam = cams.get(cols[8])
+        if cam is None:
+            errors.append((name, f"images.txt:{lineno}: camera {cols[8]} is not in cameras.txt"))
+            continue
+        if isinstance(cam, str):
+            errors.append((name, cam))
+            continue
+        k, dist, model_name = cam
+        if any(c != 0 for c in dist):
+            coeffs = ", ".join(f"{c:g}" for c in dist)
+            errors.append((name, f"distorted camera model {model_name} (camera {cols[8]}, OpenCV coefficients "
+                                 f"[{coeffs}]): lens distortion not supported by this import yet; undistort the "
+                                 "images first (colmap image_undistorter) or give a PINHOLE camera"))
+            continue
+        image = _inside(folder, str(Path("images") / name)) or _inside(model, name)
+        if image is None:
+            errors.append((name, f"images/{name}: no such file inside the scene folder"))
+            continue
+        depth = _colmap_depth(folder, name)
+        if depth is None:
+            errors.append((name, f"{Path('depth') / Path(name).with_suffix('.png')}: no depth map for this "
+                                 "image (uint16 PNG in mm, named after the image)"))
+            continue
+        refs.append(_FrameRef(name, image, depth, pose, k))
+    refs.sort(key=lambda r: r.name)
+    used = {(r.intrinsics) for r in refs}
+    intrinsics = next(iter(used)) if len(used) == 1 else None
+    return SceneLayout("colmap", LazyFrames(refs), intrinsics, COLMAP_DEPTH_SCALE, errors)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -343,3 +343,30 @@ def server_factory(tmp_path):
     yield start
     for s in servers:
         s.stop()
+
+
+# ------------------------------------------------------------------------------------------------
+# Generated scenes: what a clone without ../shared/data tests the product on
+# ------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="session")
+def demo_room():
+    """The demo scene's room (``service.demo``, seed 7, 48 frames with Kinect-like depth noise): even
+    frames are the map, odd ones honest queries (``service.demo.demo_query``)."""
+    from service.demo import demo_scene
+
+    return demo_scene()
+
+
+def demo_map(room, frames=range(0, 48, 2)):
+    """A copy of ``room`` holding only the given (even) frames, for writing a scan layout."""
+    from dataclasses import replace
+
+    return replace(room, frames=[room.frames[i] for i in frames])
+
+
+def png_bytes(rgb: np.ndarray) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", rgb[:, :, ::-1])
+    assert ok
+    return buf.tobytes()
