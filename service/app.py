@@ -16,7 +16,7 @@ from .deps import Runtime
 from .jobs import ImportJobs
 from .limits import BodyLimit, Gate
 from .observability import Metrics, RequestContext
-from .routes import health, localize, scenes, stream
+from .routes import health, localize, scenes, stream, viewer
 from .settings import Settings
 
 log = logging.getLogger("dsmloc")
@@ -52,4 +52,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(scenes.router)
     app.include_router(localize.router)
     app.include_router(stream.router)
+    app.include_router(viewer.router)
+    app.mount("/viewer/static", viewer.static, name="viewer-static")
     return app

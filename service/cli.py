@@ -1,4 +1,5 @@
-"""``dsmloc`` command line: serve, benchmark, and a demo query photo."""
+"""``dsmloc`` command line: serve, benchmark, a demo query photo, and a client of a running service
+(``scenes``, ``import``, ``localize``: :mod:`service.client`)."""
 from __future__ import annotations
 
 import argparse
@@ -51,6 +52,143 @@ def demo_image(args) -> None:
     print(json.dumps({"image": str(args.out), "intrinsics": k.as_dict(), "camera_to_world": pose.tolist()}))
 
 
+# ------------------------------------------------------------------------------------------ client
+EXIT_NOT_LOCALIZED = 1
+EXIT_ERROR = 2
+
+
+def _client(args):
+    from .client import Client
+
+    return Client(args.url, args.key)
+
+
+def _floats(text: str | None, what: str) -> list[float] | None:
+    if text is None:
+        return None
+    try:
+        return [float(x) for x in text.split(",")]
+    except ValueError:
+        raise SystemExit(f"dsmloc: {what}: expected comma-separated numbers, got {text!r}") from None
+
+
+def _intrinsics(text: str | None, what: str):
+    from evaluation.bench import parse_intrinsics   # the bench's FX,FY,CX,CY form, checked the same way
+
+    return parse_intrinsics(text, what)
+
+
+def _need_scene(c, id_or_name: str):
+    scene = c.find_scene(id_or_name)
+    if scene is None:
+        raise SystemExit(f"dsmloc: no scene with id or name {id_or_name!r} (dsmloc scenes lists them)")
+    return scene
+
+
+def scenes_cmd(args) -> None:
+    with _client(args) as c:
+        scenes = c.scenes()
+    if args.json:
+        print(json.dumps([s.model_dump() for s in scenes], indent=1))
+        return
+    print(f"{'id':<34} {'frames':>6}  name")
+    for s in scenes:
+        print(f"{s.id:<34} {s.frames:>6}  {s.name}{'  (damaged: ' + s.damaged + ')' if s.damaged else ''}")
+
+
+def localize_cmd(args) -> int:
+    k = _intrinsics(args.intrinsics, "--intrinsics")
+    with _client(args) as c:
+        sid = None if args.scene is None else _need_scene(c, args.scene).id
+        body = c.localize_raw(sid, args.image, k, method=args.method,
+                              distortion=_floats(args.distortion, "--distortion"), sequence_id=args.sequence_id,
+                              timestamp=args.timestamp)
+    if args.json:
+        print(json.dumps(body))
+    elif body["localized"]:
+        p = body["pose"]
+        print(f"localized in scene {body['scene_id']} ({body['method']}): centre "
+              f"{', '.join(f'{v:.4f}' for v in p['translation'])} m, quaternion wxyz "
+              f"{', '.join(f'{v:.5f}' for v in p['quaternion_wxyz'])}; {body['inliers']} inliers, "
+              f"{body['timings_ms'].get('total', sum(body['timings_ms'].values())):.0f} ms")
+    else:
+        print(f"not localized ({body['method']}): {body.get('reason')}")
+    return 0 if body["localized"] else EXIT_NOT_LOCALIZED
+
+
+def _bar(done: int, total: int, width: int = 30) -> str:
+    filled = width * done // total if total else width
+    return "[" + "#" * filled + "." * (width - filled) + "]"
+
+
+def import_cmd(args) -> int:
+    from .client import pack_folder
+
+    k = _intrinsics(args.intrinsics, "--intrinsics")
+    dk = _intrinsics(args.depth_intrinsics, "--depth-intrinsics")
+    if not args.path.exists():
+        raise SystemExit(f"dsmloc: {args.path}: no such file or folder")
+    err = sys.stderr
+    with _client(args) as c:
+        scene = c.find_scene(args.scene)
+        if scene is None:
+            scene = c.create_scene(args.scene)
+            print(f"created scene {scene.name!r} ({scene.id})", file=err)
+
+        def uploaded(sent, total):
+            err.write(f"\rupload {_bar(sent, total)} {sent / 1e6:.1f}/{total / 1e6:.1f} MB")
+            err.flush()
+
+        with tempfile.TemporaryFile() as tmp:
+            if args.path.is_dir():
+                print(f"packing {args.path} ...", file=err)
+                pack_folder(args.path, tmp)
+                archive, name = tmp, f"{args.path.resolve().name}.tar.gz"
+            else:
+                archive, name = args.path, args.path.name
+            job = c.import_archive(scene.id, archive, k, dk, args.depth_scale, on_upload=uploaded, filename=name)
+        err.write("\n")
+
+        def progress(j):
+            err.write(f"\rimport {_bar(j.done, j.total)} {j.done}/{j.total} frames, {len(j.errors)} error(s)")
+            err.flush()
+
+        job = c.wait_job(job.id, progress, poll_s=0.3)
+        err.write("\n")
+    if args.json:
+        print(job.model_dump_json())
+    else:
+        for e in job.errors:
+            print(f"  {e.get('frame')}: {e.get('error')}", file=err)
+        print(f"import {job.status}: {job.registered} of {job.total} frames registered in scene {scene.id}")
+    return 0 if job.status == "done" else EXIT_ERROR
+
+
+def _client_args(p) -> None:
+    p.add_argument("--url", default=os.environ.get("DSMLOC_URL", "http://127.0.0.1:8000"),
+                   help="the service (default: DSMLOC_URL or http://127.0.0.1:8000)")
+    p.add_argument("--key", default=os.environ.get("DSMLOC_API_KEY"),
+                   help="API key, sent as 'Authorization: Bearer' (default: DSMLOC_API_KEY)")
+    p.add_argument("--json", action="store_true", help="print the API's answer as JSON")
+
+
+def run_client(func, args) -> None:
+    """The API's errors as one line on stderr and exit status 2, never a traceback."""
+    from pipeline.errors import InputError
+
+    from .client import ApiError
+
+    try:
+        code = func(args)
+    except ApiError as e:
+        print(f"dsmloc: {e}", file=sys.stderr)
+        code = EXIT_ERROR
+    except InputError as e:
+        print(f"dsmloc: {e.field}: {e.message}", file=sys.stderr)
+        code = EXIT_ERROR
+    sys.exit(code or 0)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="dsmloc", description="Camera localization by dense scene matching.")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -66,6 +204,28 @@ def main(argv=None) -> None:
     d.add_argument("out", type=Path, nargs="?", default=Path("demo-query.png"))
     d.add_argument("--index", type=int, default=17, help="an odd frame index of the demo trajectory")
     d.set_defaults(func=demo_image)
+    c = sub.add_parser("scenes", help="list the scenes of a running service")
+    _client_args(c)
+    c.set_defaults(func=scenes_cmd, client=True)
+    c = sub.add_parser("localize", help="localize a photo with a running service")
+    c.add_argument("image", type=Path)
+    c.add_argument("--scene", help="scene id or name (default: retrieval picks the scene)")
+    c.add_argument("--intrinsics", required=True, metavar="FX,FY,CX,CY", help="the photo's camera, pixels")
+    c.add_argument("--distortion", metavar="K1,K2,P1,P2[,K3...]", help="OpenCV lens distortion coefficients")
+    c.add_argument("--method", help="dsm (server default), top1 or sparse")
+    c.add_argument("--sequence-id", help="a video stream's id (frames fused with the previous one)")
+    c.add_argument("--timestamp", type=float, help="the frame's time in seconds (with --sequence-id)")
+    _client_args(c)
+    c.set_defaults(func=localize_cmd, client=True)
+    c = sub.add_parser("import", help="upload a scan folder or archive to a running service and wait for the import")
+    c.add_argument("path", type=Path, metavar="DIR_OR_ARCHIVE",
+                   help="7-Scenes, TUM, ScanNet or COLMAP layout, as a folder or a zip/tar")
+    c.add_argument("--scene", required=True, help="scene id or name; a new scene of that name when none exists")
+    c.add_argument("--intrinsics", metavar="FX,FY,CX,CY", help="image camera, overrides the data's")
+    c.add_argument("--depth-intrinsics", metavar="FX,FY,CX,CY", help="depth camera, when depth is not registered")
+    c.add_argument("--depth-scale", type=float, help="depth units per metre (default: the layout's)")
+    _client_args(c)
+    c.set_defaults(func=import_cmd, client=True)
     b = sub.add_parser("bench", help="run the evaluation protocol on a 7-Scenes-layout folder (see --help)",
                        add_help=False)
     b.set_defaults(func=None)
@@ -76,6 +236,8 @@ def main(argv=None) -> None:
         sys.exit(bench_main(rest))
     if rest:
         ap.error(f"unrecognized arguments: {' '.join(rest)}")
+    if getattr(args, "client", False):
+        run_client(args.func, args)
     args.func(args)
 
 

@@ -73,6 +73,14 @@ class DenseMap(BaseModel):
     confidence: str = Field(description="(rows, cols) in [0, 1], same encoding")
 
 
+class Matches(BaseModel):
+    """The PnP inliers of a localization: query pixel <-> scene point."""
+
+    query_px: list[list[float]] = Field(description="(u, v) in the uploaded image's pixels, top-left pixel "
+                                                    "centre (0, 0)")
+    scene_xyz: list[list[float]] = Field(description="world x, y, z in metres")
+    total: int = Field(description="inliers in all (the lists hold an evenly spaced subset of at most 2000)")
+
 class LocalizeResponse(BaseModel):
     localized: bool
     scene_id: str
@@ -91,7 +99,28 @@ class LocalizeResponse(BaseModel):
     temporal: Literal["none", "fused", "single"] | None = Field(
         None, description="with sequence_id: none (first frame or reset), fused, or single (the single-frame "
                           "estimate had more inliers)")
+    matches: Matches | None = Field(None, description="with return_matches=true: the PnP inliers")
 
 
 class Health(BaseModel):
     status: str
+
+
+class MapCamera(BaseModel):
+    frame_id: int
+    name: str | None
+    camera_to_world: list[list[float]]
+    intrinsics: dict = Field(description="fx, fy, cx, cy at the map's width x height (the backbone resolution)")
+
+
+class SceneMap(BaseModel):
+    """A scene at a glance: cameras and a subsampled point cloud, bounded by max_cameras / max_points."""
+
+    scene_id: str
+    frames: int = Field(description="registered frames in all (cameras holds an evenly spaced subset)")
+    width: int
+    height: int
+    cameras: list[MapCamera]
+    points: list[list[float]] = Field(description="world x, y, z in metres (mm precision): each sampled frame's "
+                                                  "scene coordinates, one per 8x8 cell")
+

@@ -370,3 +370,24 @@ def png_bytes(rgb: np.ndarray) -> bytes:
     ok, buf = cv2.imencode(".png", rgb[:, :, ::-1])
     assert ok
     return buf.tobytes()
+
+
+@pytest.fixture(scope="session")
+def demo_api(tmp_path_factory, demo_room):
+    """One app (TestClient) with the demo room's map (its 24 even frames) registered over HTTP, as
+    ``service.demo`` does at first start; ``demo_api.scene`` is its id."""
+    import cv2
+
+    data_dir = tmp_path_factory.mktemp("demo-store")
+    client, app = make_client(data_dir)
+    k = dict(zip(("fx", "fy", "cx", "cy"), demo_room.intrinsics))
+    with client:
+        a = Api(client, data_dir, app)
+        a.scene = a.create_scene("demo")
+        for i in range(0, 48, 2):
+            f = demo_room.frames[i]
+            mm = np.clip(np.round(f.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+            r = a.post_frame(a.scene, png_bytes(f.rgb), cv2.imencode(".png", mm)[1].tobytes(), f.pose, k,
+                             name=f"demo-{i:03d}")
+            assert r.status_code == 201, r.text
+        yield a

@@ -12,18 +12,22 @@ from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
 from pipeline.camera import invert_pose, quaternion_wxyz
 from pipeline.frames import decode_image
 from pipeline.errors import DamagedSceneError, InputError
+from pipeline.features import INPUT_HW
 from pipeline.localize import METHODS, LocalizeResult, localize, localize_video
 
 from ..auth import require_read
 from ..deps import Runtime, runtime
 from ..forms import intrinsics_field
-from ..schemas import DenseMap, LocalizeResponse, Pose, RetrievedFrame
+from ..schemas import DenseMap, LocalizeResponse, Matches, Pose, RetrievedFrame
 
 router = APIRouter(tags=["localize"])
+MAX_MATCHES = 2000
 
 _IMAGE = File(description="the query photo, PNG or JPEG")
 _INTRINSICS = Form(description='JSON {"fx","fy","cx","cy"} of the photo, pixels')
 _RETURN = Form(False, description="also return the dense scene-coordinate map and its confidence")
+_MATCHES = Form(False, description="also return the PnP inliers: query pixels and their scene points (at most "
+                                  f"{MAX_MATCHES}, evenly spaced)")
 _METHOD = Form("dsm", description="dsm (learned heads, default), top1 (best-correlated candidate, no heads) "
                                   "or sparse (SIFT matching)")
 _SEQUENCE = Form(None, description="a video stream's id: frames of one sequence are fused with the previous one")
@@ -31,11 +35,24 @@ _TIMESTAMP = Form(None, description="the frame's time in seconds; a gap longer t
                                     "(default 2 s) resets the sequence")
 
 
+def _matches(r: LocalizeResult, image_wh: tuple[int, int]) -> Matches | None:
+    """The inliers in the uploaded image's pixels (the pipeline's are at the backbone's 640x480)."""
+    px, xyz = r.extra.get("inliers_px"), r.extra.get("inliers_xyz")
+    if px is None or xyz is None:
+        return None
+    keep = np.unique(np.linspace(0, len(px) - 1, min(len(px), MAX_MATCHES)).round().astype(int)) if len(px) else []
+    sx, sy = image_wh[0] / INPUT_HW[1], image_wh[1] / INPUT_HW[0]
+    uv = (np.asarray(px, np.float64)[keep] + 0.5) * [sx, sy] - 0.5
+    return Matches(query_px=np.round(uv, 2).tolist(), scene_xyz=np.round(np.asarray(xyz, np.float64)[keep], 4).tolist(),
+                   total=len(px))
+
+
 def _b64(a: np.ndarray) -> str:
     return base64.b64encode(np.ascontiguousarray(a, "<f2").tobytes()).decode()
 
 
-def response(r: LocalizeResult, with_coords: bool) -> LocalizeResponse:
+def response(r: LocalizeResult, with_coords: bool, image_wh: tuple[int, int] | None = None) -> LocalizeResponse:
+    """``image_wh``: the uploaded image's size, to return the inlier matches in its pixels (None: none)."""
     pose = None
     if r.localized:
         c2w = r.pose_c2w
@@ -51,11 +68,12 @@ def response(r: LocalizeResult, with_coords: bool) -> LocalizeResponse:
         retrieved_frames=[RetrievedFrame(frame_id=f, score=round(s, 4)) for f, s in r.retrieved],
         retrieval=r.extra.get("retrieval", "appearance"),
         timings_ms={k: round(v, 2) for k, v in r.timings_ms.items()}, reason=r.reason or None, coordinates=coords,
-        temporal=r.extra.get("temporal"))
+        temporal=r.extra.get("temporal"), matches=None if image_wh is None else _matches(r, image_wh))
 
 
 def localize_request(rt: Runtime, scene_id, image, intrinsics, method, return_coordinates, sequence_id=None,
-                     timestamp=None, gone: Callable[[], bool] | None = None) -> LocalizeResponse:
+                     timestamp=None, gone: Callable[[], bool] | None = None,
+                     return_matches: bool = False) -> LocalizeResponse:
     """``gone``: whether the client has hung up (see :meth:`service.limits.Gate.turn`)."""
     if not isinstance(method, str) or method not in METHODS:  # plain names only; variants are for benchmarks
         raise InputError("method", f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
@@ -79,7 +97,7 @@ def localize_request(rt: Runtime, scene_id, image, intrinsics, method, return_co
             result = localize_video(rgb, k, rt.store, scene_id, rt.models, rt.sequences, sequence_id, timestamp,
                                     method)
     rt.metrics.observe_localize(method, result.localized, result.reason, result.timings_ms)
-    return response(result, return_coordinates)
+    return response(result, return_coordinates, (rgb.shape[1], rgb.shape[0]) if return_matches else None)
 
 
 def hung_up(request: Request) -> Callable[[], bool]:
@@ -92,12 +110,12 @@ def hung_up(request: Request) -> Callable[[], bool]:
 def localize_in_scene(request: Request, scene_id: str, image: UploadFile = _IMAGE, intrinsics: str = _INTRINSICS,
                       return_coordinates: bool = _RETURN, method: str = _METHOD,
                       sequence_id: str | None = _SEQUENCE, timestamp: float | None = _TIMESTAMP,
-                      rt: Runtime = Depends(runtime)):
+                      return_matches: bool = _MATCHES, rt: Runtime = Depends(runtime)):
     """A photo whose pose cannot be found is a 200 with ``localized: false`` and a ``reason``.
     With ``sequence_id`` the frame is fused with the previous well-localized frame of that sequence
     (DSM's temporal correlation); ``temporal`` in the answer says whether it was."""
     return localize_request(rt, scene_id, image, intrinsics, method, return_coordinates, sequence_id, timestamp,
-                            hung_up(request))
+                            hung_up(request), return_matches)
 
 
 @router.post("/localize", response_model=LocalizeResponse, response_model_exclude_none=True,
@@ -107,6 +125,6 @@ def localize_anywhere(request: Request, image: UploadFile = _IMAGE, intrinsics: 
                       scene_id: str | None = Form(None, description="omit to search every scene"),
                       return_coordinates: bool = _RETURN, method: str = _METHOD,
                       sequence_id: str | None = _SEQUENCE, timestamp: float | None = _TIMESTAMP,
-                      rt: Runtime = Depends(runtime)):
+                      return_matches: bool = _MATCHES, rt: Runtime = Depends(runtime)):
     return localize_request(rt, scene_id, image, intrinsics, method, return_coordinates, sequence_id, timestamp,
-                            hung_up(request))
+                            hung_up(request), return_matches)
