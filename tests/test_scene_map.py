@@ -74,3 +74,15 @@ def test_matches_are_the_inliers_in_the_photo_pixels(demo_api, method):
     # without asking, the answer has no matches (additive, opt-in)
     plain = demo_api.localize(demo_api.scene, png_bytes(half), kh.as_dict(), method=method).json()
     assert "matches" not in plain
+
+
+def test_every_viewer_file_ships_in_the_package():
+    """pyproject's package data covers each file of service/viewer (an installed server serves the page)."""
+    import fnmatch
+    import tomllib
+
+    from conftest import REPO
+
+    patterns = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["service"]
+    files = [p.relative_to(REPO / "service").as_posix() for p in (REPO / "service" / "viewer").iterdir()]
+    assert files and all(any(fnmatch.fnmatch(f, pat) for pat in patterns) for f in files), (files, patterns)
