@@ -32,7 +32,8 @@ class ApiError(Exception):
     """A non-2xx answer: ``status``, the server's ``detail`` and the ``field`` it blamed (if any)."""
 
     def __init__(self, status: int, detail: str, field: str | None = None):
-        super().__init__(f"{status}: {field + ': ' if field and not detail.startswith(field) else ''}{detail}")
+        blamed = f"{field}: " if field and not detail.startswith(field) else ""
+        super().__init__(f"{str(status) + ': ' if status else ''}{blamed}{detail}")
         self.status, self.detail, self.field = status, detail, field
 
 
