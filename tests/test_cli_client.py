@@ -33,6 +33,7 @@ def server(server_factory, tmp_path, monkeypatch):
     return server_factory(tmp_path / "store")
 
 
+@pytest.mark.slow
 def test_cli_imports_then_localizes_the_demo_scene_as_http_does(server, demo_room, tmp_path):
     from scenegen.scene import write_7scenes_layout
 

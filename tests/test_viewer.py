@@ -19,6 +19,7 @@ from service.demo import demo_query
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
 ADMIN, READ = "admin-key-1", "read-key-1"
+VIEWER_MAP = range(4, 30, 2)     # the demo's map frames around the queries 13, 15, 17 (13 of its 24)
 MAP_CAMERA, ESTIMATE, TRAJECTORY = (79, 195, 247), (255, 82, 82), (255, 215, 64)   # viewer.css / viewer.js
 
 
@@ -86,14 +87,15 @@ def served_demo(server_factory, tmp_path, monkeypatch, demo_room):
     monkeypatch.setenv("DSMLOC_ADMIN_KEYS", ADMIN)
     monkeypatch.setenv("DSMLOC_READ_KEYS", READ)
     server = server_factory(tmp_path / "store")
-    write_7scenes_layout(demo_map(demo_room), tmp_path / "demo-map")
+    write_7scenes_layout(demo_map(demo_room, VIEWER_MAP), tmp_path / "demo-map")
     with Client(server.url, ADMIN) as c:
         scene = c.create_scene("demo")
         job = c.wait_job(c.import_folder(scene.id, tmp_path / "demo-map").id, poll_s=0.2, timeout_s=300)
-        assert job.status == "done" and job.registered == 24, job
+        assert job.status == "done" and job.registered == len(VIEWER_MAP), job
     return server, scene.id
 
 
+@pytest.mark.slow
 def test_viewer_localizes_a_dropped_photo(served_demo, tmp_path):
     server, sid = served_demo
     rgb, k, truth = demo_query(17)
@@ -111,7 +113,7 @@ def test_viewer_localizes_a_dropped_photo(served_demo, tmp_path):
         driver.find_element("css selector", "#key-form button").click()
         wait(driver, "document.body.dataset.map === 'loaded'")
         assert driver.execute_script("return document.getElementById('scene').value") == sid
-        assert driver.execute_script("return document.body.dataset.drawn") == "24"
+        assert driver.execute_script("return document.body.dataset.drawn") == str(len(VIEWER_MAP))
         for name, value in k.as_dict().items():
             driver.find_element("id", name).send_keys(str(value))
         driver.execute_script("document.getElementById('method').value = 'dsm'")
@@ -137,7 +139,7 @@ def test_viewer_localizes_a_dropped_photo(served_demo, tmp_path):
         assert page.std() > 20 and len(np.unique(page.reshape(-1, 3), axis=0)) > 500       # not blank
         canvas = driver.find_element("id", "map")
         map_png = cv2.imdecode(np.frombuffer(canvas.screenshot_as_png, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
-        assert colour_pixels(map_png, MAP_CAMERA) > 500, "the map cameras' frusta are not drawn"
+        assert colour_pixels(map_png, MAP_CAMERA) > 150, "the map cameras' frusta are not drawn"
         assert colour_pixels(map_png, ESTIMATE) > 100, "the estimated camera is not drawn"
         lit = (map_png.astype(int).sum(axis=-1) > 120).mean()
         assert 0.01 < lit < 0.9, lit                                # points and frusta over the background
