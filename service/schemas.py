@@ -85,7 +85,7 @@ class LocalizeResponse(BaseModel):
     localized: bool
     scene_id: str
     method: str
-    pose: Pose | None
+    pose: Pose | None = Field(None, description="absent when localized is false")
     inliers: int
     confidence: float = Field(description="share of PnP inliers among the cells used")
     retrieved_frames: list[RetrievedFrame]

@@ -86,3 +86,12 @@ def test_every_viewer_file_ships_in_the_package():
     patterns = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["service"]
     files = [p.relative_to(REPO / "service").as_posix() for p in (REPO / "service" / "viewer").iterdir()]
     assert files and all(any(fnmatch.fnmatch(f, pat) for pat in patterns) for f in files), (files, patterns)
+
+
+def test_openapi_documents_the_map_and_the_matches(demo_api):
+    spec = demo_api.c.get("/openapi.json").json()
+    assert "max_points" in str(spec["paths"]["/v1/scenes/{scene_id}/map"]["get"]["parameters"])
+    assert {"SceneMap", "MapCamera", "Matches"} <= set(spec["components"]["schemas"])
+    form = spec["paths"]["/v1/scenes/{scene_id}/localize"]["post"]["requestBody"]["content"]["multipart/form-data"]
+    ref = form["schema"]["$ref"].split("/")[-1]
+    assert "return_matches" in spec["components"]["schemas"][ref]["properties"]

@@ -19,6 +19,8 @@ from service.demo import demo_query
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
 ADMIN, READ = "admin-key-1", "read-key-1"
+DONE = ("['localized', 'not-localized', 'error'].includes(document.body.dataset.state) "
+        "&& document.body.dataset.state")   # the page's state once an answer is shown
 VIEWER_MAP = range(4, 30, 2)     # the demo's map frames around the queries 13, 15, 17 (13 of its 24)
 MAP_CAMERA, ESTIMATE, TRAJECTORY = (79, 195, 247), (255, 82, 82), (255, 215, 64)   # viewer.css / viewer.js
 
@@ -118,9 +120,7 @@ def test_viewer_localizes_a_dropped_photo(served_demo, tmp_path):
             driver.find_element("id", name).send_keys(str(value))
         driver.execute_script("document.getElementById('method').value = 'dsm'")
         drop(driver, photo)
-        state = wait(driver, "['localized', 'not-localized', 'error'].includes(document.body.dataset.state)"
-                             " && document.body.dataset.state")
-        assert state == "localized", driver.find_element("id", "verdict").text
+        assert wait(driver, DONE) == "localized", driver.find_element("id", "verdict").text
 
         shown = np.array([[float(x) for x in row.split()] for row in
                           driver.find_element("id", "camera-to-world").text.strip().splitlines()])
@@ -163,9 +163,21 @@ def test_viewer_localizes_a_dropped_photo(served_demo, tmp_path):
             cv2.imwrite(str(q), demo_query(i)[0][:, :, ::-1])
             driver.execute_script("document.body.dataset.state = ''")
             drop(driver, q)
-            wait(driver, "['localized', 'not-localized', 'error'].includes(document.body.dataset.state)")
+            wait(driver, DONE)
         canvas = driver.find_element("id", "map")
         map_png = cv2.imdecode(np.frombuffer(canvas.screenshot_as_png, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
         assert colour_pixels(map_png, TRAJECTORY) > 20, "the sequence's trajectory is not drawn"
+
+        # no pose: the reason is shown, and the estimate is gone from the map
+        blank = tmp_path / "blank.png"
+        cv2.imwrite(str(blank), np.full((480, 640, 3), 128, np.uint8))
+        driver.find_element("id", "sequence").clear()
+        driver.execute_script("document.getElementById('method').value = 'sparse'; document.body.dataset.state = ''")
+        drop(driver, blank)
+        assert wait(driver, DONE) == "not-localized"
+        with Client(server.url, READ) as c:
+            reason = c.localize(sid, blank, k, method="sparse").reason
+        assert reason and driver.find_element("id", "verdict").text == f"not localized: {reason}"
+        assert driver.find_element("id", "pose-translation").text == ""
     finally:
         driver.quit()
