@@ -442,6 +442,7 @@ def colmap_camera(model: str, params: Sequence[float]) -> tuple[Intrinsics, list
 
 
 _COLMAP_BINARY = ("cameras.bin", "images.bin")
+_DISTORTED = "distorted camera model"
 
 
 def _colmap_model_dir(folder: Path) -> Path | None:
@@ -541,7 +542,7 @@ def _read_colmap(folder: Path, model: Path) -> SceneLayout:
         k, dist, model_name = cam
         if any(c != 0 for c in dist):
             coeffs = ", ".join(f"{c:g}" for c in dist)
-            errors.append((name, f"distorted camera model {model_name} (camera {cols[8]}, OpenCV coefficients "
+            errors.append((name, f"{_DISTORTED} {model_name} (camera {cols[8]}, OpenCV coefficients "
                                  f"[{coeffs}]): lens distortion not supported by this import yet; undistort the "
                                  "images first (colmap image_undistorter) or give a PINHOLE camera"))
             continue
@@ -555,8 +556,11 @@ def _read_colmap(folder: Path, model: Path) -> SceneLayout:
                                  "image (uint16 PNG in mm, named after the image)"))
             continue
         refs.append(_FrameRef(name, image, depth, pose, k))
+    distorted = [m for _, m in errors if m.startswith(_DISTORTED)]
+    if not refs and distorted and len(distorted) == len(errors):   # nothing to import at all: say so at once
+        raise InputError("archive", f"every image ({len(distorted)}) has a distorted camera: {distorted[0]}")
     refs.sort(key=lambda r: r.name)
-    used = {(r.intrinsics) for r in refs}
+    used = {r.intrinsics for r in refs}
     intrinsics = next(iter(used)) if len(used) == 1 else None
     return SceneLayout("colmap", LazyFrames(refs), intrinsics, COLMAP_DEPTH_SCALE, errors)
 

@@ -218,3 +218,13 @@ def test_colmap_binary_model_and_bad_camera_file(tmp_path):
     errors = dict(read_layout(d).errors)
     assert "has 4 parameters" in errors["f1.jpg"] and "KANNALA is not supported" in errors["f2.jpg"]
     assert "fx and fy must be positive" in errors["f3.jpg"], errors
+
+
+def test_a_colmap_model_of_only_distorted_cameras_is_a_422_at_once(fresh, demo_room, tmp_path):
+    d = write_colmap(demo_room, tmp_path / "ws", frames=[0, 2], cameras={1: ("SIMPLE_RADIAL", [0.02])})
+    sid = fresh.create_scene("distorted")
+    r = fresh.c.post(f"/v1/scenes/{sid}/import", files={"archive": ("ws.tar.gz", tar_folder(d), "application/gzip")})
+    assert r.status_code == 422 and r.json()["field"] == "archive", r.text
+    assert "every image (2) has a distorted camera: distorted camera model SIMPLE_RADIAL" in r.json()["detail"]
+    assert "lens distortion not supported by this import yet" in r.json()["detail"]
+    assert fresh.frames(sid) == 0 and not any((fresh.data_dir / "tmp").iterdir())
