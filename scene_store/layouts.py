@@ -471,12 +471,15 @@ def _colmap_cameras(path: Path) -> dict[str, tuple[Intrinsics, list[float], str]
             continue
         try:
             params = [float(c) for c in cols[4:]]
-            if not all(math.isfinite(v) for v in params):
-                raise ValueError("parameters must be finite numbers")
+        except ValueError:
+            params = []
+        if len(params) != len(cols) - 4 or not all(math.isfinite(v) for v in params):
+            cams[cols[0]] = f"{where}: camera parameters must be finite numbers"
+            continue
+        try:
             k, dist = colmap_camera(cols[1], params)
         except ValueError as e:
-            msg = str(e) if "camera model" in str(e) or "finite" in str(e) else "parameters must be numbers"
-            cams[cols[0]] = f"{where}: {msg}"
+            cams[cols[0]] = f"{where}: {e}"
         except InputError as e:
             cams[cols[0]] = f"{where}: {e.message}"
         else:

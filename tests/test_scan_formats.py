@@ -213,11 +213,14 @@ def test_colmap_binary_model_and_bad_camera_file(tmp_path):
         read_layout(tmp_path / "b")
     d = tmp_path / "t"
     d.mkdir()
-    (d / "cameras.txt").write_text("1 PINHOLE 640 480 500 500 320\n2 KANNALA 640 480 1 2 3 4\n3 PINHOLE 640 480 -5 5 3 3\n")
-    (d / "images.txt").write_text("".join(f"{i} 1 0 0 0 0 0 0 {i} f{i}.jpg\n\n" for i in (1, 2, 3)))
+    (d / "cameras.txt").write_text("1 PINHOLE 640 480 500 500 320\n2 KANNALA 640 480 1 2 3 4\n"
+                                   "3 PINHOLE 640 480 -5 5 3 3\n4 PINHOLE 640 480 5 five 3 3\n5 PINHOLE\n")
+    (d / "images.txt").write_text("".join(f"{i} 1 0 0 0 0 0 0 {i} f{i}.jpg\n\n" for i in (1, 2, 3, 4, 5)))
     errors = dict(read_layout(d).errors)
     assert "has 4 parameters" in errors["f1.jpg"] and "KANNALA is not supported" in errors["f2.jpg"]
     assert "fx and fy must be positive" in errors["f3.jpg"], errors
+    assert "cameras.txt:4: camera parameters must be finite numbers" in errors["f4.jpg"]
+    assert "cameras.txt:5: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]" in errors["f5.jpg"]
 
 
 def test_a_colmap_model_of_only_distorted_cameras_is_a_422_at_once(fresh, demo_room, tmp_path):
@@ -228,3 +231,17 @@ def test_a_colmap_model_of_only_distorted_cameras_is_a_422_at_once(fresh, demo_r
     assert "every image (2) has a distorted camera: distorted camera model SIMPLE_RADIAL" in r.json()["detail"]
     assert "lens distortion not supported by this import yet" in r.json()["detail"]
     assert fresh.frames(sid) == 0 and not any((fresh.data_dir / "tmp").iterdir())
+
+
+@pytest.mark.parametrize("text, match", [("1 2 3", "expected a 3x3 or 4x4 matrix, got 3"),
+                                         ("500 0 320 0 500 240 0 0 2", "not a pinhole matrix"),
+                                         ("a b c", "not a matrix of numbers")])
+def test_scannet_bad_calibration_file_is_refused_before_any_frame(demo_room, tmp_path, text, match):
+    from pipeline.errors import InputError
+
+    d = write_scannet(demo_room, tmp_path / "s", frames=[0])
+    (d / "intrinsic" / "intrinsic_depth.txt").write_text(text)
+    with pytest.raises(InputError) as e:
+        read_layout(d)
+    assert e.value.field == "archive" and e.value.message.startswith("intrinsic/intrinsic_depth.txt: ") \
+        and match in e.value.message, e.value.message
