@@ -93,6 +93,12 @@ def test_dockerfile_steps_give_a_working_server(tmp_path):
         est = np.array(answer["pose"]["camera_to_world"])
         true = np.array(info["camera_to_world"])
         assert np.linalg.norm(est[:3, 3] - true[:3, 3]) < 0.05
+        # the installed package serves the viewer (package data) and its client CLI talks to it
+        assert "dsmloc viewer" in urllib.request.urlopen(base + "/viewer", timeout=10).read().decode()
+        assert urllib.request.urlopen(base + "/viewer/static/viewer.js", timeout=10).status == 200
+        listed = subprocess.run([str(bin_ / "dsmloc"), "scenes", "--url", base], env=run_env, capture_output=True,
+                                text=True, timeout=60)
+        assert listed.returncode == 0 and " demo" in listed.stdout, listed.stdout + listed.stderr
     finally:
         server.terminate()
         server.wait(timeout=30)
