@@ -89,6 +89,16 @@ def import_folder(api, name: str, folder: Path, **form) -> tuple[str, dict]:
     return sid, api.wait_job(r.json()["id"])
 
 
+def assert_tmp_swept(data_dir: Path, timeout_s: float = 10) -> None:
+    """The unpacked upload is removed (just after the job's last record is written, hence the wait)."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while any((data_dir / "tmp").iterdir()):
+        assert time.monotonic() < deadline, list((data_dir / "tmp").iterdir())
+        time.sleep(0.05)
+
+
 def assert_localizes(api, sid, room, method="dsm"):
     from service.demo import demo_query
 
@@ -180,7 +190,7 @@ def test_scannet_bad_frames_are_job_errors_and_the_rest_imports(fresh, demo_room
     assert errors["8"].startswith("image:"), errors["8"]
     assert job["status"] == "done" and job["registered"] == 1 and job["done"] == job["total"] == 5, job
     assert [f["name"] for f in fresh.c.get(f"/v1/scenes/{sid}/frames").json()] == ["0"]
-    assert not any((fresh.data_dir / "tmp").iterdir())
+    assert_tmp_swept(fresh.data_dir)
 
 
 def test_colmap_bad_lines_are_job_errors_and_the_rest_imports(fresh, demo_room, tmp_path):
@@ -230,7 +240,8 @@ def test_a_colmap_model_of_only_distorted_cameras_is_a_422_at_once(fresh, demo_r
     assert r.status_code == 422 and r.json()["field"] == "archive", r.text
     assert "every image (2) has a distorted camera: distorted camera model SIMPLE_RADIAL" in r.json()["detail"]
     assert "lens distortion not supported by this import yet" in r.json()["detail"]
-    assert fresh.frames(sid) == 0 and not any((fresh.data_dir / "tmp").iterdir())
+    assert fresh.frames(sid) == 0
+    assert_tmp_swept(fresh.data_dir)
 
 
 @pytest.mark.parametrize("text, match", [("1 2 3", "expected a 3x3 or 4x4 matrix, got 3"),
