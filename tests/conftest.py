@@ -23,8 +23,10 @@ def need_shared(path: Path) -> Path:
     """``path`` (under ``../shared``), or skip the calling test with a reason naming the missing folder.
     The one gate for the shared data: every test that reads it comes through here (or ``shared_data``)."""
     if not path.exists():
-        pytest.skip(f"needs the shared data: {path} not found (a clone without ../shared/data tests "
-                    "the product on generated scenes only)")
+        # name the highest folder that is missing: ../shared/data itself in a clone without it
+        missing = next(p for p in [*reversed(path.parents), path] if not p.exists())
+        pytest.skip(f"needs the shared data {path}: {missing} not found (a clone without ../shared/data "
+                    "tests the product on generated scenes only)")
     return path
 
 
