@@ -57,6 +57,12 @@ EXIT_NOT_LOCALIZED = 1
 EXIT_ERROR = 2
 
 
+def _fail(message: str):
+    """A usage problem found by the CLI itself: one line on stderr, exit status 2 like the API's errors."""
+    print(f"dsmloc: {message}", file=sys.stderr)
+    raise SystemExit(EXIT_ERROR)
+
+
 def _client(args):
     from .client import Client
 
@@ -69,7 +75,7 @@ def _floats(text: str | None, what: str) -> list[float] | None:
     try:
         return [float(x) for x in text.split(",")]
     except ValueError:
-        raise SystemExit(f"dsmloc: {what}: expected comma-separated numbers, got {text!r}") from None
+        _fail(f"{what}: expected comma-separated numbers, got {text!r}")
 
 
 def _intrinsics(text: str | None, what: str):
@@ -81,7 +87,7 @@ def _intrinsics(text: str | None, what: str):
 def _need_scene(c, id_or_name: str):
     scene = c.find_scene(id_or_name)
     if scene is None:
-        raise SystemExit(f"dsmloc: no scene with id or name {id_or_name!r} (dsmloc scenes lists them)")
+        _fail(f"no scene with id or name {id_or_name!r} (dsmloc scenes lists them)")
     return scene
 
 
@@ -127,7 +133,7 @@ def import_cmd(args) -> int:
     k = _intrinsics(args.intrinsics, "--intrinsics")
     dk = _intrinsics(args.depth_intrinsics, "--depth-intrinsics")
     if not args.path.exists():
-        raise SystemExit(f"dsmloc: {args.path}: no such file or folder")
+        _fail(f"{args.path}: no such file or folder")
     err = sys.stderr
     with _client(args) as c:
         scene = c.find_scene(args.scene)

@@ -115,7 +115,13 @@ def test_api_errors_are_the_clients_exceptions_and_one_line_on_stderr(server, tm
     p = dsmloc("scenes", "--url", server.url, key="wrong")
     assert p.returncode == 2 and p.stderr.strip() == "dsmloc: 401: invalid API key", p.stderr
     p = dsmloc("import", str(tmp_path / "missing"), "--url", server.url, "--scene", "x", key="adm")
-    assert p.returncode != 0 and "no such file or folder" in p.stderr
+    assert p.returncode == 2 and "no such file or folder" in p.stderr
+    p = dsmloc("localize", str(photo), "--url", server.url, "--scene", "no-such-scene", "--intrinsics", "50,50,32,24",
+               key="rd")
+    assert p.returncode == 2 and "no scene with id or name 'no-such-scene'" in p.stderr
+    p = dsmloc("localize", str(photo), "--url", server.url, "--scene", sid, "--intrinsics", "50,50,32,24",
+               "--distortion", "0.1,x", key="rd")
+    assert p.returncode == 2 and "--distortion: expected comma-separated numbers" in p.stderr
     bad = tmp_path / "bad.zip"
     bad.write_bytes(b"PK\x03\x04 broken")
     p = dsmloc("import", str(bad), "--url", server.url, "--scene", sid, key="adm")
