@@ -163,7 +163,9 @@ def test_viewer_localizes_a_dropped_photo(served_demo, tmp_path):
             cv2.imwrite(str(q), demo_query(i)[0][:, :, ::-1])
             driver.execute_script("document.body.dataset.state = ''")
             drop(driver, q)
-            wait(driver, DONE)
+            assert wait(driver, DONE) == "localized", driver.find_element("id", "verdict").text
+        verdict = driver.find_element("id", "verdict").text
+        assert verdict in ("localized (dsm, fused)", "localized (dsm, single)"), verdict   # the sequence went on
         canvas = driver.find_element("id", "map")
         map_png = cv2.imdecode(np.frombuffer(canvas.screenshot_as_png, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
         assert colour_pixels(map_png, TRAJECTORY) > 20, "the sequence's trajectory is not drawn"

@@ -268,7 +268,9 @@ async function localize() {
   form.append("return_coordinates", "true");
   form.append("return_matches", "true");
   const seq = $("sequence").value.trim();
-  if (seq) { form.append("sequence_id", seq); form.append("timestamp", String(Date.now() / 1000)); }
+  // no timestamp: photos dropped by hand come seconds apart, and a gap over DSMLOC_SEQUENCE_MAX_GAP_S
+  // (2 s) would reset the sequence every time; without one only the idle limit (60 s) applies
+  if (seq) form.append("sequence_id", seq);
   document.body.dataset.state = "localizing";
   setStatus("localizing ...");
   $("localize").disabled = true;
