@@ -1,0 +1,73 @@
+"""The seam between the store's logic (:class:`scene_store.store.SceneStore`) and where its state
+lives. Two narrow interfaces, each with two implementations:
+
+==============  ==========================================  ==========================================
+                embedded (default, ``scene_store.embedded``) cluster (``scene_store.postgres`` / ``.objects``)
+==============  ==========================================  ==========================================
+``Metadata``    SQLite in WAL mode under the data dir        PostgreSQL, versioned migrations, job queue
+``Blobs``       ``.npy`` folders renamed into place          one S3 object per frame + a local LRU cache
+==============  ==========================================  ==========================================
+
+The rule that keeps a frame all-or-nothing is the store's, not a backend's: the frame's arrays are
+written completely (``Blobs.put_frame``) before its row is inserted (``Metadata.insert_frame``), and
+a frame exists iff its row does. Every backend raises :class:`StoreUnavailable` when its server
+cannot be reached, which the HTTP layer answers with 503: a client should retry, nothing was lost.
+"""
+from __future__ import annotations
+
+from contextlib import AbstractContextManager
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+
+class StoreUnavailable(Exception):
+    """The database or the object store cannot be reached right now (HTTP 503, retry later)."""
+
+
+class Metadata(Protocol):
+    """Scenes, frames (all but their arrays), descriptors and jobs. Rows are dicts (or mappings)
+    with the column names of the embedded schema."""
+
+    def insert_scene(self, scene_id: str, name: str, now: float) -> None: ...
+    def scenes(self, scene_id: str | None = None) -> list: ...          # + "n", the frame count
+    def scene_exists(self, scene_id: str) -> bool: ...
+    def version(self, scene_id: str) -> int | None: ...
+    def delete_scene(self, scene_id: str) -> None: ...
+
+    def insert_frame(self, scene_id: str, row: dict, max_frames: int) -> tuple[int, int]:
+        """Insert in one transaction with the scene's version bump; returns (frame id, new version).
+        Raises NotFoundError / ConflictError *before* anything commits."""
+
+    def delete_frame(self, scene_id: str, frame_id: int) -> str | None: ...  # the uid, None if gone
+    def frames(self, scene_id: str, ids: list[int] | None = None) -> list: ...
+    def frame(self, scene_id: str, frame_id: int): ...
+    def descriptors(self, scene_id: str) -> tuple[np.ndarray, list[bytes], int]: ...  # one snapshot
+    def cameras(self, scene_id: str) -> tuple[int, list]: ...                         # one snapshot
+
+    def insert_job(self, job) -> None: ...
+    def update_job(self, job) -> None: ...
+    def get_job(self, job_id: str): ...
+
+
+class Blobs(Protocol):
+    """Frame arrays and derived retrieval indexes."""
+
+    index_on_append: bool   # persist the index after every added frame (cheap locally, not over S3)
+
+    def create_scene(self, scene_id: str) -> None: ...
+    def put_frame(self, scene_id: str, uid: str, arrays: dict[str, np.ndarray]) -> None:
+        """Store a frame's arrays completely or not at all (raises, leaving nothing visible)."""
+
+    def discard_frame(self, scene_id: str, uid: str) -> None: ...       # best effort
+    def frame_dir(self, scene_id: str, uid: str) -> Path:
+        """A local folder holding the frame's ``.npy`` files (fetched into the cache if need be)."""
+
+    def delete_scene(self, scene_id: str) -> None: ...
+    def damage(self, scene_id: str, rows: list) -> str | None: ...
+    def save_index(self, scene_id: str, version: int, index) -> None: ...
+    def load_index(self, scene_id: str, version: int): ...             # raises if absent/unreadable
+    def drop_index(self, scene_id: str) -> None: ...
+    def writer(self) -> AbstractContextManager: ...
+    def sweep(self, meta: Metadata) -> None: ...
