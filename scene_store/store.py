@@ -389,3 +389,9 @@ class SceneStore:
         if job is None:
             raise NotFoundError(f"unknown job id {job_id!r}")
         return job
+
+    def close(self) -> None:
+        """Release the backend's connections (the cluster store's pool)."""
+        close = getattr(self.meta, "close", None)
+        if close is not None:
+            close()

@@ -8,12 +8,12 @@ from fastapi import FastAPI
 
 from pipeline.models import load_models
 from pipeline.sequences import Sequences
-from scene_store.store import SceneStore
+from scene_store import open_store
 
 from . import errors
 from .demo import ensure_demo_scene
 from .deps import Runtime
-from .jobs import ImportJobs
+from .jobs import make_jobs
 from .limits import BodyLimit, Gate
 from .observability import Metrics, RequestContext
 from .routes import health, localize, scenes, stream
@@ -27,19 +27,23 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        store = SceneStore(settings.data_dir, settings.index_spec, settings.max_frames_per_scene)
+        store = open_store(settings.data_dir, settings.index_spec, settings.max_frames_per_scene,
+                           settings.database_url, settings.object_store, settings.cache_bytes,
+                           settings.store_timeout_s, settings.orphan_age_s)
         models = load_models(threads=settings.onnx_threads)
         if settings.demo_scene:
             ensure_demo_scene(store, models.backbone)
-        jobs = ImportJobs(store, models.backbone, settings)
+        jobs = make_jobs(store, models.backbone, settings)
         app.state.metrics = Metrics(store)
         app.state.runtime = Runtime(settings, store, models, jobs,
                                     Gate(settings.localize_concurrency, settings.localize_queue, settings.localize_wait_s), app.state.metrics,
                                     Sequences(settings.max_sequences_per_scene, settings.sequence_idle_s,
                                               settings.sequence_max_gap_s))
-        log.info("serving %d scene(s) from %s", len(store.list_scenes()), settings.data_dir)
+        log.info("serving %d scene(s) from %s", len(store.list_scenes()),
+                 "PostgreSQL + S3" if store.shared else settings.data_dir)
         yield
         jobs.shutdown()
+        store.close()
 
     app = FastAPI(title="dsmloc", version="1.0.0", lifespan=lifespan,
                   description="Camera localization by dense scene matching (DSM, CVPR 2021): register a scene "

@@ -5,6 +5,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
 from pipeline.errors import ConflictError, DamagedSceneError, InputError, NotFoundError
+from scene_store.backends import StoreUnavailable
 
 
 class Busy(Exception):
@@ -44,3 +45,8 @@ def install(app: FastAPI) -> None:
     async def _busy(_: Request, e: Busy):
         return JSONResponse({"detail": "server busy: too many localize requests queued, retry shortly"},
                             status_code=503, headers={"Retry-After": "1"})
+
+    @app.exception_handler(StoreUnavailable)
+    async def _unavailable(_: Request, e: StoreUnavailable):
+        # the database or object store is down (cluster store): nothing was half-written, retry
+        return JSONResponse({"detail": f"service unavailable: {e}"}, status_code=503, headers={"Retry-After": "2"})

@@ -1,20 +1,43 @@
 """Import jobs: an uploaded archive is unpacked and registered in the background, one job at a time
-(registration is CPU-bound; running imports side by side would only slow localization down)."""
+per process (registration is CPU-bound; running imports side by side would only slow localization
+down).
+
+* Embedded store (:class:`ImportJobs`): a thread of the receiving process runs the job; a restart
+  marks it interrupted (the store's sweep).
+* Cluster store (:class:`QueuedImportJobs`): the archive goes to the object store and the job to the
+  PostgreSQL queue; every replica runs a worker that claims the oldest queued job (``FOR UPDATE SKIP
+  LOCKED``), so any replica may run any import, and a job queued on a replica that dies is run by
+  another. While it runs, the worker renews a lease (heartbeat every lease/3); a replica killed
+  mid-import stops renewing, and once the lease has run out the next worker to look marks the job
+  ``interrupted``, keeping the frames it registered (each frame is all-or-nothing, so none is half
+  there).
+"""
 from __future__ import annotations
 
+import json
 import logging
+import os
 import shutil
+import socket
 import tempfile
+import threading
+import time
+import uuid
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from pathlib import Path
 
 from pipeline.camera import Intrinsics
 from pipeline.register import import_layout
+from scene_store.backends import StoreUnavailable
 from scene_store.layouts import extract_archive, read_layout
 from scene_store.store import JobInfo, SceneStore
 
 log = logging.getLogger("dsmloc.jobs")
+
+
+def make_jobs(store: SceneStore, backbone, settings):
+    return (QueuedImportJobs if store.shared else ImportJobs)(store, backbone, settings)
 
 
 class ImportJobs:
@@ -29,26 +52,27 @@ class ImportJobs:
         d.mkdir(exist_ok=True)
         return Path(tempfile.mkdtemp(dir=d))
 
-    def submit(self, scene_id: str, archive: Path, work: Path, intrinsics: Intrinsics | None,
-               depth_intrinsics: Intrinsics | None, depth_scale: float | None) -> JobInfo:
-        """Unpack now (bad archives are the client's 4xx, answered at once), register later."""
-        with self.store.writer():   # the upload in tmp/ is work in progress for sibling processes
-            return self._submit(scene_id, archive, work, intrinsics, depth_intrinsics, depth_scale)
-
-    def _submit(self, scene_id, archive, work, intrinsics, depth_intrinsics, depth_scale) -> JobInfo:
+    def _unpack(self, archive: Path, work: Path):
+        """Bad archives are the client's 4xx, answered at once."""
         try:
             folder = extract_archive(archive, work / "x", self.settings.max_archive_members,
                                      self.settings.max_unpacked_bytes)
-            archive.unlink(missing_ok=True)
-            layout = read_layout(folder)
+            return read_layout(folder)
         except BaseException:
             shutil.rmtree(work, ignore_errors=True)
             raise
-        job = self.store.create_job(scene_id, len(layout.frames) + len(layout.errors))
-        held = ExitStack()   # a queued job's upload stays protected from sibling sweeps until it has run
-        held.enter_context(self.store.writer())
-        self.pool.submit(self._run, held, job, layout, work, intrinsics, depth_intrinsics, depth_scale)
-        return job
+
+    def submit(self, scene_id: str, archive: Path, work: Path, intrinsics: Intrinsics | None,
+               depth_intrinsics: Intrinsics | None, depth_scale: float | None) -> JobInfo:
+        """Unpack now, register later."""
+        with self.store.writer():   # the upload in tmp/ is work in progress for sibling processes
+            layout = self._unpack(archive, work)
+            archive.unlink(missing_ok=True)
+            job = self.store.create_job(scene_id, len(layout.frames) + len(layout.errors))
+            held = ExitStack()   # a queued job's upload stays protected from sibling sweeps until it has run
+            held.enter_context(self.store.writer())
+            self.pool.submit(self._run, held, job, layout, work, intrinsics, depth_intrinsics, depth_scale)
+            return job
 
     def _run(self, held, job, layout, work, intrinsics, depth_intrinsics, depth_scale):
         with held:
@@ -68,3 +92,121 @@ class ImportJobs:
 
     def shutdown(self):
         self.pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _k(d: dict | None) -> Intrinsics | None:
+    return None if d is None else Intrinsics(**d)
+
+
+class QueuedImportJobs(ImportJobs):
+    POLL_S = 1.0
+
+    def __init__(self, store: SceneStore, backbone, settings):
+        super().__init__(store, backbone, settings)
+        self.owner = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        self.lease_s = float(settings.job_lease_s)
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self.worker = threading.Thread(target=self._loop, name="import-worker", daemon=True)
+        self.worker.start()
+
+    def submit(self, scene_id, archive, work, intrinsics, depth_intrinsics, depth_scale) -> JobInfo:
+        """Check the archive here (4xx at once), then hand it to whichever replica claims the job."""
+        try:
+            layout = self._unpack(archive, work)
+            self.store._require_scene(scene_id)
+            now = time.time()
+            job = JobInfo(uuid.uuid4().hex[:16], scene_id, "queued", 0, len(layout.frames) + len(layout.errors),
+                          [], [], now, now)
+            key = self.store.blobs.key("uploads", job.id)
+            with open(archive, "rb") as f:
+                self.store.blobs.put(key, f.read())          # object first: a queued job's archive exists
+            params = {"intrinsics": intrinsics and intrinsics.as_dict(),
+                      "depth_intrinsics": depth_intrinsics and depth_intrinsics.as_dict(), "depth_scale": depth_scale}
+            self.store.meta.insert_job(job, params, key)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        self._wake.set()
+        return job
+
+    def _loop(self):
+        while not self._stop.is_set():
+            try:
+                claimed = self.store.meta.claim_job(self.owner, self.lease_s)
+            except StoreUnavailable as e:
+                log.warning("job queue unavailable: %s", e)
+                claimed = None
+            except Exception:
+                log.exception("job queue poll failed")
+                claimed = None
+            if claimed is None:
+                self._wake.wait(self.POLL_S)
+                self._wake.clear()
+                continue
+            what, job, params, upload = claimed
+            if what == "interrupted":
+                log.warning("import job %s interrupted: its replica stopped", job.id)
+                self._forget_upload(upload)
+                continue
+            self._run_claimed(job, params, upload)
+
+    def _run_claimed(self, job: JobInfo, params: dict, upload: str):
+        beat = threading.Event()
+
+        def heartbeat():
+            while not beat.wait(self.lease_s / 3):
+                try:
+                    if not self.store.meta.renew(job.id, self.lease_s):
+                        log.warning("import job %s: lease lost", job.id)
+                        return
+                except StoreUnavailable as e:
+                    log.warning("import job %s: lease not renewed: %s", job.id, e)
+
+        hb = threading.Thread(target=heartbeat, name=f"lease-{job.id}", daemon=True)
+        hb.start()
+        work = self.tmp_dir()
+        try:
+            data = self.store.blobs.get(upload)
+            if data is None:
+                raise FileNotFoundError(f"the upload of job {job.id} is gone from the object store")
+            (work / "upload").write_bytes(data)
+            layout = read_layout(extract_archive(work / "upload", work / "x", self.settings.max_archive_members,
+                                                 self.settings.max_unpacked_bytes))
+            self._import(job, layout, work, _k(params.get("intrinsics")), _k(params.get("depth_intrinsics")),
+                         params.get("depth_scale"))
+        except Exception as e:
+            log.exception("import job %s could not start", job.id)
+            job.status = "failed"
+            job.errors.append({"frame": None, "error": f"{type(e).__name__}: {e}"})
+            try:
+                self.store.update_job(job)
+            except Exception:
+                log.exception("import job %s: could not record the failure", job.id)
+        finally:
+            beat.set()
+            shutil.rmtree(work, ignore_errors=True)
+            try:
+                self.store.meta.release(job.id)
+            except Exception:
+                log.exception("import job %s: lease not released (it will expire)", job.id)
+            self._forget_upload(upload)
+
+    def _import(self, job, layout, work, intrinsics, depth_intrinsics, depth_scale):
+        from scene_store.postgres import LeaseLost
+
+        try:
+            super()._import(job, layout, work, intrinsics, depth_intrinsics, depth_scale)
+        except LeaseLost:
+            log.warning("import job %s was taken over by another replica; stopping", job.id)
+
+    def _forget_upload(self, key: str | None):
+        if key:
+            try:
+                self.store.blobs.delete(key)
+            except StoreUnavailable:
+                pass   # the sweep removes uploads of finished jobs
+
+    def shutdown(self):
+        self._stop.set()
+        self._wake.set()
+        super().shutdown()

@@ -7,7 +7,10 @@ Metrics (``GET /metrics``, Prometheus text format):
 * ``dsmloc_stage_seconds{stage}`` — backbone, retrieval, covisible_retrieval, correlation, heads,
   matching, pnp, refine, total;
 * ``dsmloc_localize_total{method, outcome}`` with outcome ``localized`` or the failure reason class;
-* ``dsmloc_scenes`` / ``dsmloc_frames`` — what the store holds, read at scrape time.
+* ``dsmloc_scenes`` / ``dsmloc_frames`` — what the store holds, read at scrape time;
+  ``dsmloc_store_up`` 0 while the (cluster) database cannot be reached;
+* ``dsmloc_frame_cache_{hits,misses}_total`` and ``dsmloc_frame_cache_bytes`` — the cluster store's
+  local frame cache (this process's).
 
 With several worker processes (``dsmloc serve --workers N``) every worker writes its samples to the
 folder named by ``PROMETHEUS_MULTIPROC_DIR`` (the CLI makes a fresh one per start) and a scrape,
@@ -23,8 +26,10 @@ import time
 import uuid
 
 from prometheus_client import CollectorRegistry, Counter, Histogram, multiprocess
-from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from starlette.types import ASGIApp, Receive, Scope, Send
+
+from scene_store.backends import StoreUnavailable
 
 _BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 
@@ -64,9 +69,20 @@ class _StoreCollector:
         self.store = store
 
     def collect(self):
-        scenes = self.store.list_scenes()
+        try:
+            scenes = self.store.list_scenes()
+        except StoreUnavailable:   # the database is down: the other metrics still serve, and say so
+            yield GaugeMetricFamily("dsmloc_store_up", "whether the scene store answered the scrape", value=0)
+            return
+        yield GaugeMetricFamily("dsmloc_store_up", "whether the scene store answered the scrape", value=1)
         yield GaugeMetricFamily("dsmloc_scenes", "scenes stored", value=len(scenes))
         yield GaugeMetricFamily("dsmloc_frames", "frames stored", value=sum(s.frames for s in scenes))
+        cache = getattr(self.store.blobs, "cache", None)
+        if cache is not None:
+            yield CounterMetricFamily("dsmloc_frame_cache_hits", "frames read from the local cache", value=cache.hits)
+            yield CounterMetricFamily("dsmloc_frame_cache_misses", "frames fetched from the object store",
+                                      value=cache.misses)
+            yield GaugeMetricFamily("dsmloc_frame_cache_bytes", "bytes in the local frame cache", value=cache.bytes)
         yield GaugeMetricFamily("dsmloc_damaged_scenes", "scenes whose files are damaged",
                                 value=sum(1 for s in scenes if s.damaged))
 

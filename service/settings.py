@@ -10,6 +10,7 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from scene_store.layouts import DEFAULT_MAX_MEMBERS, DEFAULT_MAX_TOTAL_BYTES
+from scene_store.objects import CACHE_BYTES, ORPHAN_AGE_S
 from scene_store.store import MAX_FRAMES_PER_SCENE
 
 
@@ -42,6 +43,13 @@ class Settings(BaseSettings):
     max_sequences_per_scene: int = 64
     sequence_idle_s: float = 60.0
     sequence_max_gap_s: float = 2.0
+    # the cluster store: both set -> PostgreSQL + S3 (docs/scaling.md); empty -> embedded under data_dir
+    database_url: str = ""
+    object_store: str = ""
+    cache_bytes: int = CACHE_BYTES
+    store_timeout_s: float = 5.0
+    job_lease_s: float = 30.0
+    orphan_age_s: float = ORPHAN_AGE_S
 
     def read_key_list(self) -> list[str]:
         return [k.strip() for k in self.read_keys.split(",") if k.strip()]

@@ -1,0 +1,242 @@
+"""PostgreSQL metadata for the cluster backend (``DSMLOC_DATABASE_URL=postgresql://...``).
+
+* Schema migrations are numbered SQL files in ``scene_store/migrations`` (``0001_initial.sql``, ...).
+  A starting replica applies the ones newer than ``schema_version`` in one transaction, under an
+  advisory lock, so replicas starting together migrate once and a failed migration changes nothing.
+* Connections come from a psycopg_pool pool; each is checked when taken out, so a database restart
+  costs the requests made while it is down (503) and nothing after: no restart of dsmloc.
+* Import jobs are a queue in the ``jobs`` table: any replica claims the oldest queued job with
+  ``SELECT ... FOR UPDATE SKIP LOCKED`` and holds a lease it renews (heartbeat); a job whose lease
+  ran out belongs to a replica that died, and the next replica to look marks it interrupted.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from contextlib import contextmanager
+from importlib import resources
+
+import numpy as np
+import psycopg
+from psycopg.rows import dict_row
+from psycopg_pool import ConnectionPool
+
+from pipeline.errors import ConflictError, NotFoundError
+
+from .backends import StoreUnavailable
+from .embedded import job_row
+
+log = logging.getLogger("dsmloc.store")
+_LOCK_KEY = 0x64736D6C   # advisory lock id for migrations ("dsml")
+_SCENES = "SELECT s.*, (SELECT COUNT(*) FROM frames f WHERE f.scene_id = s.id) AS n FROM scenes s"
+_FRAME_COLUMNS = ("scene_id", "uid", "name", "created_at", "pose", "intrinsics", "shapes", "width", "height",
+                  "descriptor")
+
+
+class LeaseLost(Exception):
+    """Another replica took this job over (our lease ran out): stop without writing to it."""
+
+
+def migrations() -> list[tuple[int, str, str]]:
+    """(number, file name, SQL) of every migration shipped, in order."""
+    out = []
+    for f in resources.files("scene_store").joinpath("migrations").iterdir():
+        if f.name.endswith(".sql"):
+            out.append((int(f.name.split("_", 1)[0]), f.name, f.read_text()))
+    return sorted(out)
+
+
+class PostgresMetadata:
+    def __init__(self, url: str, timeout_s: float = 5.0, pool_size: int = 8):
+        self.pool = ConnectionPool(url, min_size=1, max_size=pool_size, timeout=timeout_s, open=False,
+                                   kwargs={"row_factory": dict_row, "connect_timeout": max(1, int(timeout_s))},
+                                   check=ConnectionPool.check_connection, name="dsmloc")
+        self.pool.open(wait=False)
+        self._owned: dict[str, str] = {}    # job id -> the owner tag this process claimed it with
+        self.migrate()
+
+    def close(self) -> None:
+        self.pool.close()
+
+    @contextmanager
+    def _tx(self):
+        """One transaction (committed at the end of the block, rolled back on an exception); a lost
+        or unreachable server becomes StoreUnavailable."""
+        try:
+            with self.pool.connection() as conn:
+                with conn.cursor() as cur:
+                    yield cur
+        except (psycopg.OperationalError, psycopg.InterfaceError) as e:   # PoolTimeout is one too
+            raise StoreUnavailable(f"database unavailable: {type(e).__name__}: {str(e).strip()[:200]}") from e
+
+    def migrate(self) -> int:
+        """Apply the migrations newer than the database's schema version; returns the version."""
+        with self._tx() as cur:
+            cur.execute("SELECT pg_advisory_xact_lock(%s)", (_LOCK_KEY,))
+            cur.execute("CREATE TABLE IF NOT EXISTS schema_version (version INTEGER PRIMARY KEY, "
+                        "name TEXT NOT NULL, applied_at DOUBLE PRECISION NOT NULL)")
+            current = cur.execute("SELECT COALESCE(MAX(version), 0) AS v FROM schema_version").fetchone()["v"]
+            for number, name, sql in migrations():
+                if number > current:
+                    cur.execute(sql)
+                    cur.execute("INSERT INTO schema_version VALUES (%s, %s, %s)", (number, name, time.time()))
+                    log.info("applied migration %s", name)
+                    current = number
+        return current
+
+    # -- scenes -----------------------------------------------------------------------------
+    def insert_scene(self, scene_id, name, now):
+        with self._tx() as cur:
+            cur.execute("INSERT INTO scenes (id, name, created_at) VALUES (%s, %s, %s)", (scene_id, name, now))
+
+    def scenes(self, scene_id=None):
+        with self._tx() as cur:
+            if scene_id is None:
+                return cur.execute(_SCENES + " ORDER BY created_at").fetchall()
+            return cur.execute(_SCENES + " WHERE id = %s", (scene_id,)).fetchall()
+
+    def scene_exists(self, scene_id):
+        with self._tx() as cur:
+            return cur.execute("SELECT 1 FROM scenes WHERE id = %s", (scene_id,)).fetchone() is not None
+
+    def version(self, scene_id):
+        with self._tx() as cur:
+            row = cur.execute("SELECT version FROM scenes WHERE id = %s", (scene_id,)).fetchone()
+        return None if row is None else row["version"]
+
+    def delete_scene(self, scene_id):
+        with self._tx() as cur:
+            cur.execute("DELETE FROM scenes WHERE id = %s", (scene_id,))   # frames and jobs cascade
+
+    def known(self) -> tuple[set, set]:
+        with self._tx() as cur:
+            return ({r["id"] for r in cur.execute("SELECT id FROM scenes")},
+                    {(r["scene_id"], r["uid"]) for r in cur.execute("SELECT scene_id, uid FROM frames")})
+
+    def versions(self) -> dict[str, int]:
+        with self._tx() as cur:
+            return {r["id"]: r["version"] for r in cur.execute("SELECT id, version FROM scenes")}
+
+    # -- frames -----------------------------------------------------------------------------
+    def insert_frame(self, scene_id, row, max_frames):
+        with self._tx() as cur:
+            # the scene's row lock serialises the writers of one scene (limit check, version bump)
+            if cur.execute("SELECT 1 FROM scenes WHERE id = %s FOR UPDATE", (scene_id,)).fetchone() is None:
+                raise NotFoundError(f"unknown scene id {scene_id!r}")  # deleted meanwhile
+            n = cur.execute("SELECT COUNT(*) AS n FROM frames WHERE scene_id = %s", (scene_id,)).fetchone()["n"]
+            if n >= max_frames:
+                raise ConflictError(f"scene {scene_id!r} has reached its limit of {max_frames} "
+                                    "frames (DSMLOC_MAX_FRAMES_PER_SCENE)")
+            frame_id = cur.execute(
+                f"INSERT INTO frames ({', '.join(_FRAME_COLUMNS)}) VALUES ({', '.join(['%s'] * 10)}) RETURNING id",
+                tuple(row[c] for c in _FRAME_COLUMNS)).fetchone()["id"]
+            version = cur.execute("UPDATE scenes SET version = version + 1 WHERE id = %s RETURNING version",
+                                  (scene_id,)).fetchone()["version"]
+        return int(frame_id), int(version)
+
+    def delete_frame(self, scene_id, frame_id):
+        with self._tx() as cur:
+            row = cur.execute("DELETE FROM frames WHERE id = %s AND scene_id = %s RETURNING uid",
+                              (frame_id, scene_id)).fetchone()
+            if row is None:
+                return None
+            cur.execute("UPDATE scenes SET version = version + 1 WHERE id = %s", (scene_id,))
+        return row["uid"]
+
+    def frames(self, scene_id, ids=None):
+        with self._tx() as cur:
+            if ids is None:
+                return cur.execute("SELECT * FROM frames WHERE scene_id = %s ORDER BY id", (scene_id,)).fetchall()
+            return cur.execute("SELECT * FROM frames WHERE scene_id = %s AND id = ANY(%s)",
+                               (scene_id, [int(i) for i in ids])).fetchall()
+
+    def frame(self, scene_id, frame_id):
+        with self._tx() as cur:
+            return cur.execute("SELECT * FROM frames WHERE scene_id = %s AND id = %s",
+                               (scene_id, int(frame_id))).fetchone()
+
+    def descriptors(self, scene_id):
+        with self._tx() as cur:
+            cur.execute("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ")   # rows and version: one snapshot
+            rows = cur.execute("SELECT id, descriptor FROM frames WHERE scene_id = %s ORDER BY id",
+                               (scene_id,)).fetchall()
+            version = cur.execute("SELECT version FROM scenes WHERE id = %s", (scene_id,)).fetchone()
+        return (np.array([r["id"] for r in rows], np.int64), [bytes(r["descriptor"]) for r in rows],
+                version["version"] if version else -1)
+
+    def cameras(self, scene_id):
+        with self._tx() as cur:
+            cur.execute("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ")
+            version = cur.execute("SELECT version FROM scenes WHERE id = %s", (scene_id,)).fetchone()
+            if version is None:
+                raise NotFoundError(f"unknown scene id {scene_id!r}")
+            rows = cur.execute("SELECT id, pose, intrinsics FROM frames WHERE scene_id = %s ORDER BY id",
+                               (scene_id,)).fetchall()
+        return version["version"], rows
+
+    # -- jobs -------------------------------------------------------------------------------
+    def insert_job(self, job, params: dict | None = None, upload: str | None = None):
+        with self._tx() as cur:
+            cur.execute("INSERT INTO jobs (id, scene_id, status, done, total, frame_ids, errors, created_at, "
+                        "updated_at, params, upload) VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s)",
+                        (job.id, job.scene_id, job.status, job.done, job.total, json.dumps(job.frame_ids),
+                         json.dumps(job.errors), job.created_at, job.updated_at, json.dumps(params or {}), upload))
+
+    def update_job(self, job):
+        owner = self._owned.get(job.id)
+        with self._tx() as cur:
+            cur.execute("UPDATE jobs SET status=%s, done=%s, total=%s, frame_ids=%s, errors=%s, updated_at=%s "
+                        "WHERE id=%s" + (" AND owner=%s" if owner else ""),
+                        (job.status, job.done, job.total, json.dumps(job.frame_ids), json.dumps(job.errors),
+                         job.updated_at, job.id, *([owner] if owner else [])))
+            if owner and cur.rowcount == 0:
+                raise LeaseLost(f"job {job.id} was taken over by another replica")
+
+    def get_job(self, job_id):
+        with self._tx() as cur:
+            r = cur.execute("SELECT * FROM jobs WHERE id = %s", (str(job_id),)).fetchone()
+        return None if r is None else job_row(r)
+
+    def claim_job(self, owner: str, lease_s: float):
+        """The oldest job to act on, locked for this replica: ``("run", job, params, upload)`` for a
+        queued one (now running under our lease), ``("interrupted", job, {}, upload)`` for one whose
+        replica died (its lease ran out; now marked interrupted), or None."""
+        now = time.time()
+        with self._tx() as cur:
+            r = cur.execute("SELECT * FROM jobs WHERE status = 'queued' OR (status = 'running' AND lease_until < %s) "
+                            "ORDER BY created_at LIMIT 1 FOR UPDATE SKIP LOCKED", (now,)).fetchone()
+            if r is None:
+                return None
+            job = job_row(r)
+            if r["status"] == "running":
+                job.status = "interrupted"
+                job.errors.append({"frame": None, "error": f"replica {r['owner']} stopped during the import; "
+                                                           "the frames it registered are kept"})
+                cur.execute("UPDATE jobs SET status=%s, errors=%s, updated_at=%s, owner=NULL, lease_until=NULL "
+                            "WHERE id=%s", (job.status, json.dumps(job.errors), now, job.id))
+                return "interrupted", job, {}, r["upload"]
+            cur.execute("UPDATE jobs SET status='running', owner=%s, lease_until=%s, updated_at=%s WHERE id=%s",
+                        (owner, now + lease_s, now, job.id))
+            job.status = "running"
+        self._owned[job.id] = owner
+        return "run", job, json.loads(r["params"]), r["upload"]
+
+    def renew(self, job_id: str, lease_s: float) -> bool:
+        """Heartbeat: extend our lease; False when the job is no longer ours."""
+        owner = self._owned.get(job_id)
+        with self._tx() as cur:
+            cur.execute("UPDATE jobs SET lease_until=%s WHERE id=%s AND owner=%s AND status='running'",
+                        (time.time() + lease_s, job_id, owner))
+            return cur.rowcount == 1
+
+    def release(self, job_id: str) -> None:
+        """The job has finished (or failed) here: clear the lease so that nobody reclaims it."""
+        owner = self._owned.pop(job_id, None)
+        with self._tx() as cur:
+            cur.execute("UPDATE jobs SET owner=NULL, lease_until=NULL WHERE id=%s AND owner=%s", (job_id, owner))
+
+    def uploads_in_use(self) -> set[str]:
+        with self._tx() as cur:
+            return {r["upload"] for r in cur.execute(
+                "SELECT upload FROM jobs WHERE upload IS NOT NULL AND status IN ('queued', 'running')")}
