@@ -230,3 +230,145 @@ def test_database_down_is_unavailable_and_the_pool_recovers(seaweed, tmp_path, m
         a.close()
     finally:
         pg.close()
+
+
+# ------------------------------------------------------------------------------------------------
+# replicas: real uvicorn processes, each with its own local data dir, on one database and bucket
+# ------------------------------------------------------------------------------------------------
+def test_register_through_one_replica_localize_through_the_other(cluster_env, server_factory, tmp_path, room):
+    a = server_factory(tmp_path / "a")
+    b = server_factory(tmp_path / "b")
+    with httpx.Client(base_url=a.url, timeout=120) as ca, httpx.Client(base_url=b.url, timeout=120) as cb:
+        sid = register(Api(ca), room, MAP)
+        answers = [localize(Api(cb), sid, room, q) for q in QUERIES]
+    assert not (tmp_path / "b" / "dsmloc.sqlite").exists() and not (tmp_path / "a" / "scenes").exists()
+    client, _ = make_client(tmp_path / "embedded")   # the same frames in the embedded store
+    with client:
+        api = Api(client)
+        esid = register(api, room, MAP)
+        expected = [localize(api, esid, room, q) for q in QUERIES]
+    for q, got, want in zip(QUERIES, answers, expected):
+        assert got.status_code == want.status_code == 200, (got.text, want.text)
+        assert got.json()["localized"] and want.json()["localized"]
+        np.testing.assert_allclose(got.json()["pose"]["camera_to_world"], want.json()["pose"]["camera_to_world"],
+                                   atol=1e-6)
+        err = np.linalg.norm(np.array(got.json()["pose"]["camera_to_world"])[:3, 3] - room.frames[q].pose[:3, 3])
+        assert err < 0.1, f"query {q}: {err:.3f} m off"
+
+
+def _job_owner(url: str, job_id: str) -> str | None:
+    with psycopg.connect(url) as c:
+        row = c.execute("SELECT owner FROM jobs WHERE id = %s", (job_id,)).fetchone()
+    return row[0] if row else None
+
+
+def test_a_replica_killed_mid_import_leaves_the_job_to_the_other(cluster_env, server_factory, tmp_path, room,
+                                                                 monkeypatch):
+    monkeypatch.setenv("DSMLOC_JOB_LEASE_S", "3")
+    servers = {s.proc.pid: s for s in (server_factory(tmp_path / "a"), server_factory(tmp_path / "b"))}
+    a = next(iter(servers.values()))
+    archive = room_zip(room, tmp_path, list(range(N_FRAMES)))
+    with httpx.Client(base_url=a.url, timeout=120) as ca:
+        sid = Api(ca).create_scene("killed")
+        r = ca.post(f"/v1/scenes/{sid}/import", files={"archive": ("room.zip", archive, "application/zip")})
+        assert r.status_code == 202, r.text
+        job_id = r.json()["id"]
+        deadline = time.monotonic() + 120
+        while True:   # wait until some replica has registered a frame or two, then kill that one
+            job = ca.get(f"/v1/jobs/{job_id}").json()
+            if job["status"] == "running" and job["done"] >= 2:
+                break
+            assert job["status"] in ("queued", "running") and time.monotonic() < deadline, job
+            time.sleep(0.1)
+    owner = _job_owner(cluster_env["DSMLOC_DATABASE_URL"], job_id)
+    victim = servers[int(owner.split("-")[-2])]
+    victim.kill9()
+    survivor = next(s for s in servers.values() if s is not victim)
+    with httpx.Client(base_url=survivor.url, timeout=120) as c:
+        api = Api(c)
+        job = api.wait_job(job_id, timeout_s=60)
+        assert job["status"] == "interrupted", job
+        assert "stopped during the import" in job["errors"][-1]["error"]
+        frames = c.get(f"/v1/scenes/{sid}/frames").json()
+        assert 2 <= len(frames) < N_FRAMES and api.frames(sid) == len(frames)
+        assert set(job["frame_ids"]) <= {f["id"] for f in frames}
+        # no half-frame visible: every frame a row names loads whole, from another replica's view too
+        check = store_for(tmp_path, cluster_env, "check")
+        assert len(check.load_views(sid, [f["id"] for f in frames])) == len(frames)
+        check.close()
+        # the survivor runs the next import to the end
+        r = c.post(f"/v1/scenes/{sid}/import", files={"archive": ("room.zip", archive, "application/zip")})
+        job2 = api.wait_job(r.json()["id"], timeout_s=180)
+        assert job2["status"] == "done" and len(job2["frame_ids"]) == N_FRAMES, job2
+        assert localize(api, sid, room, QUERIES[0]).json()["localized"]
+
+
+def test_database_restarted_under_load_503_then_recovers(seaweed, server_factory, tmp_path, room, monkeypatch):
+    pg = Postgres()
+    try:
+        for k, v in {**seaweed.env(), "DSMLOC_DATABASE_URL": pg.url,
+                     "DSMLOC_OBJECT_STORE": "s3://dsmloc-test/restart", "DSMLOC_STORE_TIMEOUT_S": "2"}.items():
+            monkeypatch.setenv(k, v)
+        s = server_factory(tmp_path / "a")
+        pid = s.proc.pid
+        with httpx.Client(base_url=s.url, timeout=60) as c:
+            api = Api(c)
+            sid = register(api, room, MAP)
+            log, stop = [], threading.Event()
+
+            def load():
+                with httpx.Client(base_url=s.url, timeout=60) as c2:
+                    while not stop.is_set():
+                        t = time.monotonic()
+                        log.append((t, localize(Api(c2), sid, room, QUERIES[0]).status_code))
+
+            th = threading.Thread(target=load)
+            th.start()
+            time.sleep(2)
+            down = time.monotonic()
+            pg.stop()
+            time.sleep(4)
+            assert c.get("/readyz").status_code == 503 and c.get("/healthz").status_code == 200
+            up = time.monotonic()
+            pg.start()
+            deadline = time.monotonic() + 30
+            while not any(t > up and code == 200 for t, code in log):
+                assert time.monotonic() < deadline, log[-10:]
+                time.sleep(0.2)
+            stop.set()
+            th.join(60)
+            assert s.proc.poll() is None and s.proc.pid == pid          # no restart of dsmloc
+            during = [code for t, code in log if down + 1 < t < up]
+            assert during and set(during) == {503}, during
+            assert {code for t, code in log if t < down} == {200}
+            assert c.get("/readyz").status_code == 200
+            assert api.frames(sid) == len(MAP)
+    finally:
+        pg.close()
+
+
+def test_object_store_unreachable_503_for_uncached_frames(postgres, server_factory, tmp_path, room, monkeypatch):
+    sw = Seaweed()
+    try:
+        for k, v in {**sw.env(), "DSMLOC_DATABASE_URL": postgres.url,
+                     "DSMLOC_OBJECT_STORE": "s3://dsmloc-unreachable/t", "DSMLOC_STORE_TIMEOUT_S": "2"}.items():
+            monkeypatch.setenv(k, v)
+        a, b = server_factory(tmp_path / "a"), server_factory(tmp_path / "b")
+        with httpx.Client(base_url=a.url, timeout=60) as ca, httpx.Client(base_url=b.url, timeout=60) as cb:
+            warm, cold = register(Api(ca), room, MAP, "warm"), register(Api(ca), room, MAP, "cold")
+            first = localize(Api(cb), warm, room, QUERIES[0])
+            assert first.status_code == 200, first.text             # B has fetched the frames it retrieved
+            sw.stop()
+            again = localize(Api(cb), warm, room, QUERIES[0])
+            assert again.status_code == 200 and again.json()["pose"] == first.json()["pose"]
+            r = localize(Api(cb), cold, room, QUERIES[0])           # B never read these frames
+            assert r.status_code == 503 and "object store" in r.json()["detail"], r.text
+            img, depth = frame_files(room, 1)
+            r = Api(ca).post_frame(cold, img, depth, room.frames[1].pose, k_of(room))
+            assert r.status_code == 503, r.text
+            assert Api(cb).frames(cold) == len(MAP)                 # metadata still serves; no row was added
+            sw.start()
+            r = localize(Api(cb), cold, room, QUERIES[0])
+            assert r.status_code == 200 and r.json()["pose"] == first.json()["pose"], r.text
+    finally:
+        sw.close()
