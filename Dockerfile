@@ -12,7 +12,10 @@ COPY scene_store ./scene_store
 COPY scenegen ./scenegen
 COPY model_export ./model_export
 COPY evaluation ./evaluation
-RUN pip install .
+# the cluster extra (PostgreSQL + S3 clients): one image for the embedded and the cluster store
+# (the project's own extra: its bounds live in pyproject.toml, not pinned twice here)
+# hadolint ignore=DL3013
+RUN pip install ".[cluster]"
 
 FROM python:3.11-slim
 RUN useradd --create-home --uid 10001 --user-group dsmloc \
