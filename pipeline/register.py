@@ -35,8 +35,9 @@ def register(store: SceneStore, backbone: Backbone, scene_id: str, frame: RGBDFr
 
 def import_layout(store: SceneStore, backbone: Backbone, job: JobInfo, layout: SceneLayout,
                   intrinsics: Intrinsics | None, depth_intrinsics: Intrinsics | None,
-                  depth_scale: float | None, max_pixels: int) -> JobInfo:
+                  depth_scale: float | None, max_pixels: int, skip: frozenset = frozenset()) -> JobInfo:
     """Register every frame of a layout, recording progress and per-frame errors in ``job``.
+    Frames named in ``skip`` are already registered (a resumed job) and count as done.
 
     Precedence: explicit ``intrinsics`` / ``depth_intrinsics`` / ``depth_scale`` (form fields) over
     what the data holds. With form intrinsics and no depth intrinsics the depth is taken as
@@ -57,6 +58,9 @@ def import_layout(store: SceneStore, backbone: Backbone, job: JobInfo, layout: S
         store.update_job(job)
         return job
     for i, name in enumerate(layout.frames.names):
+        if name in skip:
+            job.done += 1
+            continue
         try:
             raw = layout.frames[i]
             frame = make_frame(raw.image, raw.depth, raw.pose, k, depth_intrinsics, scale, name, max_pixels)

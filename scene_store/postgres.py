@@ -7,7 +7,8 @@
   costs the requests made while it is down (503) and nothing after: no restart of dsmloc.
 * Import jobs are a queue in the ``jobs`` table: any replica claims the oldest queued job with
   ``SELECT ... FOR UPDATE SKIP LOCKED`` and holds a lease it renews (heartbeat); a job whose lease
-  ran out belongs to a replica that died, and the next replica to look marks it interrupted.
+  ran out belongs to a replica that died, and the next replica to look resumes it (after three
+  claims it is marked interrupted instead).
 """
 from __future__ import annotations
 
@@ -198,10 +199,13 @@ class PostgresMetadata:
             r = cur.execute("SELECT * FROM jobs WHERE id = %s", (str(job_id),)).fetchone()
         return None if r is None else job_row(r)
 
-    def claim_job(self, owner: str, lease_s: float):
-        """The oldest job to act on, locked for this replica: ``("run", job, params, upload)`` for a
-        queued one (now running under our lease), ``("interrupted", job, {}, upload)`` for one whose
-        replica died (its lease ran out; now marked interrupted), or None."""
+    def claim_job(self, owner: str, lease_s: float, max_attempts: int = 3):
+        """The oldest job to act on, locked for this replica, as ``(what, job, params, upload)``:
+
+        * ``"run"``: a queued job, now running under our lease;
+        * ``"resume"``: a running job whose replica died (its lease ran out), now ours to finish;
+        * ``"interrupted"``: such a job claimed ``max_attempts`` times already (its archive may be
+          what kills replicas), now marked interrupted; or None."""
         now = time.time()
         with self._tx() as cur:
             r = cur.execute("SELECT * FROM jobs WHERE status = 'queued' OR (status = 'running' AND lease_until < %s) "
@@ -209,18 +213,22 @@ class PostgresMetadata:
             if r is None:
                 return None
             job = job_row(r)
-            if r["status"] == "running":
+            if r["status"] == "running" and r["attempts"] >= max_attempts:
                 job.status = "interrupted"
-                job.errors.append({"frame": None, "error": f"replica {r['owner']} stopped during the import; "
-                                                           "the frames it registered are kept"})
+                job.errors.append({"frame": None, "error": f"replica {r['owner']} stopped during the import, "
+                                                           f"attempt {r['attempts']} of {max_attempts}; the frames "
+                                                           "registered are kept"})
                 cur.execute("UPDATE jobs SET status=%s, errors=%s, updated_at=%s, owner=NULL, lease_until=NULL "
                             "WHERE id=%s", (job.status, json.dumps(job.errors), now, job.id))
                 return "interrupted", job, {}, r["upload"]
-            cur.execute("UPDATE jobs SET status='running', owner=%s, lease_until=%s, updated_at=%s WHERE id=%s",
-                        (owner, now + lease_s, now, job.id))
+            what = "resume" if r["status"] == "running" else "run"
+            if what == "resume":
+                log.warning("job %s: replica %s stopped renewing its lease; %s resumes it", job.id, r["owner"], owner)
+            cur.execute("UPDATE jobs SET status='running', owner=%s, lease_until=%s, updated_at=%s, "
+                        "attempts = attempts + 1 WHERE id=%s", (owner, now + lease_s, now, job.id))
             job.status = "running"
         self._owned[job.id] = owner
-        return "run", job, json.loads(r["params"]), r["upload"]
+        return what, job, json.loads(r["params"]), r["upload"]
 
     def renew(self, job_id: str, lease_s: float) -> bool:
         """Heartbeat: extend our lease; False when the job is no longer ours."""

@@ -8,9 +8,10 @@ down).
   PostgreSQL queue; every replica runs a worker that claims the oldest queued job (``FOR UPDATE SKIP
   LOCKED``), so any replica may run any import, and a job queued on a replica that dies is run by
   another. While it runs, the worker renews a lease (heartbeat every lease/3); a replica killed
-  mid-import stops renewing, and once the lease has run out the next worker to look marks the job
-  ``interrupted``, keeping the frames it registered (each frame is all-or-nothing, so none is half
-  there).
+  mid-import stops renewing, and once the lease has run out the next worker to look resumes the job
+  from the archive kept in the object store, skipping the frames already registered (each frame is
+  all-or-nothing, so none is half there, and none is registered twice). A job claimed three times
+  is marked ``interrupted`` instead: its archive may be what kills the replicas.
 """
 from __future__ import annotations
 
@@ -78,10 +79,10 @@ class ImportJobs:
         with held:
             self._import(job, layout, work, intrinsics, depth_intrinsics, depth_scale)
 
-    def _import(self, job, layout, work, intrinsics, depth_intrinsics, depth_scale):
+    def _import(self, job, layout, work, intrinsics, depth_intrinsics, depth_scale, skip=frozenset()):
         try:
             import_layout(self.store, self.backbone, job, layout, intrinsics, depth_intrinsics, depth_scale,
-                          self.settings.max_image_pixels)
+                          self.settings.max_image_pixels, skip)
         except Exception as e:  # never lose a job silently
             log.exception("import job %s failed", job.id)
             job.status = "failed"
@@ -148,9 +149,19 @@ class QueuedImportJobs(ImportJobs):
                 log.warning("import job %s interrupted: its replica stopped", job.id)
                 self._forget_upload(upload)
                 continue
-            self._run_claimed(job, params, upload)
+            self._run_claimed(job, params, upload, resume=what == "resume")
 
-    def _run_claimed(self, job: JobInfo, params: dict, upload: str):
+    def _already_registered(self, job: JobInfo, layout) -> frozenset:
+        """For a resumed job: the layout's frames its dead replica registered. Its recorded frame ids,
+        and the frames of the scene with a layout frame's name created since the job was, which
+        covers a frame committed just before the kill, whose id the job row never got."""
+        names = set(layout.frames.names)
+        rows = [r for r in self.store.meta.frames(job.scene_id)
+                if r["id"] in set(job.frame_ids) or (r["name"] in names and r["created_at"] >= job.created_at)]
+        job.frame_ids = sorted({r["id"] for r in rows})
+        return frozenset(r["name"] for r in rows)
+
+    def _run_claimed(self, job: JobInfo, params: dict, upload: str, resume: bool = False):
         beat = threading.Event()
 
         def heartbeat():
@@ -172,8 +183,9 @@ class QueuedImportJobs(ImportJobs):
             (work / "upload").write_bytes(data)
             layout = read_layout(extract_archive(work / "upload", work / "x", self.settings.max_archive_members,
                                                  self.settings.max_unpacked_bytes))
+            skip = self._already_registered(job, layout) if resume else frozenset()
             self._import(job, layout, work, _k(params.get("intrinsics")), _k(params.get("depth_intrinsics")),
-                         params.get("depth_scale"))
+                         params.get("depth_scale"), skip)
         except Exception as e:
             log.exception("import job %s could not start", job.id)
             job.status = "failed"
@@ -191,11 +203,11 @@ class QueuedImportJobs(ImportJobs):
                 log.exception("import job %s: lease not released (it will expire)", job.id)
             self._forget_upload(upload)
 
-    def _import(self, job, layout, work, intrinsics, depth_intrinsics, depth_scale):
+    def _import(self, job, layout, work, intrinsics, depth_intrinsics, depth_scale, skip=frozenset()):
         from scene_store.postgres import LeaseLost
 
         try:
-            super()._import(job, layout, work, intrinsics, depth_intrinsics, depth_scale)
+            super()._import(job, layout, work, intrinsics, depth_intrinsics, depth_scale, skip)
         except LeaseLost:
             log.warning("import job %s was taken over by another replica; stopping", job.id)
 

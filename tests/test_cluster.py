@@ -262,7 +262,7 @@ def _job_owner(url: str, job_id: str) -> str | None:
     return row[0] if row else None
 
 
-def test_a_replica_killed_mid_import_leaves_the_job_to_the_other(cluster_env, server_factory, tmp_path, room,
+def test_a_replica_killed_mid_import_the_other_resumes_the_job(cluster_env, server_factory, tmp_path, room,
                                                                  monkeypatch):
     monkeypatch.setenv("DSMLOC_JOB_LEASE_S", "3")
     servers = {s.proc.pid: s for s in (server_factory(tmp_path / "a"), server_factory(tmp_path / "b"))}
@@ -286,20 +286,18 @@ def test_a_replica_killed_mid_import_leaves_the_job_to_the_other(cluster_env, se
     survivor = next(s for s in servers.values() if s is not victim)
     with httpx.Client(base_url=survivor.url, timeout=120) as c:
         api = Api(c)
-        job = api.wait_job(job_id, timeout_s=60)
-        assert job["status"] == "interrupted", job
-        assert "stopped during the import" in job["errors"][-1]["error"]
+        # the survivor resumes it from the archive in the object store once the lease has run out
+        job = api.wait_job(job_id, timeout_s=240)
+        assert job["status"] == "done" and job["done"] == job["total"] == N_FRAMES, job
+        assert _job_owner(cluster_env["DSMLOC_DATABASE_URL"], job_id) is None    # lease released
         frames = c.get(f"/v1/scenes/{sid}/frames").json()
-        assert 2 <= len(frames) < N_FRAMES and api.frames(sid) == len(frames)
-        assert set(job["frame_ids"]) <= {f["id"] for f in frames}
-        # no half-frame visible: every frame a row names loads whole, from another replica's view too
+        names = [f["name"] for f in frames]
+        assert sorted(names) == [f"frame-{i:06d}" for i in range(N_FRAMES)], names   # each once: none twice
+        assert sorted(job["frame_ids"]) == sorted(f["id"] for f in frames)
+        # no half-frame visible: every frame a row names loads whole, from a third store's view too
         check = store_for(tmp_path, cluster_env, "check")
-        assert len(check.load_views(sid, [f["id"] for f in frames])) == len(frames)
+        assert len(check.load_views(sid, [f["id"] for f in frames])) == N_FRAMES
         check.close()
-        # the survivor runs the next import to the end
-        r = c.post(f"/v1/scenes/{sid}/import", files={"archive": ("room.zip", archive, "application/zip")})
-        job2 = api.wait_job(r.json()["id"], timeout_s=180)
-        assert job2["status"] == "done" and len(job2["frame_ids"]) == N_FRAMES, job2
         assert localize(api, sid, room, QUERIES[0]).json()["localized"]
 
 
@@ -372,3 +370,64 @@ def test_object_store_unreachable_503_for_uncached_frames(postgres, server_facto
             assert r.status_code == 200 and r.json()["pose"] == first.json()["pose"], r.text
     finally:
         sw.close()
+
+
+def test_an_older_schema_is_upgraded_in_place(postgres, seaweed, tmp_path, monkeypatch):
+    """A database at schema 1 (a replica of the previous release made it) gets migration 2 and keeps its rows."""
+    from scene_store.postgres import migrations
+
+    for k, v in seaweed.env().items():
+        monkeypatch.setenv(k, v)
+    with psycopg.connect(postgres.url, autocommit=True) as c:
+        c.execute("CREATE DATABASE upgrade_test")
+    url = postgres.url.rsplit("/", 1)[0] + "/upgrade_test"
+    (number, name, sql), *_ = migrations()
+    with psycopg.connect(url) as c:
+        c.execute("CREATE TABLE schema_version (version INTEGER PRIMARY KEY, name TEXT NOT NULL, "
+                  "applied_at DOUBLE PRECISION NOT NULL)")
+        c.execute(sql)
+        c.execute("INSERT INTO schema_version VALUES (%s, %s, 0)", (number, name))
+        c.execute("INSERT INTO scenes (id, name, created_at) VALUES ('old', 'from release 1', 0)")
+    store = open_store(tmp_path / "s", database_url=url, object_store="s3://dsmloc-test/upgrade")
+    assert [s.name for s in store.list_scenes()] == ["from release 1"]
+    with psycopg.connect(url) as c:
+        assert [r[0] for r in c.execute("SELECT version FROM schema_version ORDER BY version")] == [1, 2]
+        assert c.execute("SELECT column_name FROM information_schema.columns WHERE table_name = 'jobs' "
+                         "AND column_name = 'attempts'").fetchone() == ("attempts",)
+    store.close()
+
+
+def test_a_video_sequence_sticks_to_one_replica_through_haproxy(cluster_env, server_factory, tmp_path, room):
+    """deploy/haproxy.cfg hashes on X-Sequence-ID: every frame of a sequence reaches the replica that
+    holds its previous frame; requests without the header go round robin."""
+    from cluster_servers import Haproxy
+    from conftest import metric_sample
+
+    a, b = server_factory(tmp_path / "a"), server_factory(tmp_path / "b")
+    lb = Haproxy([a.url.removeprefix("http://"), b.url.removeprefix("http://")], tmp_path)
+    try:
+        with httpx.Client(base_url=lb.url, timeout=120) as c:
+            sid = register(Api(c), room, MAP)
+            for seq in ("walk-1", "walk-2"):
+                for t, q in enumerate(QUERIES * 2):
+                    img, _ = frame_files(room, q)
+                    r = c.post(f"/v1/scenes/{sid}/localize", headers={"X-Sequence-ID": seq},
+                               data={"intrinsics": json.dumps(k_of(room)), "method": "top1", "sequence_id": seq,
+                                     "timestamp": str(0.1 * t)},
+                               files={"image": ("q.png", img, "image/png")})
+                    assert r.status_code == 200, r.text
+                counts = []
+                for s in (a, b):
+                    text = httpx.get(s.url + "/metrics").text
+                    counts.append(sum(metric_sample(text, f'dsmloc_localize_total{{method="top1",outcome="{o}"}}', 0.0)
+                                      for o in ("localized", "only_inliers", "too_few_inliers")))
+                # all of this sequence's frames (4 per sequence so far) went to one replica
+                assert sorted(counts)[0] % 4 == 0 and sum(counts) == 4 * (1 + (seq == "walk-2")), counts
+            for _ in range(6):   # without the header: round robin over both
+                assert c.get(f"/v1/scenes/{sid}").status_code == 200
+            gets = [metric_sample(httpx.get(s.url + "/metrics").text,
+                                  'dsmloc_http_requests_total{method="GET",route="/v1/scenes/{scene_id}",status="200"}',
+                                  0.0) for s in (a, b)]
+            assert gets[0] > 0 and gets[1] > 0, gets
+    finally:
+        lb.close()
