@@ -151,7 +151,7 @@ class S3Blobs:
         self.s3 = boto3.client(
             "s3", endpoint_url=os.environ.get("AWS_ENDPOINT_URL") or None,
             region_name=os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION") or "us-east-1",
-            config=Config(connect_timeout=timeout_s, read_timeout=max(timeout_s, 10),
+            config=Config(connect_timeout=timeout_s, read_timeout=timeout_s,
                           retries={"max_attempts": 2, "mode": "standard"}, s3={"addressing_style": "path"}))
         self.cache = FrameCache(Path(cache_dir), cache_bytes)
         try:

@@ -1,18 +1,23 @@
-"""The scene store on disk: SQLite for metadata, memory-mappable ``.npy`` files for frame arrays,
-a persisted FAISS index per scene.
+"""The scene store: scenes, frames (feature + coordinate arrays), a FAISS retrieval index per scene,
+import jobs. The logic is here; where the state lives is a backend's (``scene_store.backends``):
 
-Layout under the data dir::
+* embedded (the default, zero set-up; ``scene_store.embedded``) — under the data dir::
 
     dsmloc.sqlite                 scenes, frames, jobs (WAL mode: many readers, one writer)
     scenes/<scene>/frames/<uid>/  feats.npy (float16, all levels stacked) and xyz.npy (float32)
     scenes/<scene>/index.faiss    retrieval index (frame ids inside)
 
-Crash safety, by construction rather than by recovery code:
-* a frame's files are written into a hidden temp folder, fsynced and renamed into place; only then
-  is its row inserted, in one transaction. A frame exists iff its row exists, so a kill at any point
-  leaves either the whole frame or none of it; unreferenced folders are swept on start.
+* cluster (``DSMLOC_DATABASE_URL`` + ``DSMLOC_OBJECT_STORE``; ``scene_store.postgres``,
+  ``scene_store.objects``) — PostgreSQL rows, one S3 object per frame, indexes as objects keyed by
+  scene version, and a bounded local cache of hot frames on each replica.
+
+Crash safety, by construction rather than by recovery code, the same for both:
+* object first, row second: a frame's arrays are stored completely (files written to a hidden temp
+  folder, fsynced and renamed into place; or one atomic object PUT) before its row is inserted, in
+  one transaction. A frame exists iff its row exists, so a kill at any point leaves either the whole
+  frame or none of it; unreferenced arrays are swept (on start; in the bucket once old enough).
 * the FAISS index is derived data: written atomically, checked against the database (the ids inside
-  it) when loaded, rebuilt from the descriptors kept in SQLite if they disagree.
+  it) when loaded, rebuilt from the descriptors kept in the database if they disagree.
 * scenes are independent: a scene whose files are damaged is reported as such and refuses to
   localize, the others keep serving.
 """

@@ -114,7 +114,7 @@ class Seaweed:
              *(f"-{k.replace('.grpc', '.port.grpc').replace('.iceberg', '.port.iceberg').replace('.lance', '.port.lance')}"
                f"={v}" if "." in k else f"-{k}.port={v}" for k, v in p.items()),
              "-s3", f"-s3.config={self.dir / 's3.json'}",
-             "-master.volumeSizeLimitMB=64", "-volume.max=30"],
+             "-master.volumeSizeLimitMB=64", "-volume.max=30", "-volume.preStopSeconds=0"],
             stdout=log, stderr=log, start_new_session=True)
         log.close()
         import boto3
@@ -135,9 +135,9 @@ class Seaweed:
         self.stop()
         _fail(f"SeaweedFS S3 not writable after {timeout_s} s ({last}):\n{(self.dir / 'log').read_text()[-3000:]}")
 
-    def stop(self):
+    def stop(self, sig=signal.SIGTERM):
         if self.proc is not None and self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
+            os.killpg(self.proc.pid, sig)
             try:
                 self.proc.wait(timeout=5)
             except subprocess.TimeoutExpired:

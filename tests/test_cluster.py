@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import signal
 import threading
 import time
 import zipfile
@@ -188,7 +189,7 @@ def test_object_store_down_fails_uncached_reads_and_writes_cleanly(postgres, tmp
         scene = a.create_scene("s3-down")
         ids = [a.add_frame(scene.id, record(rng, f"f{i}")) for i in range(3)]
         a.load_views(scene.id, [ids[0]])           # cached here
-        sw.stop()
+        sw.stop(signal.SIGKILL)   # crashed: connections refused
         t0 = time.monotonic()
         with pytest.raises(StoreUnavailable):
             a.load_views(scene.id, [ids[1]])
@@ -318,7 +319,8 @@ def test_database_restarted_under_load_503_then_recovers(seaweed, server_factory
                 with httpx.Client(base_url=s.url, timeout=60) as c2:
                     while not stop.is_set():
                         t = time.monotonic()
-                        log.append((t, localize(Api(c2), sid, room, QUERIES[0]).status_code))
+                        code = localize(Api(c2), sid, room, QUERIES[0]).status_code
+                        log.append((t, code, time.monotonic() - t))
 
             th = threading.Thread(target=load)
             th.start()
@@ -330,15 +332,19 @@ def test_database_restarted_under_load_503_then_recovers(seaweed, server_factory
             up = time.monotonic()
             pg.start()
             deadline = time.monotonic() + 30
-            while not any(t > up and code == 200 for t, code in log):
+            while not any(t > up and code == 200 for t, code, _ in log):
                 assert time.monotonic() < deadline, log[-10:]
                 time.sleep(0.2)
             stop.set()
             th.join(60)
             assert s.proc.poll() is None and s.proc.pid == pid          # no restart of dsmloc
-            during = [code for t, code in log if down + 1 < t < up]
+            during = [code for t, code, _ in log if down + 1 < t < up]
             assert during and set(during) == {503}, during
-            assert {code for t, code in log if t < down} == {200}
+            assert {code for t, code, _ in log if t < down} == {200}
+            back = min(t + dt for t, code, dt in log if t > up and code == 200) - up
+            print(f"\nfigure: database down: {len(during)} localize answered 503 in median "
+                  f"{1e3 * np.median([dt for t, c, dt in log if down + 1 < t < up]):.0f} ms; first 200 "
+                  f"{back:.1f} s after the database was back (pg_ctl start -w returned)")
             assert c.get("/readyz").status_code == 200
             assert api.frames(sid) == len(MAP)
     finally:
@@ -356,10 +362,13 @@ def test_object_store_unreachable_503_for_uncached_frames(postgres, server_facto
             warm, cold = register(Api(ca), room, MAP, "warm"), register(Api(ca), room, MAP, "cold")
             first = localize(Api(cb), warm, room, QUERIES[0])
             assert first.status_code == 200, first.text             # B has fetched the frames it retrieved
-            sw.stop()
+            sw.stop(signal.SIGKILL)   # crashed: connections refused
             again = localize(Api(cb), warm, room, QUERIES[0])
             assert again.status_code == 200 and again.json()["pose"] == first.json()["pose"]
+            t0 = time.monotonic()
             r = localize(Api(cb), cold, room, QUERIES[0])           # B never read these frames
+            print(f"\nfigure: object store down: uncached localize 503 after {time.monotonic() - t0:.2f} s, "
+                  "cached 200")
             assert r.status_code == 503 and "object store" in r.json()["detail"], r.text
             img, depth = frame_files(room, 1)
             r = Api(ca).post_frame(cold, img, depth, room.frames[1].pose, k_of(room))
