@@ -440,3 +440,23 @@ def test_a_video_sequence_sticks_to_one_replica_through_haproxy(cluster_env, ser
             assert gets[0] > 0 and gets[1] > 0, gets
     finally:
         lb.close()
+
+
+def test_a_frame_object_deleted_behind_our_back_is_a_damaged_scene_not_a_crash(cluster_env, tmp_path):
+    from pipeline.errors import DamagedSceneError
+
+    rng = np.random.default_rng(8)
+    a = store_for(tmp_path, cluster_env, "a")
+    hurt, fine = a.create_scene("hurt"), a.create_scene("fine")
+    hurt_ids = [a.add_frame(hurt.id, record(rng, f"h{i}")) for i in range(2)]
+    fine_id = a.add_frame(fine.id, record(rng, "f"))
+    a.blobs.delete(a.blobs._frame_key(hurt.id, a.meta.frame(hurt.id, hurt_ids[1])["uid"]))
+    a.blobs.put(a.blobs._frame_key(hurt.id, a.meta.frame(hurt.id, hurt_ids[0])["uid"]), b"not a zip")
+    b = store_for(tmp_path, cluster_env, "b")
+    for fid, why in ((hurt_ids[1], "missing from the object store"), (hurt_ids[0], "unreadable")):
+        with pytest.raises(DamagedSceneError, match=why):
+            b.load_views(hurt.id, [fid])
+    assert len(b.load_views(fine.id, [fine_id])) == 1
+    assert list((tmp_path / "b" / "cache").iterdir()) != [] and \
+        not any(p.name.startswith(".") for p in (tmp_path / "b" / "cache").iterdir())   # no half-fetched folder
+    a.close(), b.close()
