@@ -54,6 +54,7 @@ class Metadata(Protocol):
 class Blobs(Protocol):
     """Frame arrays and derived retrieval indexes."""
 
+    shared: bool            # other hosts use the same state (no file locks; sweeps go by age)
     index_on_append: bool   # persist the index after every added frame (cheap locally, not over S3)
 
     def create_scene(self, scene_id: str) -> None: ...

@@ -243,6 +243,7 @@ class FolderBlobs:
     """``scenes/<scene>/frames/<uid>/*.npy`` and ``scenes/<scene>/index.faiss`` under the data dir."""
 
     index_on_append = True
+    shared = False
 
     def __init__(self, root: Path):
         self.root = Path(root)

@@ -135,6 +135,7 @@ def _unavailable(e: Exception) -> StoreUnavailable:
 class S3Blobs:
     """The cluster backend's :class:`scene_store.backends.Blobs`."""
 
+    shared = True             # other hosts read and write the same bucket
     index_on_append = False   # an index PUT per added frame would be O(n^2) bytes; readers build it per version
 
     def __init__(self, url: str, cache_dir: Path, cache_bytes: int = CACHE_BYTES, timeout_s: float = 5.0,

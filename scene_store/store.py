@@ -160,7 +160,7 @@ class SceneStore:
         self.max_frames_per_scene = max_frames_per_scene
         self.meta = meta if meta is not None else SqliteMetadata(self.root)
         self.blobs = blobs if blobs is not None else FolderBlobs(self.root)
-        self.shared = meta is not None   # state shared with other hosts (the cluster backend)
+        self.shared = self.blobs.shared   # state shared with other hosts (the cluster backend)
         self._indexes: dict[str, tuple[int, object]] = {}
         self._cameras: dict[str, tuple[int, tuple]] = {}
         self._lock = threading.Lock()

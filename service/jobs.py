@@ -108,6 +108,7 @@ class QueuedImportJobs(ImportJobs):
         self.lease_s = float(settings.job_lease_s)
         self._wake = threading.Event()
         self._stop = threading.Event()
+        self._sweep_local_uploads(settings.orphan_age_s)
         self.worker = threading.Thread(target=self._loop, name="import-worker", daemon=True)
         self.worker.start()
 
@@ -129,6 +130,17 @@ class QueuedImportJobs(ImportJobs):
             shutil.rmtree(work, ignore_errors=True)
         self._wake.set()
         return job
+
+    def _sweep_local_uploads(self, min_age_s: float) -> None:
+        """Upload folders a crash left in ``DATA_DIR/tmp`` (the job itself lives on in the queue); by
+        age, since sibling workers on this data dir may be receiving uploads right now."""
+        tmp = self.store.root / "tmp"
+        for d in tmp.iterdir() if tmp.is_dir() else []:
+            try:
+                if time.time() - d.stat().st_mtime > min_age_s:
+                    shutil.rmtree(d, ignore_errors=True)
+            except FileNotFoundError:
+                pass
 
     def _loop(self):
         while not self._stop.is_set():
