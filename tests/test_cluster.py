@@ -460,3 +460,50 @@ def test_a_frame_object_deleted_behind_our_back_is_a_damaged_scene_not_a_crash(c
     assert list((tmp_path / "b" / "cache").iterdir()) != [] and \
         not any(p.name.startswith(".") for p in (tmp_path / "b" / "cache").iterdir())   # no half-fetched folder
     a.close(), b.close()
+
+
+def test_job_queue_claims_each_job_once_resumes_dead_leases_and_gives_up_after_three(cluster_env, tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+
+    from scene_store.postgres import LeaseLost, PostgresMetadata
+    from scene_store.store import JobInfo
+
+    a = store_for(tmp_path, cluster_env, "a")
+    scene = a.create_scene("queue")
+    now = time.time()
+    jobs = [JobInfo(f"q{i:02d}-{os.getpid()}", scene.id, "queued", 0, 1, [], [], now + i * 1e-3, now) for i in range(12)]
+    for j in jobs:
+        a.meta.insert_job(j, {}, None)
+    metas = [PostgresMetadata(cluster_env["DSMLOC_DATABASE_URL"]) for _ in range(3)]
+
+    def drain(k):
+        got = []
+        while (c := metas[k].claim_job(f"replica-{k}", 60)) is not None:
+            if c[1].id.startswith("q"):
+                got.append(c[1].id)
+        return got
+
+    with ThreadPoolExecutor(3) as pool:
+        claimed = [j for got in pool.map(drain, range(3)) for j in got]
+    assert sorted(claimed) == sorted(j.id for j in jobs)          # SKIP LOCKED: each job exactly once
+    # a lease that runs out is resumed by the next claimant, and the old owner can no longer write
+    victim = jobs[0]
+    owner = next(m for m in metas if victim.id in m._owned)
+    with psycopg.connect(cluster_env["DSMLOC_DATABASE_URL"]) as c:
+        c.execute("UPDATE jobs SET status='done' WHERE id <> %s AND scene_id = %s", (victim.id, scene.id))
+        c.execute("UPDATE jobs SET lease_until = 0 WHERE id = %s", (victim.id,))
+    what, job, _, _ = a.meta.claim_job("rescuer", 60)
+    assert (what, job.id) == ("resume", victim.id)
+    assert not owner.renew(victim.id, 60)
+    with pytest.raises(LeaseLost):
+        owner.update_job(victim)
+    # a job whose replicas keep dying is given up after three claims
+    for _ in range(2):
+        with psycopg.connect(cluster_env["DSMLOC_DATABASE_URL"]) as c:
+            c.execute("UPDATE jobs SET lease_until = 0 WHERE id = %s", (victim.id,))
+        what, job, _, _ = a.meta.claim_job("rescuer", 60)
+    assert what == "interrupted" and job.status == "interrupted" and "attempt 3 of 3" in job.errors[-1]["error"]
+    assert a.get_job(victim.id).status == "interrupted" and a.meta.claim_job("rescuer", 60) is None
+    for m in metas:
+        m.close()
+    a.close()
