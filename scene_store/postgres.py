@@ -129,9 +129,12 @@ class PostgresMetadata:
             if n >= max_frames:
                 raise ConflictError(f"scene {scene_id!r} has reached its limit of {max_frames} "
                                     "frames (DSMLOC_MAX_FRAMES_PER_SCENE)")
+            # created_at from the database's clock, like the jobs': a resumed import compares the two
+            # (see service.jobs), and replicas' clocks may disagree
+            cols = [c for c in _FRAME_COLUMNS if c != "created_at"]
             frame_id = cur.execute(
-                f"INSERT INTO frames ({', '.join(_FRAME_COLUMNS)}) VALUES ({', '.join(['%s'] * 10)}) RETURNING id",
-                tuple(row[c] for c in _FRAME_COLUMNS)).fetchone()["id"]
+                f"INSERT INTO frames ({', '.join(cols)}, created_at) VALUES ({', '.join(['%s'] * len(cols))}, "
+                "EXTRACT(EPOCH FROM clock_timestamp())) RETURNING id", tuple(row[c] for c in cols)).fetchone()["id"]
             version = cur.execute("UPDATE scenes SET version = version + 1 WHERE id = %s RETURNING version",
                                   (scene_id,)).fetchone()["version"]
         return int(frame_id), int(version)
@@ -179,6 +182,7 @@ class PostgresMetadata:
     # -- jobs -------------------------------------------------------------------------------
     def insert_job(self, job, params: dict | None = None, upload: str | None = None):
         with self._tx() as cur:
+            job.created_at = float(cur.execute("SELECT EXTRACT(EPOCH FROM clock_timestamp()) AS t").fetchone()["t"])
             cur.execute("INSERT INTO jobs (id, scene_id, status, done, total, frame_ids, errors, created_at, "
                         "updated_at, params, upload) VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s)",
                         (job.id, job.scene_id, job.status, job.done, job.total, json.dumps(job.frame_ids),

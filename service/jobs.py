@@ -166,7 +166,8 @@ class QueuedImportJobs(ImportJobs):
     def _already_registered(self, job: JobInfo, layout) -> frozenset:
         """For a resumed job: the layout's frames its dead replica registered. Its recorded frame ids,
         and the frames of the scene with a layout frame's name created since the job was, which
-        covers a frame committed just before the kill, whose id the job row never got."""
+        covers a frame committed just before the kill, whose id the job row never got (both times
+        are the database's clock)."""
         names = set(layout.frames.names)
         rows = [r for r in self.store.meta.frames(job.scene_id)
                 if r["id"] in set(job.frame_ids) or (r["name"] in names and r["created_at"] >= job.created_at)]
