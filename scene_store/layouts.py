@@ -449,7 +449,6 @@ def colmap_camera(model: str, params: Sequence[float]) -> tuple[Intrinsics, list
 
 
 _COLMAP_BINARY = ("cameras.bin", "images.bin")
-_DISTORTED = "distorted camera model"
 
 
 def _colmap_model_dir(folder: Path) -> Path | None:
@@ -523,8 +522,9 @@ def _read_colmap(folder: Path, model: Path) -> SceneLayout:
 
     ``images.txt`` holds two lines per image: ``IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME`` (the
     world-to-camera rotation as a quaternion and translation) and its 2D points (ignored, may be empty).
-    Every frame carries its own camera's intrinsics. Distorted cameras (SIMPLE_RADIAL, RADIAL, OPENCV,
-    FULL_OPENCV with non-zero coefficients) are refused per frame: this import does not undistort."""
+    Every frame carries its own camera's intrinsics, with the lens's OpenCV coefficients for the
+    distorted models (SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV): registration undistorts the image and
+    its depth map (:mod:`pipeline.lens`); a lens that folds over inside the image is that frame's error."""
     cams = _colmap_cameras(model / "cameras.txt")
     errors: list[tuple[str, str]] = []
     refs = []
@@ -550,12 +550,12 @@ def _read_colmap(folder: Path, model: Path) -> SceneLayout:
             errors.append((name, cam))
             continue
         k, dist, model_name = cam
-        if any(c != 0 for c in dist):
-            coeffs = ", ".join(f"{c:g}" for c in dist)
-            errors.append((name, f"{_DISTORTED} {model_name} (camera {cols[8]}, OpenCV coefficients "
-                                 f"[{coeffs}]): lens distortion not supported by this import yet; undistort the "
-                                 "images first (colmap image_undistorter) or give a PINHOLE camera"))
-            continue
+        if any(c != 0 for c in dist):      # undistorted at registration (pipeline.lens), like any lens
+            try:
+                k = Intrinsics.parse({**k.as_dict(), "distortion": dist})
+            except InputError as e:
+                errors.append((name, f"camera {cols[8]} ({model_name}): {e.message}"))
+                continue
         image = _inside(folder, str(Path("images") / name)) or _inside(model, name)
         if image is None:
             errors.append((name, f"images/{name}: no such file inside the scene folder"))
@@ -566,9 +566,6 @@ def _read_colmap(folder: Path, model: Path) -> SceneLayout:
                                  "image (uint16 PNG in mm, named after the image)"))
             continue
         refs.append(_FrameRef(name, image, depth, pose, k))
-    distorted = [m for _, m in errors if m.startswith(_DISTORTED)]
-    if not refs and distorted and len(distorted) == len(errors):   # nothing to import at all: say so at once
-        raise InputError("archive", f"every image ({len(distorted)}) has a distorted camera: {distorted[0]}")
     refs.sort(key=lambda r: r.name)
     used = {r.intrinsics for r in refs}
     intrinsics = next(iter(used)) if len(used) == 1 else None

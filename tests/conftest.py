@@ -393,3 +393,19 @@ def demo_api(tmp_path_factory, demo_room):
                              name=f"demo-{i:03d}")
             assert r.status_code == 201, r.text
         yield a
+
+
+def distort(image: np.ndarray, k, nearest: bool = False) -> np.ndarray:
+    """What the lens ``k`` (an Intrinsics with ``distortion``) would have recorded of a pinhole ``image``
+    with the same fx, fy, cx, cy: each distorted pixel samples the pinhole image at its undistorted
+    position (the inverse of :func:`pipeline.lens.undistort`, for tests only: the product never distorts)."""
+    import cv2
+
+    h, w = image.shape[:2]
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    kk = np.array([[k.fx, 0, k.cx], [0, k.fy, k.cy], [0, 0, 1]])
+    pts = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), kk, np.array(k.distortion), R=None, P=kk,
+                              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10))
+    mx, my = (pts.reshape(h, w, 2)[..., i].astype(np.float32) for i in range(2))
+    return cv2.remap(image, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)

@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import distort
 from pipeline import lens
 from pipeline.camera import Intrinsics
 from pipeline.errors import InputError
@@ -14,20 +15,6 @@ from pipeline.errors import InputError
 K = {"fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5}
 TUM_FR1 = [0.2624, -0.9531, -0.0054, 0.0026, 1.1633]   # TUM RGB-D fr1's published RGB calibration
 STRONG = [0.25, 0.05, 0.001, -0.001]                    # |k1| >= 0.2, tangential terms too
-
-
-def distort(image: np.ndarray, k: Intrinsics, nearest: bool = False) -> np.ndarray:
-    """What the lens ``k`` would have recorded of a pinhole ``image`` (same fx, fy, cx, cy): each
-    distorted pixel samples the pinhole image at its undistorted position (the inverse of
-    :func:`pipeline.lens.undistort`, for tests only: the product never distorts)."""
-    h, w = image.shape[:2]
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    kk = np.array([[k.fx, 0, k.cx], [0, k.fy, k.cy], [0, 0, 1]])
-    pts = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), kk, np.array(k.distortion), R=None, P=kk,
-                              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10))
-    mx, my = (pts.reshape(h, w, 2)[..., i].astype(np.float32) for i in range(2))
-    return cv2.remap(image, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def test_parse_keeps_coefficients_and_a_zero_lens_is_a_pinhole():

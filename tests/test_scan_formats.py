@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import demo_map, png_bytes
+from conftest import demo_map, distort, png_bytes
 from pipeline.camera import Intrinsics, invert_pose, pose_errors, quaternion_wxyz
 from scene_store.layouts import colmap_camera, read_layout
 
@@ -46,7 +46,7 @@ def write_colmap(room, folder: Path, frames=MAP, cameras=None) -> Path:
     """A COLMAP workspace: ``sparse/0/cameras.txt`` + ``images.txt`` (world-to-camera quaternions,
     COLMAP's pixel convention: the top-left pixel's centre is (0.5, 0.5)), ``images/``, ``depth/`` (mm).
     ``cameras``: CAMERA_ID -> (MODEL, extra params after the pinhole ones); image i uses camera
-    ``sorted(cameras)[i % len(cameras)]``."""
+    ``sorted(cameras)[i % len(cameras)]``, and is recorded through that camera's lens (image and depth)."""
     fx, fy, cx, cy = room.intrinsics
     cameras = cameras or {1: ("PINHOLE", [])}
     model = folder / "sparse" / "0"
@@ -68,8 +68,11 @@ def write_colmap(room, folder: Path, frames=MAP, cameras=None) -> Path:
         out.append("" if n % 2 else "12.5 33.0 -1 400.25 17.5 5")       # 2D points: empty or not
         (folder / "images" / "room").mkdir(exist_ok=True)
         (folder / "depth" / "room").mkdir(exist_ok=True)
-        cv2.imwrite(str(folder / "images" / name), f.rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
-        cv2.imwrite(str(folder / "depth" / "room" / f"{i:04d}.png"), _mm(f.depth_m))
+        cam, extra = cameras[ids[n % len(ids)]]
+        k, dist = colmap_camera(cam, [*([fx, fy] if cam in ("PINHOLE", "OPENCV") else [fx]), cx + 0.5, cy + 0.5, *extra])
+        lens = Intrinsics(k.fx, k.fy, k.cx, k.cy, dist if any(dist) else ())
+        cv2.imwrite(str(folder / "images" / name), distort(f.rgb, lens)[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+        cv2.imwrite(str(folder / "depth" / "room" / f"{i:04d}.png"), _mm(distort(f.depth_m, lens, nearest=True)))
     (model / "images.txt").write_text("\n".join(out) + "\n")
     return folder
 
@@ -159,19 +162,14 @@ def test_scannet_import_localizes(fresh, demo_room, tmp_path):
     assert_localizes(fresh, sid, demo_room)
 
 
-def test_colmap_import_localizes_and_refuses_distorted_cameras(fresh, demo_room, tmp_path):
+def test_colmap_import_localizes_with_pinhole_and_distorted_cameras(fresh, demo_room, tmp_path):
     cams = {1: ("PINHOLE", []), 2: ("SIMPLE_RADIAL", [0.0]), 3: ("OPENCV", [0.0, 0.0, 0.0, 0.0]),
             4: ("OPENCV", [0.05, -0.01, 0.0, 0.001])}
     d = write_colmap(demo_room, tmp_path / "ws", cameras=cams)
     sid, job = import_folder(fresh, "colmap", d)
-    refused = [f"room/{i:04d}.jpg" for n, i in enumerate(MAP) if n % 4 == 3]   # camera 4's images
-    assert job["status"] == "done" and job["registered"] == len(MAP) - len(refused), job
-    assert sorted(e["frame"] for e in job["errors"]) == refused
-    for e in job["errors"]:
-        assert "distorted camera model OPENCV" in e["error"] and "[0.05, -0.01, 0, 0.001]" in e["error"]
-        assert "lens distortion not supported by this import yet" in e["error"]
+    assert job["status"] == "done" and job["registered"] == len(MAP) and job["errors"] == [], job
     names = sorted(f["name"] for f in fresh.c.get(f"/v1/scenes/{sid}/frames").json())
-    assert names == sorted(f"room/{i:04d}.jpg" for i in MAP if f"room/{i:04d}.jpg" not in refused)
+    assert names == sorted(f"room/{i:04d}.jpg" for i in MAP)
     assert_localizes(fresh, sid, demo_room)
 
 
@@ -233,14 +231,19 @@ def test_colmap_binary_model_and_bad_camera_file(tmp_path):
     assert "cameras.txt:5: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]" in errors["f5.jpg"]
 
 
-def test_a_colmap_model_of_only_distorted_cameras_is_a_422_at_once(fresh, demo_room, tmp_path):
-    d = write_colmap(demo_room, tmp_path / "ws", frames=[0, 2], cameras={1: ("SIMPLE_RADIAL", [0.02])})
-    sid = fresh.create_scene("distorted")
-    r = fresh.c.post(f"/v1/scenes/{sid}/import", files={"archive": ("ws.tar.gz", tar_folder(d), "application/gzip")})
-    assert r.status_code == 422 and r.json()["field"] == "archive", r.text
-    assert "every image (2) has a distorted camera: distorted camera model SIMPLE_RADIAL" in r.json()["detail"]
-    assert "lens distortion not supported by this import yet" in r.json()["detail"]
-    assert fresh.frames(sid) == 0
+def test_a_colmap_model_of_only_distorted_cameras_is_undistorted_at_registration(fresh, demo_room, tmp_path):
+    """Every map image seen through a strong lens: the scene still places an unregistered pinhole photo,
+    so registration undid the lens of images and depth alike; a lens that folds over is a frame error."""
+    d = write_colmap(demo_room, tmp_path / "ws", cameras={1: ("SIMPLE_RADIAL", [0.2])})
+    sid, job = import_folder(fresh, "distorted", d)
+    assert job["status"] == "done" and job["registered"] == len(MAP) and job["errors"] == [], job
+    assert_localizes(fresh, sid, demo_room)
+    d2 = write_colmap(demo_room, tmp_path / "ws2", frames=[0, 2], cameras={1: ("PINHOLE", [])})
+    cams = d2 / "sparse/0/cameras.txt"
+    cams.write_text(cams.read_text().replace(" PINHOLE 640 480 ", " OPENCV 640 480 ").rstrip() + " -1.0 0 0 0\n")
+    sid2, job2 = import_folder(fresh, "folding", d2)
+    assert job2["registered"] == 0 and len(job2["errors"]) == 2, job2
+    assert all("folds over" in e["error"] for e in job2["errors"]), job2
     assert_tmp_swept(fresh.data_dir)
 
 
