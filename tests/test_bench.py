@@ -53,3 +53,47 @@ def test_bench_scores_every_method_side_by_side(tmp_path):
     assert [q["methods"]["dsm@video"]["temporal"] for q in result["queries"]][0] == "none"
     bad = run("evaluation.bench", str(room), "--methods", "dsm", "--artifacts", str(tmp_path))
     assert bad.returncode == 2 and "no manifest.json" in bad.stderr
+    # --poses replaces the map's poses and the queries' truth alike: the whole world moved by 1 m and
+    # turned gives the same errors (truth alone replaced would be 1 m off)
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    c, s_ = np.cos(0.3), np.sin(0.3)
+    world = np.array([[c, -s_, 0, 1.0], [s_, c, 0, 0.0], [0, 0, 1, 0.0], [0, 0, 0, 1]])
+    for f in room.glob("*.pose.txt"):
+        np.savetxt(moved / f.name, world @ np.loadtxt(f), fmt="%.12f")
+    out2 = tmp_path / "moved.json"
+    r = run("evaluation.bench", str(room), "--methods", "sparse", "--limit-queries", "4", "--poses", str(moved),
+            "--json", str(out2), "--quiet")
+    assert r.returncode == 0, r.stderr
+    again = json.loads(out2.read_text())
+    assert again["config"]["poses"] == str(moved)
+    for q0, q1 in zip(result["queries"], again["queries"]):
+        assert q1["methods"]["sparse"]["t_m"] == pytest.approx(q0["methods"]["sparse"]["t_m"], abs=2e-4)
+        np.testing.assert_allclose(q1["methods"]["sparse"]["true_position"],
+                                   (world @ np.loadtxt(room / f"{q0['name']}.pose.txt"))[:3, 3], atol=1e-9)
+
+
+def test_bench_poses_and_lens_options(tmp_path):
+    """``--distortion`` belongs to the camera it follows, ``--poses`` replaces every frame's pose and
+    names a missing file; both are refused with the option's name before any work."""
+    from evaluation.bench import _read_poses, parse_intrinsics
+    from pipeline.errors import InputError
+
+    k = parse_intrinsics("517.3,516.5,318.6,255.3", "--rgb-intrinsics", "0.2624,-0.9531,-0.0054,0.0026,1.1633")
+    assert k.distortion == (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)
+    assert parse_intrinsics("525,525,320,240", "--rgb-intrinsics").distortion == ()
+    for args, field in [((None, "--rgb-intrinsics", "0.1,0,0,0"), "--distortion"),
+                        (("525,525,320,240", "--rgb-intrinsics", "0.1,0,0"), "--distortion"),
+                        (("525,525,320,240", "--rgb-intrinsics", "a,b,c,d"), "--distortion")]:
+        with pytest.raises(InputError) as e:
+            parse_intrinsics(*args)
+        assert e.value.field == field
+    pose = np.eye(4)
+    pose[:3, 3] = [1, 2, 3]
+    np.savetxt(tmp_path / "frame-000000.pose.txt", pose)
+    (tmp_path / "frame-000002.pose.txt").write_text("1 0 0\n0 1 0\n")
+    np.testing.assert_array_equal(_read_poses(tmp_path, ["frame-000000"])["frame-000000"], pose)
+    with pytest.raises(ValueError, match="frame-000002.pose.txt is not a finite 4x4"):
+        _read_poses(tmp_path, ["frame-000000", "frame-000002"])
+    with pytest.raises(ValueError, match="cannot read frame-000004.pose.txt"):
+        _read_poses(tmp_path, ["frame-000004"])
