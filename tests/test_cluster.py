@@ -325,8 +325,8 @@ def test_database_restarted_under_load_503_then_recovers(seaweed, server_factory
             th = threading.Thread(target=load)
             th.start()
             time.sleep(2)
+            pg.stop()                       # returns once the server is down (on a loaded machine, seconds)
             down = time.monotonic()
-            pg.stop()
             time.sleep(4)
             assert c.get("/readyz").status_code == 503 and c.get("/healthz").status_code == 200
             up = time.monotonic()
