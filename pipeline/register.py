@@ -52,44 +52,51 @@ def register(store: SceneStore, backbone: Backbone, scene_id: str, frame: RGBDFr
 
 def import_layout(store: SceneStore, backbone: Backbone, job: JobInfo, layout: SceneLayout,
                   intrinsics: Intrinsics | None, depth_intrinsics: Intrinsics | None,
-                  depth_scale: float | None, max_pixels: int) -> JobInfo:
+                  depth_scale: float | None, max_pixels: int, skip: frozenset = frozenset()) -> JobInfo:
     """Register every frame of a layout, recording progress and per-frame errors in ``job``.
+    Frames named in ``skip`` are already registered (a resumed job) and count as done.
 
     Precedence: explicit ``intrinsics`` / ``depth_intrinsics`` / ``depth_scale`` (form fields) over
     what the data holds. With form intrinsics and no depth intrinsics the depth is taken as
     registered to the image. Without form intrinsics the layout's own (a 7-Scenes
-    ``camera-intrinsics.txt``, a TUM yaml) are used for the image.
+    ``camera-intrinsics.txt``, a TUM yaml, a COLMAP frame's own camera) are used for the image, and
+    the layout's depth intrinsics (ScanNet) for the depth unless the form gives them.
     """
     k = intrinsics or layout.intrinsics
+    dk = depth_intrinsics or layout.depth_intrinsics   # ScanNet's intrinsic_depth.txt
     scale = depth_scale or layout.depth_scale or 1000.0
     job.errors = [{"frame": n, "error": m} for n, m in layout.errors]
     job.total = len(layout.frames) + len(layout.errors)
     job.done = len(layout.errors)
     job.status = "running"
     store.update_job(job)
-    if k is None:
+    if k is None and not (layout.frames.own_intrinsics and len(layout.frames)):   # COLMAP: a camera per frame
         job.status = "failed"
         job.errors.append({"frame": None, "error": "intrinsics: the archive has none; give the intrinsics "
                                                    "form field"})
         store.update_job(job)
         return job
     names = layout.frames.names
+    todo = [i for i, name in enumerate(names) if name not in skip]
+    job.done += len(names) - len(todo)          # already registered (a resumed job)
 
     def prepared(i: int):
         """Frame ``i`` read and validated, or the refusal to record for it (in order)."""
         try:
             raw = layout.frames[i]
-            return make_frame(raw.image, raw.depth, raw.pose, k, depth_intrinsics, scale, names[i], max_pixels), None
+            return make_frame(raw.image, raw.depth, raw.pose, intrinsics or raw.intrinsics or k, dk, scale,
+                              names[i], max_pixels), None
         except DsmlocError as e:
             return None, e
 
     # the next frame is read and validated while this one is registered: decoding overlaps the
     # backbone, SIFT and the fsynced write
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="import-read") as ahead:
-        upcoming = ahead.submit(prepared, 0) if names else None
-        for i, name in enumerate(names):
+        upcoming = ahead.submit(prepared, todo[0]) if todo else None
+        for n, i in enumerate(todo):
+            name = names[i]
             frame, refusal = upcoming.result()
-            upcoming = ahead.submit(prepared, i + 1) if i + 1 < len(names) else None
+            upcoming = ahead.submit(prepared, todo[n + 1]) if n + 1 < len(todo) else None
             try:
                 if refusal is not None:
                     raise refusal

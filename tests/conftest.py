@@ -13,15 +13,35 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+SHARED_DATA = Path(os.environ.get("DSMLOC_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
+"""``../shared/data`` beside the clone; ``DSMLOC_SHARED_DATA`` points elsewhere (an empty folder shows what a
+clone without the data runs)."""
+SHARED_SCENES = ("7scenes_redkitchen", "tum_fr3_cabinet", "icl_livingroom1")
+
+
+def need_shared(path: Path) -> Path:
+    """``path`` (under ``../shared``), or skip the calling test with a reason naming the missing folder.
+    The one gate for the shared data: every test that reads it comes through here (or ``shared_data``)."""
+    if not path.exists():
+        # name the highest folder that is missing: ../shared/data itself in a clone without it
+        missing = next(p for p in [*reversed(path.parents), path] if not p.exists())
+        pytest.skip(f"needs the shared data {path}: {missing} not found (a clone without ../shared/data "
+                    "tests the product on generated scenes only)")
+    return path
 
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
-    """``/work/shared/data`` (7scenes_redkitchen, tum_fr3_cabinet, icl_livingroom1); skips if absent."""
-    if not SHARED_DATA.is_dir():
-        pytest.skip(f"real data not found at {SHARED_DATA}")
+    """``../shared/data`` (7scenes_redkitchen, tum_fr3_cabinet, icl_livingroom1); skips if any is absent."""
+    for scene in SHARED_SCENES:
+        need_shared(SHARED_DATA / scene)
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def shared_tools() -> Path:
+    """``../shared/tools`` (outside programs that use the API: api_client.py, bad_input.py); skips if absent."""
+    return need_shared(SHARED_DATA.parent / "tools")
 
 
 @pytest.fixture(scope="session")
@@ -60,9 +80,7 @@ def icl_views(icl_frames):
 # HTTP fixtures: the real app (TestClient, lifespan runs), the real store on disk, the real ONNX models
 # ------------------------------------------------------------------------------------------------
 REPO = Path(__file__).resolve().parents[1]
-ICL_DIR = SHARED_DATA / "icl_livingroom1"
 TUM_DIR = SHARED_DATA / "tum_fr3_cabinet"
-TOOLS_DIR = SHARED_DATA.parent / "tools"
 ICL_MAP = list(range(0, 181, 6))       # the frames registered in the session's ICL scene (31 frames)
 ICL_QUERIES = [3, 45, 99, 153]         # never registered: honest queries, each 3 frames from a map frame
 
@@ -217,6 +235,7 @@ def tum_archive(dest: Path, fmt: str, names: list[str] | None = None) -> Path:
     import tarfile
     import zipfile
 
+    need_shared(TUM_DIR)
     members = {}
     for p in sorted(TUM_DIR.rglob("*")):
         if p.is_file():
@@ -326,3 +345,67 @@ def server_factory(tmp_path):
     yield start
     for s in servers:
         s.stop()
+
+
+# ------------------------------------------------------------------------------------------------
+# Generated scenes: what a clone without ../shared/data tests the product on
+# ------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="session")
+def demo_room():
+    """The demo scene's room (``service.demo``, seed 7, 48 frames with Kinect-like depth noise): even
+    frames are the map, odd ones honest queries (``service.demo.demo_query``)."""
+    from service.demo import demo_scene
+
+    return demo_scene()
+
+
+def demo_map(room, frames=range(0, 48, 2)):
+    """A copy of ``room`` holding only the given (even) frames, for writing a scan layout."""
+    from dataclasses import replace
+
+    return replace(room, frames=[room.frames[i] for i in frames])
+
+
+def png_bytes(rgb: np.ndarray) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", rgb[:, :, ::-1])
+    assert ok
+    return buf.tobytes()
+
+
+@pytest.fixture(scope="session")
+def demo_api(tmp_path_factory, demo_room):
+    """One app (TestClient) with the demo room's map (its 24 even frames) registered over HTTP, as
+    ``service.demo`` does at first start; ``demo_api.scene`` is its id."""
+    import cv2
+
+    data_dir = tmp_path_factory.mktemp("demo-store")
+    client, app = make_client(data_dir)
+    k = dict(zip(("fx", "fy", "cx", "cy"), demo_room.intrinsics))
+    with client:
+        a = Api(client, data_dir, app)
+        a.scene = a.create_scene("demo")
+        for i in range(0, 48, 2):
+            f = demo_room.frames[i]
+            mm = np.clip(np.round(f.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+            r = a.post_frame(a.scene, png_bytes(f.rgb), cv2.imencode(".png", mm)[1].tobytes(), f.pose, k,
+                             name=f"demo-{i:03d}")
+            assert r.status_code == 201, r.text
+        yield a
+
+
+def distort(image: np.ndarray, k, nearest: bool = False) -> np.ndarray:
+    """What the lens ``k`` (an Intrinsics with ``distortion``) would have recorded of a pinhole ``image``
+    with the same fx, fy, cx, cy: each distorted pixel samples the pinhole image at its undistorted
+    position (the inverse of :func:`pipeline.lens.undistort`, for tests only: the product never distorts)."""
+    import cv2
+
+    h, w = image.shape[:2]
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    kk = np.array([[k.fx, 0, k.cx], [0, k.fy, k.cy], [0, 0, 1]])
+    pts = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), kk, np.array(k.distortion), R=None, P=kk,
+                              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10))
+    mx, my = (pts.reshape(h, w, 2)[..., i].astype(np.float32) for i in range(2))
+    return cv2.remap(image, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)

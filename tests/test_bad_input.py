@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import TOOLS_DIR, make_client, Api
+from conftest import make_client, Api
 
 I4 = np.eye(4).tolist()
 
@@ -113,6 +113,18 @@ def _frame_cases():
         "intrinsics string value": (lambda b: {"intrinsics": k(fx="525")}, 422, "intrinsics"),
         "intrinsics a list of 3": (lambda b: {"intrinsics": [525, 525, 319.5]}, 422, "intrinsics"),
         "depth_intrinsics bad": (lambda b: {"depth_intrinsics": json.dumps(k(fx=-1))}, 422, "depth_intrinsics"),
+        # lenses: a key the service does not know must not be ignored (a pose for another camera)
+        "intrinsics unknown key": (lambda b: {"intrinsics": k(k1=0.2)}, 422, "intrinsics"),
+        "distortion 3 terms": (lambda b: {"intrinsics": k(distortion=[0.1, 0.0, 0.0])}, 422, "intrinsics"),
+        "distortion 6 terms": (lambda b: {"intrinsics": k(distortion=[0.1] + [0.0] * 5)}, 422, "intrinsics"),
+        "distortion NaN": (lambda b: {"intrinsics": json.dumps(k(distortion=[math.nan, 0, 0, 0]))}, 422,
+                           "intrinsics"),
+        "distortion a string": (lambda b: {"intrinsics": k(distortion="0.2,0,0,0")}, 422, "intrinsics"),
+        "distortion strings": (lambda b: {"intrinsics": k(distortion=["0.2", 0, 0, 0])}, 422, "intrinsics"),
+        # r (1 - r^2) peaks at r = 0.58, inside the image's 0.76: two directions would meet in one pixel
+        "distortion folds over": (lambda b: {"intrinsics": k(distortion=[-1.0, 0, 0, 0])}, 422, "intrinsics"),
+        "depth distortion folds over": (lambda b: {"depth_intrinsics": k(distortion=[-1.0, 0, 0, 0])}, 422,
+                                        "depth_intrinsics"),
         "depth_scale 0": (lambda b: {"depth_scale": "0"}, 422, "depth_scale"),
         "depth_scale negative": (lambda b: {"depth_scale": "-1000"}, 422, "depth_scale"),
         "depth_scale inf": (lambda b: {"depth_scale": "inf"}, 422, "depth_scale"),
@@ -214,6 +226,12 @@ def test_localize_bad_input(bad, unchanged, icl):
         "intrinsics cx 3e9": (bad.localize(bad.target, g["image"], {**g["intrinsics"], "cx": 3e9}), 422, "intrinsics"),
         "intrinsics fx 1e-300": (bad.localize(bad.target, g["image"], {**g["intrinsics"], "fx": 1e-300}), 422,
                                  "intrinsics"),
+        "intrinsics unknown key": (bad.localize(bad.target, g["image"], {**g["intrinsics"], "k1": 0.26}), 422,
+                                   "intrinsics"),
+        "distortion 7 terms": (bad.localize(bad.target, g["image"], {**g["intrinsics"], "distortion": [0.1] * 7}),
+                               422, "intrinsics"),
+        "distortion folds over": (bad.localize(bad.target, g["image"],
+                                               {**g["intrinsics"], "distortion": [-1.0, 0, 0, 0]}), 422, "intrinsics"),
         "timestamp NaN": (bad.localize(bad.target, g["image"], g["intrinsics"], sequence_id="s", timestamp="nan"),
                           422, "timestamp"),
         "sequence without scene": (bad.localize(None, g["image"], g["intrinsics"], sequence_id="s"), 422,
@@ -354,10 +372,10 @@ def test_oversized_uploads_are_413(tmp_path, icl):
 
 # ---------------------------------------------------------------------------------------- outside tool
 @pytest.mark.slow
-def test_outside_bad_input_tool(server_factory, tmp_path):
+def test_outside_bad_input_tool(server_factory, tmp_path, shared_tools):
     """/work/shared/tools/bad_input.py against a real uvicorn server: exit 0 = every case a clean 4xx."""
     server = server_factory(tmp_path / "store")
-    p = subprocess.run([sys.executable, str(TOOLS_DIR / "bad_input.py"), server.url],
+    p = subprocess.run([sys.executable, str(shared_tools / "bad_input.py"), server.url],
                        capture_output=True, text=True, timeout=180)
     assert p.returncode == 0, p.stdout + p.stderr + server.log.read_text()[-3000:]
     assert "13/13 bad inputs rejected cleanly" in p.stdout, p.stdout
