@@ -7,6 +7,7 @@ are named configurations of the same stages (hloc style).
 from __future__ import annotations
 
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -131,6 +132,16 @@ class Prepared:
     timings: dict
     t0: float
     extra: dict = field(default_factory=dict)
+    keypoints: Future | None = None         # the query's SIFT keypoints, extracted beside the backbone
+
+    def query_keypoints(self) -> sparse.Keypoints:
+        return (self.keypoints.result() if self.keypoints is not None
+                else sparse.extract(self.rgb, self.intrinsics))[0]
+
+
+# SIFT (OpenCV, which releases the GIL) runs beside the backbone and the correlation: on 2 cores its
+# ~90 ms of a query's wall time mostly disappear; two workers, for two concurrent requests
+_KEYPOINTS = ThreadPoolExecutor(max_workers=2, thread_name_prefix="keypoints")
 
 
 def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
@@ -140,6 +151,8 @@ def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id
     distortion is undone first, as it was for the scene's frames (:mod:`pipeline.lens`)."""
     t0 = time.perf_counter()
     rgb, intrinsics = lens.undistort(rgb, intrinsics), intrinsics.pinhole()
+    keypoints = (_KEYPOINTS.submit(sparse.extract, rgb, intrinsics)
+                 if conf.matcher == "sparse" or conf.guided else None)
     pyr = models.backbone(rgb, intrinsics)
     t1 = time.perf_counter()
     if scene_id is None:
@@ -148,7 +161,7 @@ def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id
         retrieved = store.search(scene_id, pyr.descriptor, conf.retrieve)   # appearance: FAISS over VLAD
     views = store.load_views(scene_id, [fid for fid, _ in retrieved])
     timings = {"backbone": 1e3 * (t1 - t0), "retrieval": 1e3 * (time.perf_counter() - t1)}
-    p = Prepared(rgb, intrinsics, pyr, scene_id, retrieved, views, timings, t0)
+    p = Prepared(rgb, intrinsics, pyr, scene_id, retrieved, views, timings, t0, keypoints=keypoints)
     if conf.covisible:
         t2 = time.perf_counter()
         _retrieve_covisible(p, store, conf)
@@ -195,7 +208,7 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     t2 = time.perf_counter()
     if conf.matcher == "sparse":
         dense = None
-        pix, pts = sparse_correspondences(p.rgb, p.intrinsics, p.views)
+        pix, pts = sparse_correspondences(p.query_keypoints(), p.views)
         timings["matching"] = 1e3 * (time.perf_counter() - t2)
     else:
         dense = regress(p.pyr, p.views, conf.dense, models.heads, temporal)
@@ -235,8 +248,8 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
                                             refine.spread(cells, conf.refine_cells), cell_centres(h, w),
                                             conf.refine_window)
     if conf.guided:
-        kp, _ = sparse.extract(p.rgb, p.intrinsics)
-        pix3, pts3 = sparse.matches_by_projection(kp, p.views, pnp.pose_c2w, p.pyr.intrinsics, conf.guided_radius_px)
+        pix3, pts3 = sparse.matches_by_projection(p.query_keypoints(), p.views, pnp.pose_c2w, p.pyr.intrinsics,
+                                                  conf.guided_radius_px)
         pix2, pts2 = np.concatenate([pix2, pix3]), np.concatenate([pts2, pts3])
     noise = np.median(reprojection_errors(pnp.pose_c2w, pix[pnp.inliers], pts[pnp.inliers], p.pyr.intrinsics))
     threshold = float(np.clip(conf.refine_residual_scale * noise, conf.refine_min_px, conf.pnp_threshold_px))
@@ -287,9 +300,8 @@ def localize_video(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, s
     return result
 
 
-def sparse_correspondences(rgb: np.ndarray, intrinsics: Intrinsics, views) -> tuple[np.ndarray, np.ndarray]:
+def sparse_correspondences(kp: sparse.Keypoints, views) -> tuple[np.ndarray, np.ndarray]:
     """Query keypoints matched mutually to each retrieved frame's keypoints -> (pixels, world points)."""
-    kp, _ = sparse.extract(rgb, intrinsics)
     pix, pts = [], []
     for v in views:
         if v.kp_desc is None:
