@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, finite_number
 from .lens import check_monotonic, parse_distortion
 
 KEYS = ("fx", "fy", "cx", "cy", "distortion")
@@ -53,17 +53,7 @@ class Intrinsics:
         else:
             raise InputError(field, 'expected a JSON object {"fx":..,"fy":..,"cx":..,"cy":..} (and optionally '
                                     '"distortion": [k1, k2, p1, p2, ...])')
-        out = []
-        for name, v in zip(("fx", "fy", "cx", "cy"), values):
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise InputError(field, f"{name} must be a number, got {v!r}")
-            try:
-                v = float(v)
-            except OverflowError:
-                raise InputError(field, f"{name} is too large") from None
-            if not math.isfinite(v):
-                raise InputError(field, f"{name} must be finite, got {v!r}")
-            out.append(v)
+        out = [finite_number(v, field, name) for name, v in zip(("fx", "fy", "cx", "cy"), values)]
         if out[0] <= 0 or out[1] <= 0:
             raise InputError(field, f"fx and fy must be positive, got fx={out[0]}, fy={out[1]}")
         return cls(*out, distortion=coeffs)

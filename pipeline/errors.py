@@ -14,6 +14,22 @@ class InputError(DsmlocError):
         self.message = message
 
 
+def finite_number(value, field: str, name: str) -> float:
+    """A JSON number (not a bool, not NaN or infinite, not too large for a float) -> float, else an
+    InputError that names ``field`` and the element ``name``."""
+    import math
+
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(field, f"{name} must be a number, got {value!r}")
+    try:
+        value = float(value)
+    except OverflowError:
+        raise InputError(field, f"{name} is too large") from None
+    if not math.isfinite(value):
+        raise InputError(field, f"{name} must be finite, got {value!r}")
+    return value
+
+
 class NotFoundError(DsmlocError):
     """An unknown scene, frame or job id."""
 

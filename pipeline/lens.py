@@ -20,13 +20,12 @@ distorted radius must grow with the undistorted one until it has covered the ima
 """
 from __future__ import annotations
 
-import math
 from functools import lru_cache
 
 import cv2
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, finite_number
 
 LENGTHS = (4, 5, 8)
 
@@ -39,19 +38,10 @@ def parse_distortion(obj, field: str) -> tuple[float, ...]:
     if len(obj) not in LENGTHS:
         raise InputError(field, f"distortion has {len(obj)} coefficients; expected 4 (k1, k2, p1, p2), "
                                 "5 (+ k3) or 8 (+ k3, k4, k5, k6)")
-    out = []
-    for i, v in enumerate(obj):
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise InputError(field, f"distortion[{i}] must be a number, got {v!r}")
-        try:
-            v = float(v)
-        except OverflowError:
-            raise InputError(field, f"distortion[{i}] is too large") from None
-        if not math.isfinite(v):
-            raise InputError(field, f"distortion[{i}] must be finite, got {v!r}")
+    out = [finite_number(v, field, f"distortion[{i}]") for i, v in enumerate(obj)]
+    for i, v in enumerate(out):
         if abs(v) > 1e4:
             raise InputError(field, f"distortion[{i}]={v:g} is implausible")
-        out.append(v)
     return tuple(out) if any(out) else ()
 
 
