@@ -122,6 +122,10 @@ def test_api_errors_are_the_clients_exceptions_and_one_line_on_stderr(server, tm
     p = dsmloc("localize", str(photo), "--url", server.url, "--scene", sid, "--intrinsics", "50,50,32,24",
                "--distortion", "0.1,x", key="rd")
     assert p.returncode == 2 and "--distortion: expected comma-separated numbers" in p.stderr
+    # the coefficients reach the server, which checks them (six is no OpenCV model)
+    p = dsmloc("localize", str(photo), "--url", server.url, "--scene", sid, "--intrinsics", "50,50,32,24",
+               "--distortion", "0.1,0,0,0,0,0", key="rd")
+    assert p.returncode == 2 and "422: intrinsics: distortion has 6 coefficients" in p.stderr, p.stderr
     bad = tmp_path / "bad.zip"
     bad.write_bytes(b"PK\x03\x04 broken")
     p = dsmloc("import", str(bad), "--url", server.url, "--scene", sid, key="adm")
