@@ -53,7 +53,13 @@ LIFT_MAX_SPREAD = 0.05  # (max - min) / median of those: more is a depth edge, w
 
 
 def lift(kp: Keypoints, depth_m: np.ndarray, k_model: Intrinsics, pose_c2w: np.ndarray):
-    """World points (m, 3) of the keypoints that have depth, and their descriptors.
+    """World points (m, 3) of the keypoints that have depth, and their descriptors (:func:`camera_points`)."""
+    ok, pts = camera_points(kp, depth_m, k_model)
+    return transform(pts, pose_c2w), kp.desc[ok]
+
+
+def camera_points(kp: Keypoints, depth_m: np.ndarray, k_model: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Which keypoints have depth (n,) and their camera-frame points (m, 3).
 
     The depth is the median of the valid pixels of the 3x3 window around the keypoint; a keypoint whose
     window straddles a depth edge (spread beyond ``LIFT_MAX_SPREAD``) or has fewer than
@@ -81,8 +87,7 @@ def lift(kp: Keypoints, depth_m: np.ndarray, k_model: Intrinsics, pose_c2w: np.n
     ok &= z > 0
     x = (kp.xy[ok, 0] - k_model.cx) / k_model.fx * z[ok]
     y = (kp.xy[ok, 1] - k_model.cy) / k_model.fy * z[ok]
-    pts = np.stack([x, y, z[ok]], axis=1).astype(np.float32)
-    return transform(pts, pose_c2w), kp.desc[ok]
+    return ok, np.stack([x, y, z[ok]], axis=1).astype(np.float32)
 
 
 def mutual_matches(a: np.ndarray, b: np.ndarray) -> np.ndarray:

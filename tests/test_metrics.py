@@ -165,3 +165,26 @@ def test_drift_finds_one_rigid_motion_between_the_worlds_and_nothing_where_there
     assert main([str(path), "--methods", "m"]) == 0
     assert consistent["rotation_deg"] < 0.1
     assert consistent["median_cm"][1] == pytest.approx(consistent["median_cm"][0], rel=0.05)
+
+
+def test_depth_scale_finds_depth_that_disagrees_with_the_poses():
+    """A generated room whose depth maps read 3 % short: the map-only check finds the factor, and 1.0
+    for the same frames with exact depth."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from evaluation.depth_scale import estimate
+    from pipeline.camera import Intrinsics
+    from pipeline.frames import RGBDFrame
+    from scenegen import generate_scene
+
+    scene = generate_scene(200007, n_frames=12)
+    k = Intrinsics(*scene.intrinsics)
+    frames = [RGBDFrame(f.rgb, f.depth_m, f.pose, k, str(i)) for i, f in enumerate(scene.frames)]
+    scales = np.round(np.arange(0.95, 1.0501, 0.005), 4)
+    exact = estimate(frames, 2, scales)
+    short = estimate([replace(f, depth_m=f.depth_m * np.float32(0.97)) for f in frames], 2, scales)
+    assert exact["best_scale"] == 1.0 and exact["pairs"] >= 5
+    assert abs(short["best_scale"] - 1 / 0.97) < 0.006
+    assert short["median_px_at_1"] > short["best_median_px"]
