@@ -4,6 +4,7 @@ server it starts answers /healthz and localizes the demo scene with a photo it h
 import json
 import os
 import re
+import shlex
 import shutil
 import socket
 import subprocess
@@ -51,8 +52,9 @@ def test_dockerfile_steps_give_a_working_server(tmp_path):
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
     bin_ = venv / "bin"
     pip_steps = [r for r in runs if r.startswith("pip install")]
-    assert pip_steps == ["pip install ."], runs
-    subprocess.run([str(bin_ / "pip"), "install", "-q", "."], cwd=src, check=True, timeout=900)
+    assert len(pip_steps) == 1, runs             # one install of the project (with its cluster extra), as written
+    subprocess.run([str(bin_ / "pip"), "install", "-q", *shlex.split(pip_steps[0])[2:]], cwd=src, check=True,
+                   timeout=900)
     out = subprocess.run([str(bin_ / "python"), "-c", "import torch"], capture_output=True)
     assert out.returncode != 0, "the runtime environment must not contain PyTorch"
 
