@@ -325,6 +325,7 @@ def test_database_restarted_under_load_503_then_recovers(seaweed, server_factory
             th = threading.Thread(target=load)
             th.start()
             time.sleep(2)
+            stopping = time.monotonic()
             pg.stop()                       # returns once the server is down (on a loaded machine, seconds)
             down = time.monotonic()
             time.sleep(4)
@@ -338,12 +339,14 @@ def test_database_restarted_under_load_503_then_recovers(seaweed, server_factory
             stop.set()
             th.join(60)
             assert s.proc.poll() is None and s.proc.pid == pid          # no restart of dsmloc
-            during = [code for t, code, _ in log if down + 1 < t < up]
+            # requests that started and ended while the database was down; one still waiting for the
+            # pool (up to DSMLOC_STORE_TIMEOUT_S) when it came back may rightly succeed
+            during = [code for t, code, dt in log if down + 1 < t and t + dt < up]
             assert during and set(during) == {503}, during
-            assert {code for t, code, _ in log if t < down} == {200}
+            assert {code for t, code, dt in log if t + dt < stopping} == {200}   # all served before the stop
             back = min(t + dt for t, code, dt in log if t > up and code == 200) - up
             print(f"\nfigure: database down: {len(during)} localize answered 503 in median "
-                  f"{1e3 * np.median([dt for t, c, dt in log if down + 1 < t < up]):.0f} ms; first 200 "
+                  f"{1e3 * np.median([dt for t, c, dt in log if down + 1 < t and t + dt < up]):.0f} ms; first 200 "
                   f"{back:.1f} s after the database was back (pg_ctl start -w returned)")
             assert c.get("/readyz").status_code == 200
             assert api.frames(sid) == len(MAP)
