@@ -7,7 +7,7 @@ are named configurations of the same stages (hloc style).
 from __future__ import annotations
 
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -139,11 +139,6 @@ class Prepared:
                 else sparse.extract(self.rgb, self.intrinsics))[0]
 
 
-# SIFT (OpenCV, which releases the GIL) runs beside the backbone and the correlation: on 2 cores its
-# ~90 ms of a query's wall time mostly disappear; two workers, for two concurrent requests
-_KEYPOINTS = ThreadPoolExecutor(max_workers=2, thread_name_prefix="keypoints")
-
-
 def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
             conf: MethodConfig) -> Prepared:
     """Backbone and retrieval. With ``conf.covisible`` the appearance-retrieved frames only serve a
@@ -151,7 +146,7 @@ def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id
     distortion is undone first, as it was for the scene's frames (:mod:`pipeline.lens`)."""
     t0 = time.perf_counter()
     rgb, intrinsics = lens.undistort(rgb, intrinsics), intrinsics.pinhole()
-    keypoints = (_KEYPOINTS.submit(sparse.extract, rgb, intrinsics)
+    keypoints = (sparse.in_background(sparse.extract, rgb, intrinsics)   # beside the backbone
                  if conf.matcher == "sparse" or conf.guided else None)
     pyr = models.backbone(rgb, intrinsics)
     t1 = time.perf_counter()

@@ -1,10 +1,8 @@
 """Registration: validated RGB-D frames -> what the store keeps (computed once, never per query)."""
 from __future__ import annotations
 
-import os
 import time
 from concurrent.futures import ThreadPoolExecutor
-from functools import lru_cache
 
 from scene_store.layouts import SceneLayout
 from scene_store.store import FrameRecord, JobInfo, SceneStore
@@ -17,13 +15,6 @@ from .frames import RGBDFrame, make_frame
 from .scene_coords import coordinate_pyramid
 
 
-@lru_cache(maxsize=1)
-def _keypoint_worker() -> ThreadPoolExecutor:
-    """Shared by every registering thread (uploads and import jobs), one worker per core, so that
-    concurrent registrations do not queue their SIFT behind each other."""
-    return ThreadPoolExecutor(max_workers=os.cpu_count() or 2, thread_name_prefix="register-sift")
-
-
 def _keypoints(frame: RGBDFrame):
     kp, k_model = sparse.extract(frame.rgb, frame.intrinsics)
     return sparse.lift(kp, frame.depth_m, k_model, frame.pose)
@@ -32,7 +23,7 @@ def _keypoints(frame: RGBDFrame):
 def frame_record(frame: RGBDFrame, backbone: Backbone) -> FrameRecord:
     """SIFT, two thirds of a frame's CPU time, runs in a worker thread beside the backbone and the
     coordinate pyramid (OpenCV and onnxruntime release the GIL)."""
-    keypoints = _keypoint_worker().submit(_keypoints, frame)
+    keypoints = sparse.in_background(_keypoints, frame)
     pyr = backbone(frame.rgb, frame.intrinsics)
     xyz = coordinate_pyramid(frame.depth_m, frame.intrinsics, frame.pose)
     kp_xyz, kp_desc = keypoints.result()

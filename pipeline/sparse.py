@@ -8,13 +8,15 @@ Descriptors are stored as uint8 (x 512 after the square root), 2000 keypoints at
 """
 from __future__ import annotations
 
+import os
 import threading
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from .camera import Intrinsics, transform
+from .camera import Intrinsics, invert_pose, project_elementwise, transform
 from .features import INPUT_HW, to_model_resolution
 
 MAX_KEYPOINTS = 2000
@@ -34,6 +36,17 @@ def _detector():
     if not hasattr(_local, "sift"):
         _local.sift = cv2.SIFT_create(nfeatures=MAX_KEYPOINTS)
     return _local.sift
+
+
+# SIFT is most of a frame's CPU at registration and a large part of a query's; OpenCV releases the
+# GIL, so it runs here beside the backbone and the correlation. One pool for the process, a worker per
+# core, shared by registrations and queries so that concurrent ones do not queue behind each other.
+_BACKGROUND = ThreadPoolExecutor(max_workers=os.cpu_count() or 2, thread_name_prefix="sift")
+
+
+def in_background(fn, *args) -> Future:
+    """``fn(*args)`` (SIFT work) on the process's keypoint threads."""
+    return _BACKGROUND.submit(fn, *args)
 
 
 def extract(rgb: np.ndarray, k: Intrinsics) -> tuple[Keypoints, Intrinsics]:
@@ -110,8 +123,6 @@ def matches_by_projection(kp: Keypoints, views, pose_c2w: np.ndarray, k: Intrins
     a twin elsewhere (tiles, cupboard doors); with the dense pose the candidates are a handful of
     keypoints in a small disc, so the same descriptors give more and cleaner correspondences, each at
     SIFT's sub-pixel position. Returns (pixels (m, 2), world points (m, 3)) over all views."""
-    from .camera import invert_pose, project_elementwise
-
     if len(kp.xy) == 0:
         return np.zeros((0, 2)), np.zeros((0, 3))
     w2c = invert_pose(pose_c2w)
