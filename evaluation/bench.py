@@ -166,7 +166,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
         raise ValueError(f"{len(missing)} split frame(s) not usable in {data_dir} (first: {missing[0]}); "
                          f"layout errors: {dict(layout.errors).get(missing[0], 'not found')}")
 
-    truth = _read_poses(Path(poses), map_names + query_names) if poses is not None else {}
+    truth = read_poses(Path(poses), map_names + query_names) if poses is not None else {}
     models = models or load_models(threads=threads)
     runnable, summary = [], {}
     for m in methods:
@@ -231,7 +231,7 @@ def json_ready(result: dict) -> dict:
     return _finite_or_none({k: v for k, v in result.items() if not k.startswith("_")})
 
 
-def _read_poses(folder: Path, names: list[str]) -> dict[str, np.ndarray]:
+def read_poses(folder: Path, names: list[str]) -> dict[str, np.ndarray]:
     """``folder/<name>.pose.txt`` (4x4 camera-to-world) for every name."""
     out = {}
     for name in names:

@@ -30,7 +30,7 @@ from pipeline.frames import make_frame
 from pipeline.sparse import camera_points, extract
 from scene_store.layouts import read_layout
 
-from .bench import _read_poses, load_split, parse_intrinsics
+from .bench import read_poses, load_split, parse_intrinsics
 
 
 def pair_matches(a, b):
@@ -112,7 +112,7 @@ def main(argv=None) -> int:
         depth_k = parse_intrinsics(args.depth_intrinsics, "--depth-intrinsics")
         scale = args.depth_scale or layout.depth_scale or 1000.0
         names, _ = load_split(args.split or args.data_dir / "split.json")
-        poses = _read_poses(args.poses, names) if args.poses else {}
+        poses = read_poses(args.poses, names) if args.poses else {}
         index = {n: i for i, n in enumerate(layout.frames.names)}
         frames = []
         for n in names:

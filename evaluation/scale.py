@@ -111,14 +111,14 @@ def measure(data_dir: Path, store_dir: Path, scene_ids: Sequence[str], methods: 
     from pipeline.models import load_models
     from scene_store.layouts import read_layout
 
-    from .bench import _read_poses, load_split
+    from .bench import read_poses, load_split
 
     layout = read_layout(data_dir)
     _, query_names = load_split(data_dir / "split.json")
     step = max(1, len(query_names) // n_queries)
     names = query_names[::step][:n_queries]
     index = {name: i for i, name in enumerate(layout.frames.names)}
-    truth = _read_poses(poses, names) if poses else {}
+    truth = read_poses(poses, names) if poses else {}
     store = SceneStore(store_dir, index_spec)
     models = load_models()
     rss_loaded = _proc_status_mb("VmRSS")

@@ -331,15 +331,21 @@ class SceneStore:
             self._indexes[scene_id] = (version, index)
             return index
 
-    def index(self, scene_id: str):
-        """The scene's index: cached per process, reloaded when another writer changed the scene,
-        rebuilt when the persisted copy is missing, unreadable or disagrees with the database."""
+    def _current(self, cache: dict, scene_id: str):
+        """What ``cache`` holds for the scene's current version (another writer may have changed it
+        since), or None; NotFoundError for an unknown scene."""
         version = self.meta.version(scene_id)
         if version is None:
             raise NotFoundError(f"unknown scene id {scene_id!r}")
-        cached = self._indexes.get(scene_id)
-        if cached and cached[0] == version:
-            return cached[1]
+        cached = cache.get(scene_id)
+        return cached[1] if cached and cached[0] == version else None
+
+    def index(self, scene_id: str):
+        """The scene's index: cached per process, reloaded when another writer changed the scene,
+        rebuilt when the persisted copy is missing, unreadable or disagrees with the database."""
+        cached = self._current(self._indexes, scene_id)
+        if cached is not None:
+            return cached
         ids, _, version = self._descriptors(scene_id)
         try:
             index = self.blobs.load_index(scene_id, version)
@@ -362,12 +368,9 @@ class SceneStore:
     def cameras(self, scene_id: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every frame's camera: ids (n,), camera-to-world poses (n, 4, 4) and intrinsics (n, 4) as
         fx, fy, cx, cy at the backbone resolution; for pose-guided retrieval. Cached per scene version."""
-        version = self.meta.version(scene_id)
-        if version is None:
-            raise NotFoundError(f"unknown scene id {scene_id!r}")
-        cached = self._cameras.get(scene_id)
-        if cached and cached[0] == version:
-            return cached[1]
+        cached = self._current(self._cameras, scene_id)
+        if cached is not None:
+            return cached
         version, rows = self.meta.cameras(scene_id)
         ids = np.array([r["id"] for r in rows], np.int64)
         poses = np.array([json.loads(r["pose"]) for r in rows], np.float64).reshape(-1, 4, 4)

@@ -76,7 +76,7 @@ def test_bench_scores_every_method_side_by_side(tmp_path):
 def test_bench_poses_and_lens_options(tmp_path):
     """``--distortion`` belongs to the camera it follows, ``--poses`` replaces every frame's pose and
     names a missing file; both are refused with the option's name before any work."""
-    from evaluation.bench import _read_poses, parse_intrinsics
+    from evaluation.bench import read_poses, parse_intrinsics
     from pipeline.errors import InputError
 
     k = parse_intrinsics("517.3,516.5,318.6,255.3", "--rgb-intrinsics", "0.2624,-0.9531,-0.0054,0.0026,1.1633")
@@ -92,8 +92,8 @@ def test_bench_poses_and_lens_options(tmp_path):
     pose[:3, 3] = [1, 2, 3]
     np.savetxt(tmp_path / "frame-000000.pose.txt", pose)
     (tmp_path / "frame-000002.pose.txt").write_text("1 0 0\n0 1 0\n")
-    np.testing.assert_array_equal(_read_poses(tmp_path, ["frame-000000"])["frame-000000"], pose)
+    np.testing.assert_array_equal(read_poses(tmp_path, ["frame-000000"])["frame-000000"], pose)
     with pytest.raises(ValueError, match="frame-000002.pose.txt is not a finite 4x4"):
-        _read_poses(tmp_path, ["frame-000000", "frame-000002"])
+        read_poses(tmp_path, ["frame-000000", "frame-000002"])
     with pytest.raises(ValueError, match="cannot read frame-000004.pose.txt"):
-        _read_poses(tmp_path, ["frame-000004"])
+        read_poses(tmp_path, ["frame-000004"])
