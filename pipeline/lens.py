@@ -93,3 +93,15 @@ def undistort(image: np.ndarray, k, nearest: bool = False) -> np.ndarray:
     mx, my = _maps(k.fx, k.fy, k.cx, k.cy, tuple(k.distortion), w, h)
     return cv2.remap(image, mx, my, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def distort_points(px: np.ndarray, k) -> np.ndarray:
+    """Pixels (n, 2) of the undistorted pinhole image of ``k`` -> where the lens recorded them: what
+    the caller's own image shows (for answers that point into the uploaded photo)."""
+    px = np.asarray(px, np.float64).reshape(-1, 2)
+    if not k.distortion or not len(px):
+        return px
+    rays = np.stack([(px[:, 0] - k.cx) / k.fx, (px[:, 1] - k.cy) / k.fy, np.ones(len(px))], axis=1)
+    kk = np.array([[k.fx, 0, k.cx], [0, k.fy, k.cy], [0, 0, 1]], np.float64)
+    out, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), kk, np.array(k.distortion, np.float64))
+    return out.reshape(-1, 2)

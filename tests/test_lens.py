@@ -80,6 +80,18 @@ def test_undistort_inverts_the_lens_and_moves_points_where_opencv_says():
     assert lens.undistort(pinhole, k.pinhole()) is pinhole
 
 
+def test_distort_points_says_where_the_lens_recorded_a_pinhole_pixel():
+    """The answer's inlier pixels point into the caller's own (distorted) photo."""
+    k = Intrinsics.parse({**K, "distortion": STRONG})
+    dot = np.zeros((480, 640), np.float32)
+    dot[100, 500] = 1.0
+    recorded = distort(cv2.GaussianBlur(dot, (0, 0), 1.5), k)
+    y, x = np.unravel_index(np.argmax(recorded), recorded.shape)
+    u, v = lens.distort_points(np.array([[500.0, 100.0]]), k)[0]
+    assert abs(u - x) <= 1 and abs(v - y) <= 1 and abs(u - 500) > 5      # moved, to where the lens put it
+    np.testing.assert_array_equal(lens.distort_points(np.array([[500.0, 100.0]]), k.pinhole()), [[500.0, 100.0]])
+
+
 @pytest.fixture(scope="module")
 def lens_room(tmp_path_factory):
     """A generated room (tuning seed), written three ways: through a pinhole, and through the STRONG

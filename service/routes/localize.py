@@ -9,7 +9,8 @@ import anyio
 import numpy as np
 from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
 
-from pipeline.camera import invert_pose, quaternion_wxyz
+from pipeline import lens
+from pipeline.camera import Intrinsics, invert_pose, quaternion_wxyz
 from pipeline.frames import decode_image
 from pipeline.errors import DamagedSceneError, InputError
 from pipeline.features import INPUT_HW
@@ -36,14 +37,15 @@ _TIMESTAMP = Form(None, description="the frame's time in seconds; a gap longer t
                                     "(default 2 s) resets the sequence")
 
 
-def _matches(r: LocalizeResult, image_wh: tuple[int, int]) -> Matches | None:
-    """The inliers in the uploaded image's pixels (the pipeline's are at the backbone's 640x480)."""
+def _matches(r: LocalizeResult, image_wh: tuple[int, int], k: Intrinsics) -> Matches | None:
+    """The inliers in the uploaded image's pixels: the pipeline's are at the backbone's 640x480, and
+    of the undistorted image when the photo came with a lens (``k``)."""
     px, xyz = r.extra.get("inliers_px"), r.extra.get("inliers_xyz")
     if px is None or xyz is None:
         return None
     keep = np.unique(np.linspace(0, len(px) - 1, min(len(px), MAX_MATCHES)).round().astype(int)) if len(px) else []
     sx, sy = image_wh[0] / INPUT_HW[1], image_wh[1] / INPUT_HW[0]
-    uv = (np.asarray(px, np.float64)[keep] + 0.5) * [sx, sy] - 0.5
+    uv = lens.distort_points((np.asarray(px, np.float64)[keep] + 0.5) * [sx, sy] - 0.5, k)
     return Matches(query_px=np.round(uv, 2).tolist(), scene_xyz=np.round(np.asarray(xyz, np.float64)[keep], 4).tolist(),
                    total=len(px))
 
@@ -52,8 +54,10 @@ def _b64(a: np.ndarray) -> str:
     return base64.b64encode(np.ascontiguousarray(a, "<f2").tobytes()).decode()
 
 
-def response(r: LocalizeResult, with_coords: bool, image_wh: tuple[int, int] | None = None) -> LocalizeResponse:
-    """``image_wh``: the uploaded image's size, to return the inlier matches in its pixels (None: none)."""
+def response(r: LocalizeResult, with_coords: bool, image_wh: tuple[int, int] | None = None,
+             k: Intrinsics | None = None) -> LocalizeResponse:
+    """``image_wh``, ``k``: the uploaded image's size and intrinsics, to return the inlier matches in its
+    pixels (None: no matches)."""
     pose = None
     if r.localized:
         c2w = r.pose_c2w
@@ -69,7 +73,7 @@ def response(r: LocalizeResult, with_coords: bool, image_wh: tuple[int, int] | N
         retrieved_frames=[RetrievedFrame(frame_id=f, score=round(s, 4)) for f, s in r.retrieved],
         retrieval=r.extra.get("retrieval", "appearance"),
         timings_ms={k: round(v, 2) for k, v in r.timings_ms.items()}, reason=r.reason or None, coordinates=coords,
-        temporal=r.extra.get("temporal"), matches=None if image_wh is None else _matches(r, image_wh))
+        temporal=r.extra.get("temporal"), matches=None if image_wh is None else _matches(r, image_wh, k))
 
 
 def localize_request(rt: Runtime, scene_id, image, intrinsics, method, return_coordinates, sequence_id=None,
@@ -98,7 +102,7 @@ def localize_request(rt: Runtime, scene_id, image, intrinsics, method, return_co
             result = localize_video(rgb, k, rt.store, scene_id, rt.models, rt.sequences, sequence_id, timestamp,
                                     method)
     rt.metrics.observe_localize(method, result.localized, result.reason, result.timings_ms)
-    return response(result, return_coordinates, (rgb.shape[1], rgb.shape[0]) if return_matches else None)
+    return response(result, return_coordinates, (rgb.shape[1], rgb.shape[0]) if return_matches else None, k)
 
 
 def hung_up(request: Request) -> Callable[[], bool]:
