@@ -47,7 +47,7 @@ from pipeline.frames import decode_image, make_frame
 from pipeline.localize import METHODS, localize, localize_video, method_config, parse_method
 from pipeline.sequences import Sequences
 from pipeline.models import Models, load_models
-from pipeline.register import frame_record
+from pipeline.register import register
 from pipeline.scene_coords import coordinate_pyramid
 from scene_store.layouts import read_layout
 from scene_store.store import SceneStore
@@ -250,26 +250,24 @@ def _register(store: SceneStore, scene_id: str, layout, names: list[str], index:
               depth_k: Intrinsics | None, scale: float, models: Models, say, poses: dict | None = None) -> dict:
     """The service's registration path, frame by frame, timed (seconds) per stage and end to end;
     ``poses`` replaces the layout's poses by name."""
-    t_frame, t_make, t_record, t_store = [], [], [], []
+    t_frame, t_make, steps = [], [], []
     for i, name in enumerate(names):
         lf = layout.frames[index[name]]  # reading the files is not registration: outside the timing
         t0 = time.perf_counter()
         frame = make_frame(lf.image, lf.depth, (poses or {}).get(name, lf.pose), image_k, depth_k, scale, name=name)
         t1 = time.perf_counter()
-        rec = frame_record(frame, models.backbone)
-        t2 = time.perf_counter()
-        store.add_frame(scene_id, rec)
-        t3 = time.perf_counter()
+        _, ms = register(store, models.backbone, scene_id, frame)
         t_make.append(t1 - t0)
-        t_record.append(t2 - t1)
-        t_store.append(t3 - t2)
-        t_frame.append(t3 - t0)
+        steps.append(ms)
+        t_frame.append(time.perf_counter() - t0)
         if (i + 1) % 25 == 0 or i + 1 == len(names):
             say(f"registered {i + 1}/{len(names)} map frames ({(i + 1) / sum(t_frame):.2f} frames/s)")
     total = float(sum(t_frame))
     return {"frames": len(names), "total_s": total, "frames_per_s": len(names) / total if total else None,
-            "mean_ms": {"make_frame": 1e3 * float(np.mean(t_make)), "frame_record": 1e3 * float(np.mean(t_record)),
-                        "add_frame": 1e3 * float(np.mean(t_store)), "total": 1e3 * float(np.mean(t_frame))}
+            "mean_ms": {"make_frame": 1e3 * float(np.mean(t_make)),
+                        "frame_record": float(np.mean([s["features"] for s in steps])),
+                        "triangulate": float(np.mean([s["triangulate"] for s in steps])),
+                        "add_frame": float(np.mean([s["store"] for s in steps])), "total": 1e3 * float(np.mean(t_frame))}
             if names else {}}
 
 
@@ -313,7 +311,8 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
            "temporal": res.extra.get("temporal") if res is not None else None,
            "retrieval": res.extra.get("retrieval", "appearance") if res is not None else None,
            # median reprojection error of the map's RANSAC inliers, which sets the refinement's threshold
-           "refine_noise_px": res.extra.get("refine_noise_px") if res is not None else None}
+           "refine_noise_px": res.extra.get("refine_noise_px") if res is not None else None,
+           "refine_matches": res.extra.get("refine_matches") if res is not None else None}
     for thr in COORD_THRESHOLDS_M:
         rec[coord_key(thr)] = share_within(cerr, thr)
     return rec
@@ -328,7 +327,8 @@ def report(result: dict) -> str:
         ms = reg["mean_ms"]
         lines.append(f"registration: {reg['frames_per_s']:.2f} frames/s ({reg['frames']} frames in "
                      f"{reg['total_s']:.1f} s; per frame {ms['make_frame']:.0f} ms make_frame + "
-                     f"{ms['frame_record']:.0f} ms frame_record + {ms['add_frame']:.0f} ms add_frame)")
+                     f"{ms['frame_record']:.0f} ms frame_record + {ms['triangulate']:.0f} ms triangulate + "
+                     f"{ms['add_frame']:.0f} ms add_frame)")
     return "\n".join(lines)
 
 

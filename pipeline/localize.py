@@ -50,13 +50,26 @@ class MethodConfig:
     refine_dense: bool = True       # the refinement uses the cells' sub-cell correspondences ...
     guided: bool = False            # ... and/or SIFT keypoints matched near where the map's pose puts
     guided_radius_px: float = 12.0  # the scene's keypoints (sparse.matches_by_projection), in this disc
+    # With at least this many keypoints matched near the map's pose, they alone refine it (the cells'
+    # sub-cell matches are not even computed), then once more matched from the refined pose in a disc
+    # of guided_last_radius_px; 0 = never. Why: the sub-cell matches sit on points interpolated from
+    # one depth map, and where the depth disagrees with the registered poses (kitchen-revisit-sfm:
+    # Kinect depth, SfM poses) that is a bias no weighting by residuals can see (weights from the two
+    # sets' residual ratio came out 1-3 and moved nothing), while keypoints sit on points triangulated
+    # from the poses (pipeline/triangulate.py). A few hundred sub-pixel keypoints fix a pose to well
+    # under a centimetre; fewer (compressed images: TUM cabinet has a median of 64 per query, p90
+    # 131) leave it to both sets together.
+    keypoints_alone_from: int = 0
+    guided_last_radius_px: float = 4.0
 
 
 METHODS: dict[str, MethodConfig] = {
     # dense methods refine on their cells' sub-cell matches and on keypoints matched near the map's
-    # pose; chosen on TUM fr3 cabinet (tuning scene): (1 cm, 1°) 51.7 -> 58.6 % (docs/benchmarks.md)
-    "dsm": MethodConfig(DenseConfig(learned=True), min_confidence=0.3, guided=True),
-    "top1": MethodConfig(DenseConfig(learned=False), guided=True),
+    # pose; chosen on TUM fr3 cabinet (tuning scene): (1 cm, 1°) 51.7 -> 58.6 % (docs/benchmarks.md);
+    # on the keypoints alone where 200 or more match (unchanged on TUM, where none has that many;
+    # ICL: median 0.33 -> 0.27 cm)
+    "dsm": MethodConfig(DenseConfig(learned=True), min_confidence=0.3, guided=True, keypoints_alone_from=200),
+    "top1": MethodConfig(DenseConfig(learned=False), guided=True, keypoints_alone_from=200),
     "sparse": MethodConfig(DenseConfig(learned=False), matcher="sparse", pnp_threshold_px=8.0),
 }
 
@@ -220,7 +233,8 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     extra = dict(p.extra)
     if dense is not None and conf.refine and pnp.ok:
         t4 = time.perf_counter()
-        pnp.pose_c2w, extra["refine_noise_px"] = _refined_pose(p, conf, models, dense, use, pix, pts, pnp)
+        pnp.pose_c2w, extra["refine_noise_px"], extra["refine_matches"] = _refined_pose(p, conf, models, dense, use,
+                                                                                        pix, pts, pnp)
         timings["refine"] = 1e3 * (time.perf_counter() - t4)
     timings["total"] = 1e3 * (time.perf_counter() - p.t0)
     n_in = int(pnp.inliers.sum())
@@ -230,25 +244,37 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
 
 
 def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseResult, use: np.ndarray,
-                  pix: np.ndarray, pts: np.ndarray, pnp) -> tuple[np.ndarray, float]:
-    """The map's RANSAC pose refined on every retrieved frame's sub-cell correspondences of (up to
-    ``conf.refine_cells``) inlier cells, with a loss threshold scaled to the map's own residuals; and
-    that median residual (px), which the benchmark records per query."""
-    cells = np.zeros(use.shape, bool)
-    cells[use] = pnp.inliers
-    h, w = use.shape
-    pix2, pts2 = np.zeros((0, 2)), np.zeros((0, 3))
-    if conf.refine_dense:
-        pix2, pts2 = refine.correspondences(dense.coords_world, p.pyr.feats[-1], p.views, models.fine,
-                                            refine.spread(cells, conf.refine_cells), cell_centres(h, w),
-                                            conf.refine_window)
-    if conf.guided:
-        pix3, pts3 = sparse.matches_by_projection(p.query_keypoints(), p.views, pnp.pose_c2w, p.pyr.intrinsics,
-                                                  conf.guided_radius_px)
-        pix2, pts2 = np.concatenate([pix2, pix3]), np.concatenate([pts2, pts3])
-    noise = np.median(reprojection_errors(pnp.pose_c2w, pix[pnp.inliers], pts[pnp.inliers], p.pyr.intrinsics))
+                  pix: np.ndarray, pts: np.ndarray, pnp) -> tuple[np.ndarray, float, dict]:
+    """The map's RANSAC pose refined on the keypoints matched near where that pose puts them and, unless
+    there are enough of those to stand alone (``conf.keypoints_alone_from``), on every retrieved
+    frame's sub-cell correspondences of (up to ``conf.refine_cells``) inlier cells; with a loss
+    threshold scaled to the map's own residuals. Keypoints standing alone are matched once more from
+    the refined pose, in a tighter disc. Returns the pose, that median residual (px) and the
+    correspondences' counts, which the benchmark records per query."""
+    k = p.pyr.intrinsics
+    empty = (np.zeros((0, 2)), np.zeros((0, 3)))
+    guided = (sparse.matches_by_projection(p.query_keypoints(), p.views, pnp.pose_c2w, k, conf.guided_radius_px)
+              if conf.guided else empty)
+    alone = bool(conf.guided and conf.keypoints_alone_from and len(guided[0]) >= conf.keypoints_alone_from)
+    counts = {"guided": len(guided[0]), "keypoints_alone": alone}
+    cells = empty
+    if conf.refine_dense and not alone:
+        chosen = np.zeros(use.shape, bool)
+        chosen[use] = pnp.inliers
+        h, w = use.shape
+        cells = refine.correspondences(dense.coords_world, p.pyr.feats[-1], p.views, models.fine,
+                                       refine.spread(chosen, conf.refine_cells), cell_centres(h, w),
+                                       conf.refine_window)
+        counts["dense"] = len(cells[0])
+    noise = np.median(reprojection_errors(pnp.pose_c2w, pix[pnp.inliers], pts[pnp.inliers], k))
     threshold = float(np.clip(conf.refine_residual_scale * noise, conf.refine_min_px, conf.pnp_threshold_px))
-    return refine_pose(pnp.pose_c2w, pix2, pts2, p.pyr.intrinsics, threshold, conf.refine_loss), float(noise)
+    pose = refine_pose(pnp.pose_c2w, np.concatenate([cells[0], guided[0]]), np.concatenate([cells[1], guided[1]]),
+                       k, threshold, conf.refine_loss)
+    if alone:
+        again = sparse.matches_by_projection(p.query_keypoints(), p.views, pose, k, conf.guided_last_radius_px)
+        pose = refine_pose(pose, again[0], again[1], k, threshold, conf.refine_loss)
+        counts["guided_last"] = len(again[0])
+    return pose, float(noise), counts
 
 
 def localize(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,

@@ -7,7 +7,7 @@ from concurrent.futures import ThreadPoolExecutor
 from scene_store.layouts import SceneLayout
 from scene_store.store import FrameRecord, JobInfo, SceneStore
 
-from . import sparse
+from . import sparse, triangulate
 from .camera import Intrinsics
 from .errors import DsmlocError, NotFoundError
 from .features import Backbone
@@ -26,10 +26,24 @@ def frame_record(frame: RGBDFrame, backbone: Backbone) -> FrameRecord:
     keypoints = sparse.in_background(_keypoints, frame)
     pyr = backbone(frame.rgb, frame.intrinsics)
     xyz = coordinate_pyramid(frame.depth_m, frame.intrinsics, frame.pose)
-    kp_xyz, kp_desc = keypoints.result()
+    kp_xyz, kp_desc, kp_uv = keypoints.result()
     h, w = frame.rgb.shape[:2]
     return FrameRecord(pyr.feats, xyz, pyr.descriptor, frame.pose, pyr.intrinsics, w, h, frame.name,
-                       kp_xyz, kp_desc)
+                       kp_xyz, kp_desc, kp_uv)
+
+
+def place_keypoints(store: SceneStore, scene_id: str, rec: FrameRecord) -> int:
+    """Triangulate the record's keypoints against the scene's registered frames that see the same
+    place (:mod:`pipeline.triangulate`), in place; how many were triangulated."""
+    if rec.kp_xyz is None or not len(rec.kp_xyz):
+        return 0
+    ids, poses, _ = store.cameras(scene_id)
+    near = triangulate.neighbours(rec.pose, ids, poses)
+    if not near:
+        return 0
+    rec.kp_xyz, n = triangulate.triangulate(rec.kp_uv, rec.kp_xyz, rec.kp_desc, rec.pose, rec.intrinsics,
+                                            store.load_views(scene_id, near))
+    return n
 
 
 def register(store: SceneStore, backbone: Backbone, scene_id: str, frame: RGBDFrame) -> tuple[int, dict]:
@@ -37,8 +51,11 @@ def register(store: SceneStore, backbone: Backbone, scene_id: str, frame: RGBDFr
     t0 = time.perf_counter()
     rec = frame_record(frame, backbone)
     t1 = time.perf_counter()
+    place_keypoints(store, scene_id, rec)
+    t2 = time.perf_counter()
     frame_id = store.add_frame(scene_id, rec)
-    return frame_id, {"features": 1e3 * (t1 - t0), "store": 1e3 * (time.perf_counter() - t1)}
+    return frame_id, {"features": 1e3 * (t1 - t0), "triangulate": 1e3 * (t2 - t1),
+                      "store": 1e3 * (time.perf_counter() - t2)}
 
 
 def import_layout(store: SceneStore, backbone: Backbone, job: JobInfo, layout: SceneLayout,

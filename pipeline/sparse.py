@@ -66,9 +66,10 @@ LIFT_MAX_SPREAD = 0.05  # (max - min) / median of those: more is a depth edge, w
 
 
 def lift(kp: Keypoints, depth_m: np.ndarray, k_model: Intrinsics, pose_c2w: np.ndarray):
-    """World points (m, 3) of the keypoints that have depth, and their descriptors (:func:`camera_points`)."""
+    """World points (m, 3) of the keypoints that have depth, their descriptors and their pixels
+    (:func:`camera_points`)."""
     ok, pts = camera_points(kp, depth_m, k_model)
-    return transform(pts, pose_c2w), kp.desc[ok]
+    return transform(pts, pose_c2w), kp.desc[ok], kp.xy[ok]
 
 
 def camera_points(kp: Keypoints, depth_m: np.ndarray, k_model: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
@@ -112,6 +113,67 @@ def mutual_matches(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([(x.queryIdx, x.trainIdx) for x in m], int).reshape(-1, 2)
 
 
+def pairs_within(a: np.ndarray, b: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j) with ``|a[i] - b[j]| < radius`` (2D points), found through a grid of
+    ``radius``-sized cells: only the 3x3 cells around each point are compared, so the cost grows with
+    the pairs found instead of with ``len(a) * len(b)`` (the full matrix was most of the refinement)."""
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    ok = np.isfinite(a).all(axis=1)
+    ga = np.floor(a[ok] / radius).astype(np.int64)
+    gb = np.floor(b / radius).astype(np.int64)
+    lo_x = min(ga[:, 0].min(initial=0), gb[:, 0].min()) - 1
+    lo_y = min(ga[:, 1].min(initial=0), gb[:, 1].min()) - 1
+    width = max(ga[:, 0].max(initial=0), gb[:, 0].max()) - lo_x + 2
+    kb = (gb[:, 1] - lo_y) * width + (gb[:, 0] - lo_x)
+    order = np.argsort(kb, kind="stable")
+    sorted_kb = kb[order]
+    ia_all, ib_all = [], []
+    rows = np.flatnonzero(ok)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            key = (ga[:, 1] + dy - lo_y) * width + (ga[:, 0] + dx - lo_x)
+            lo = np.searchsorted(sorted_kb, key, "left")
+            n = np.searchsorted(sorted_kb, key, "right") - lo
+            if not n.any():
+                continue
+            ia = np.repeat(rows, n)
+            start = np.repeat(lo - np.cumsum(n) + n, n)      # each run's first position, repeated
+            ib_all.append(order[start + np.arange(n.sum())])
+            ia_all.append(ia)
+    if not ia_all:
+        return np.zeros(0, int), np.zeros(0, int)
+    ia, ib = np.concatenate(ia_all), np.concatenate(ib_all)
+    near = ((a[ia] - b[ib]) ** 2).sum(axis=1) < radius ** 2
+    return ia[near], ib[near]
+
+
+def disc_matches(q_xy: np.ndarray, q_desc: np.ndarray, s_uv: np.ndarray, s_desc: np.ndarray, radius_px: float,
+                 ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (query keypoint, scene keypoint) that are each other's best RootSIFT match among the
+    keypoints within ``radius_px`` of each other (``s_uv``: where the scene keypoints are predicted
+    in the query; NaN = not predicted), the query keypoint's best clearly better than its second best
+    (``ratio`` on the distances; a keypoint with a single candidate passes)."""
+    qi, si = pairs_within(s_uv, q_xy, radius_px)[::-1]
+    if len(qi) == 0:
+        return qi, si
+    d = np.sqrt(np.maximum(0.0, ((q_desc[qi].astype(np.float32) - s_desc[si].astype(np.float32)) ** 2).sum(axis=1)))
+    order = np.lexsort((d, qi))                     # by query keypoint, then distance
+    qi, si, d = qi[order], si[order], d[order]
+    first = np.r_[True, qi[1:] != qi[:-1]]
+    starts = np.flatnonzero(first)
+    second = np.full(len(starts), np.inf)
+    has_second = np.r_[starts[1:], len(qi)] - starts > 1
+    second[has_second] = d[starts[has_second] + 1]
+    best_q, best_s, best_d = qi[starts], si[starts], d[starts]
+    good = best_d < ratio * second
+    # mutual: no other query keypoint in the disc is closer to this scene keypoint
+    nearest_for_s = np.full(len(s_uv), np.inf)
+    np.minimum.at(nearest_for_s, si, d)
+    good &= best_d <= nearest_for_s[best_s]
+    return best_q[good], best_s[good]
+
+
 def matches_by_projection(kp: Keypoints, views, pose_c2w: np.ndarray, k: Intrinsics, radius_px: float,
                           ratio: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
     """Query keypoints matched to each retrieved frame's keypoints *near where a first pose puts them*:
@@ -123,31 +185,15 @@ def matches_by_projection(kp: Keypoints, views, pose_c2w: np.ndarray, k: Intrins
     a twin elsewhere (tiles, cupboard doors); with the dense pose the candidates are a handful of
     keypoints in a small disc, so the same descriptors give more and cleaner correspondences, each at
     SIFT's sub-pixel position. Returns (pixels (m, 2), world points (m, 3)) over all views."""
-    if len(kp.xy) == 0:
-        return np.zeros((0, 2)), np.zeros((0, 3))
     w2c = invert_pose(pose_c2w)
-    qd = kp.desc.astype(np.float32)
-    q2 = (qd ** 2).sum(axis=1)
-    cols = np.arange(len(qd))
-    pix, pts = [], []
+    pix, pts = [np.zeros((0, 2))], [np.zeros((0, 3))]
     for v in views:
-        if v.kp_xyz is None or len(v.kp_xyz) == 0:
+        if v.kp_xyz is None or len(v.kp_xyz) == 0 or len(kp.xy) == 0:
             continue
         xyz = np.asarray(v.kp_xyz, np.float64)
-        d = np.asarray(v.kp_desc, np.float32)
         u, vv, front = project_elementwise(xyz, w2c, k)
-        near = ((u[:, None] - kp.xy[None, :, 0]) ** 2 + (vv[:, None] - kp.xy[None, :, 1]) ** 2 < radius_px ** 2)
-        near &= front[:, None]
-        dist = np.where(near, (d ** 2).sum(axis=1)[:, None] + q2[None] - 2 * d @ qd.T, np.inf)   # (m, n)
-        best = np.argmin(dist, axis=0)
-        first = dist[best, cols]
-        dist[best, cols] = np.inf
-        second = dist.min(axis=0)
-        dist[best, cols] = first
-        good = np.isfinite(first) & (np.sqrt(np.maximum(first, 0)) < ratio * np.sqrt(np.maximum(second, 0)))
-        good &= np.argmin(dist, axis=1)[best] == cols          # mutual within the disc
-        pix.append(kp.xy[good])
-        pts.append(xyz[best[good]])
-    if not pix:
-        return np.zeros((0, 2)), np.zeros((0, 3))
-    return np.concatenate(pix).astype(np.float64), np.concatenate(pts)
+        uv = np.where(front[:, None], np.stack([u, vv], axis=1), np.nan)
+        qi, si = disc_matches(kp.xy, kp.desc, uv, np.asarray(v.kp_desc), radius_px, ratio)
+        pix.append(kp.xy[qi].astype(np.float64))
+        pts.append(xyz[si])
+    return np.concatenate(pix), np.concatenate(pts)

@@ -80,6 +80,7 @@ class FrameRecord:
     name: str | None = None
     kp_xyz: np.ndarray | None = None   # (n, 3) float32 world points of sparse keypoints
     kp_desc: np.ndarray | None = None  # (n, 128) uint8
+    kp_uv: np.ndarray | None = None    # (n, 2) float32 their pixels at the backbone resolution
 
 
 @dataclass
@@ -114,6 +115,8 @@ def frame_arrays(rec: FrameRecord) -> tuple[list, dict[str, np.ndarray]]:
     if rec.kp_xyz is not None:
         arrays["kp_xyz.npy"] = np.asarray(rec.kp_xyz, np.float32).reshape(-1, 3)
         arrays["kp_desc.npy"] = np.asarray(rec.kp_desc, np.uint8).reshape(-1, 128)
+        if rec.kp_uv is not None:
+            arrays["kp_uv.npy"] = np.asarray(rec.kp_uv, np.float32).reshape(-1, 2)
     return shapes, arrays
 
 
@@ -133,17 +136,21 @@ def read_view(scene_id: str, fdir: Path, row) -> SceneView:
             raise ValueError("array sizes do not match the frame's shapes")
     except (OSError, ValueError, EOFError) as e:  # np.load raises EOFError on an empty file
         raise DamagedSceneError(f"scene {scene_id}: frame {fid} is unreadable ({e})") from e
-    kp_xyz = kp_desc = None
+    kp_xyz = kp_desc = kp_uv = None
     if (fdir / "kp_xyz.npy").exists():
         try:
             kp_xyz = np.load(fdir / "kp_xyz.npy", mmap_mode="r")
             kp_desc = np.load(fdir / "kp_desc.npy", mmap_mode="r")
             if kp_xyz.shape[1:] != (3,) or kp_desc.shape != (len(kp_xyz), 128):
                 raise ValueError("keypoint arrays do not match")
+            if (fdir / "kp_uv.npy").exists():      # frames stored before triangulated keypoints have none
+                kp_uv = np.load(fdir / "kp_uv.npy", mmap_mode="r")
+                if kp_uv.shape != (len(kp_xyz), 2):
+                    raise ValueError("keypoint pixels do not match")
         except (OSError, ValueError, EOFError) as e:
             raise DamagedSceneError(f"scene {scene_id}: frame {fid} keypoints are unreadable ({e})") from e
     return SceneView(f_levels, x_levels, np.array(json.loads(row["pose"])),
-                     Intrinsics(**json.loads(row["intrinsics"])), fid, kp_xyz, kp_desc)
+                     Intrinsics(**json.loads(row["intrinsics"])), fid, kp_xyz, kp_desc, kp_uv)
 
 
 class SceneStore:
@@ -252,7 +259,21 @@ class SceneStore:
                 self.blobs.discard_frame(scene_id, uid)
             raise
         self._append_to_index(scene_id, frame_id, rec.descriptor, version)
+        self._append_camera(scene_id, frame_id, rec, version)
         return frame_id
+
+    def _append_camera(self, scene_id: str, frame_id: int, rec: FrameRecord, version: int) -> None:
+        """Extend the cached camera table by the frame just added when it is one version behind, as
+        the index is: registration reads the table for every frame (its triangulation neighbours)."""
+        with self._lock:
+            cached = self._cameras.get(scene_id)
+            if cached is None or cached[0] != version - 1:
+                return
+            ids, poses, k = cached[1]
+            i = rec.intrinsics
+            self._cameras[scene_id] = (version, (np.append(ids, np.int64(frame_id)),
+                                                 np.concatenate([poses, np.asarray(rec.pose, np.float64)[None]]),
+                                                 np.concatenate([k, [[i.fx, i.fy, i.cx, i.cy]]])))
 
     def _append_to_index(self, scene_id: str, frame_id: int, descriptor: np.ndarray, version: int) -> None:
         """Add one frame to the cached index when it is exactly one version behind (the common case

@@ -1,0 +1,137 @@
+"""Map keypoints triangulated across registered frames (pipeline/triangulate.py) and the disc matching
+under it, on the real registration path and the real store."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline import sparse, triangulate
+from pipeline.camera import Intrinsics, transform
+from pipeline.frames import RGBDFrame
+from pipeline.models import load_models
+from pipeline.register import frame_record, register
+from scene_store.store import SceneStore
+
+
+def test_pairs_within_finds_exactly_the_close_pairs():
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0, 100, (300, 2))
+    b = rng.uniform(-5, 105, (400, 2))
+    a[::17] = np.nan                        # unpredicted points take part in no pair
+    ia, ib = sparse.pairs_within(a, b, 6.0)
+    d = np.linalg.norm(a[:, None] - b[None], axis=-1)
+    want = set(zip(*np.nonzero(d < 6.0)))
+    assert set(zip(ia.tolist(), ib.tolist())) == want and len(ia) == len(want) > 100
+
+
+def test_disc_matches_agree_with_a_search_over_every_pair():
+    rng = np.random.default_rng(1)
+    q_xy, s_uv = rng.uniform(0, 60, (80, 2)), rng.uniform(0, 60, (90, 2))
+    q_desc = rng.integers(0, 40, (80, 128)).astype(np.uint8)
+    s_desc = rng.integers(0, 40, (90, 128)).astype(np.uint8)
+    s_desc[:30] = q_desc[:30]               # some true twins, close in the image
+    s_uv[:30] = q_xy[:30] + rng.normal(0, 2, (30, 2))
+    qi, si = sparse.disc_matches(q_xy, q_desc, s_uv, s_desc, 8.0, 0.9)
+    near = np.linalg.norm(q_xy[:, None] - s_uv[None], axis=-1) < 8.0
+    dist = np.where(near, np.linalg.norm(q_desc[:, None].astype(float) - s_desc[None].astype(float), axis=-1), np.inf)
+    want = set()
+    for q in range(len(q_xy)):
+        order = np.argsort(dist[q])
+        best, second = dist[q, order[0]], dist[q, order[1]]
+        if np.isfinite(best) and best < 0.9 * second and best <= dist[:, order[0]].min():
+            want.add((q, int(order[0])))
+    assert set(zip(qi.tolist(), si.tolist())) == want
+    assert {(i, i) for i in range(30)} & want       # the twins are found
+
+
+@pytest.fixture(scope="module")
+def models():
+    return load_models(threads=1)
+
+
+@pytest.fixture(scope="module")
+def biased_map(tmp_path_factory, demo_room, models):
+    """The demo room's map registered through the service's path with a depth camera that reads 4 %
+    long (a miscalibrated depth scale), and the exact depth of each frame for the truth."""
+    store = SceneStore(tmp_path_factory.mktemp("tri-store"))
+    sid = store.create_scene("biased").id
+    k = Intrinsics(*demo_room.intrinsics)
+    truth = {}
+    for i in range(0, 24, 2):
+        f = demo_room.frames[i]
+        frame = RGBDFrame(f.rgb, (f.depth_m * 1.04).astype(np.float32), f.pose, k, name=f"f{i}")
+        fid, ms = register(store, models.backbone, sid, frame)
+        assert set(ms) == {"features", "triangulate", "store"}
+        _, exact = demo_room.room.render(f.pose, demo_room.intrinsics, f.rgb.shape[1], f.rgb.shape[0])
+        truth[fid] = (f, exact)
+    return store, sid, truth, k
+
+
+def _errors(view, exact, k):
+    """Distance (m) of each stored keypoint's world point to the surface point at its pixel, by the
+    exact depth; NaN where the pixel has no exact depth."""
+    kp = sparse.Keypoints(np.asarray(view.kp_uv, np.float32), np.asarray(view.kp_desc))
+    ok, pts = sparse.camera_points(kp, exact, k)
+    err = np.full(len(kp.xy), np.nan)
+    err[ok] = np.linalg.norm(transform(pts, view.pose) - np.asarray(view.kp_xyz, np.float64)[ok], axis=1)
+    return err
+
+
+def test_triangulation_puts_the_map_where_the_poses_see_it(biased_map):
+    store, sid, truth, k = biased_map
+    ids = sorted(truth)
+    views = store.load_views(sid, ids)
+    first = _errors(views[0], truth[ids[0]][1], k)
+    # the first frame had nobody to triangulate against: all its points are depth-lifted, 4 % off
+    assert np.nanmedian(first) > 0.04 and np.mean(first < 0.01) < 0.02
+    # later frames (the demo walk moves 0.3-0.5 m between map frames, so only some keypoints are
+    # seen twice): a good share now lies on the surface, to millimetres
+    later = np.concatenate([_errors(v, truth[i][1], k) for v, i in zip(views[1:], ids[1:])])
+    fixed = later < 0.01
+    assert fixed.mean() > 0.2, f"only {fixed.mean():.0%} of later keypoints placed within 1 cm"
+    assert np.median(later[fixed]) < 0.004
+
+
+def test_keypoint_pixels_are_stored_and_cameras_stay_in_step(biased_map, demo_room, models):
+    store, sid, truth, k = biased_map
+    view = store.load_views(sid, [sorted(truth)[3]])[0]
+    rec = frame_record(RGBDFrame(truth[sorted(truth)[3]][0].rgb, truth[sorted(truth)[3]][0].depth_m * 1.04,
+                                 truth[sorted(truth)[3]][0].pose, k), models.backbone)
+    np.testing.assert_allclose(np.asarray(view.kp_uv), rec.kp_uv)
+    ids, poses, ks = store.cameras(sid)          # extended frame by frame in the cache ...
+    fresh = SceneStore(store.root).cameras(sid)  # ... equal to reading the table anew
+    np.testing.assert_array_equal(ids, fresh[0])
+    np.testing.assert_allclose(poses, fresh[1])
+    np.testing.assert_allclose(ks, fresh[2])
+
+
+def test_frames_stored_before_pixels_were_kept_still_serve(tmp_path, demo_room, models):
+    """A store written before keypoint pixels were kept: its frames load, their pixels come from
+    projecting their points back, and a new frame triangulates against them."""
+    store = SceneStore(tmp_path)
+    sid = store.create_scene("old").id
+    k = Intrinsics(*demo_room.intrinsics)
+    f0 = demo_room.frames[0]
+    rec = frame_record(RGBDFrame(f0.rgb, f0.depth_m, f0.pose, k), models.backbone)
+    uv = rec.kp_uv
+    rec.kp_uv = None
+    fid = store.add_frame(sid, rec)
+    old = store.load_views(sid, [fid])[0]
+    assert old.kp_uv is None
+    np.testing.assert_allclose(triangulate.view_pixels(old), uv, atol=1e-3)
+    f2 = demo_room.frames[2]
+    new = frame_record(RGBDFrame(f2.rgb, f2.depth_m, f2.pose, k), models.backbone)
+    xyz, n = triangulate.triangulate(new.kp_uv, new.kp_xyz, new.kp_desc, new.pose, k, [old])
+    assert n > 50 and xyz.shape == new.kp_xyz.shape
+
+
+def test_neighbours_need_a_baseline_and_a_shared_view():
+    pose = np.eye(4)
+    near, same, far, turned = np.eye(4), np.eye(4), np.eye(4), np.eye(4)
+    near[0, 3] = 0.2
+    same[0, 3] = 0.001                      # no baseline: nothing to triangulate with
+    far[0, 3] = 3.0
+    turned[:3, :3] = np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]])   # looks sideways (90°)
+    turned[0, 3] = 0.1
+    ids = np.array([5, 6, 7, 8])
+    assert triangulate.neighbours(pose, ids, np.stack([near, same, far, turned])) == [5]
