@@ -119,7 +119,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
                   poses: Path | str | None = None,
                   limit_queries: int | None = None, every: int = 1, store_dir: Path | str | None = None,
                   models: Models | None = None, threads: int = 2, keep_maps: bool | str = False,
-                  log: Callable[[str], None] | None = None) -> dict:
+                  log: Callable[[str], None] | None = None, map_points: str = "triangulated") -> dict:
     """Register ``data_dir``'s map frames, localize its queries with every method, return all numbers.
 
     ``methods``: names from :data:`pipeline.localize.METHODS`; one the installation cannot run (``dsm``
@@ -181,7 +181,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
         store = SceneStore(Path(store_dir) if store_dir is not None else Path(tmp))
         scene = store.create_scene(f"bench {data_dir.name}")
         registration = _register(store, scene.id, layout, map_names, index, image_k, depth_intrinsics, scale,
-                                 models, say, truth)
+                                 models, say, truth, map_points == "triangulated")
         per_query = []
         acc = {m: {"errors": [], "lat": [], "coord": [], "maps": {}} for m in runnable}
         true_maps = {}
@@ -211,6 +211,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
         summary[m] = summarize(acc[m]["errors"], acc[m]["lat"], acc[m]["coord"] if dense else None)
     summary = {m: summary[m] for m in methods}  # the order asked for
     config = {"data_dir": str(data_dir), "split": str(split_path), "methods": list(methods),
+              "map_points": map_points,
               "rgb_intrinsics": image_k.as_dict(),
               "depth_intrinsics": depth_intrinsics.as_dict() if depth_intrinsics else None,
               "depth_scale": scale, "poses": str(poses) if poses is not None else None, "every": every,
@@ -247,7 +248,8 @@ def read_poses(folder: Path, names: list[str]) -> dict[str, np.ndarray]:
 
 
 def _register(store: SceneStore, scene_id: str, layout, names: list[str], index: dict, image_k: Intrinsics,
-              depth_k: Intrinsics | None, scale: float, models: Models, say, poses: dict | None = None) -> dict:
+              depth_k: Intrinsics | None, scale: float, models: Models, say, poses: dict | None = None,
+              triangulated: bool = True) -> dict:
     """The service's registration path, frame by frame, timed (seconds) per stage and end to end;
     ``poses`` replaces the layout's poses by name."""
     t_frame, t_make, steps = [], [], []
@@ -256,7 +258,7 @@ def _register(store: SceneStore, scene_id: str, layout, names: list[str], index:
         t0 = time.perf_counter()
         frame = make_frame(lf.image, lf.depth, (poses or {}).get(name, lf.pose), image_k, depth_k, scale, name=name)
         t1 = time.perf_counter()
-        _, ms = register(store, models.backbone, scene_id, frame)
+        _, ms = register(store, models.backbone, scene_id, frame, triangulated)
         t_make.append(t1 - t0)
         steps.append(ms)
         t_frame.append(time.perf_counter() - t0)
@@ -357,6 +359,9 @@ def build_parser(prog: str = "python -m evaluation.bench", description: str | No
                         "kitchen-revisit-sfm)")
     p.add_argument("--limit-queries", type=int, metavar="N", help="use only the first N queries (after --every)")
     p.add_argument("--every", type=int, default=1, metavar="K", help="use every K-th query (default: all)")
+    p.add_argument("--map-points", choices=("triangulated", "depth"), default="triangulated",
+                   help="the map's keypoints triangulated across its frames (the service's registration, "
+                        "default) or all lifted from depth (the ablation)")
     p.add_argument("--store-dir", type=Path, help="register into this store instead of a temporary one")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: %(default)s)")
     p.add_argument("--artifacts", type=Path, help="models folder (default: model_export/artifacts), e.g. an "
@@ -394,7 +399,7 @@ def run_from_args(args: argparse.Namespace, methods: Sequence[str]) -> dict:
     return run_benchmark(
         args.data_dir, methods, rgb_intrinsics=rgb_k, depth_intrinsics=depth_k, depth_scale=args.depth_scale,
         split=args.split, poses=args.poses, limit_queries=args.limit_queries, every=args.every, store_dir=args.store_dir,
-        threads=args.threads, keep_maps=keep_maps, models=models,
+        threads=args.threads, keep_maps=keep_maps, models=models, map_points=args.map_points,
         log=None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
 
 

@@ -7,6 +7,14 @@ the second half within 0.5 m and 30 degrees of some map frame).
 
 Seeds >= 200000 are never used for training (``model_export.train`` draws from 1..999 and validates
 on 100001..100003), so method settings can be tuned here honestly.
+
+``--depth-baseline M`` records the depth as a Kinect v1 does when its depth is used unregistered, as
+7-Scenes' is ("treat the depth map as a second pinhole camera at the same place"): each frame's depth is
+rendered from a camera ``M`` metres to the side (the IR camera sits about 2.5 cm from the RGB one)
+and stored as if it were the RGB camera's. The depth then disagrees with the poses by a shift that
+depends on the geometry, not by a scale. The poses, the scoring truth, stay exact:
+
+    python -m evaluation.synthetic --seed 200003 --frames 160 --depth-baseline 0.025 --out /tmp/synth-kinect
 """
 from __future__ import annotations
 
@@ -14,7 +22,21 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
+
 from .protocols import revisit_split
+
+
+def displace_depth(scene, baseline_m: float) -> None:
+    """Replace each frame's depth, in place, by what a camera ``baseline_m`` along the frame's x axis
+    sees (same intrinsics, same Kinect-like noise), as an unregistered depth camera would record it."""
+    fx, fy, cx, cy = scene.intrinsics
+    shift = np.eye(4)
+    shift[0, 3] = baseline_m
+    for i, f in enumerate(scene.frames):
+        h, w = f.depth_m.shape
+        rng = np.random.default_rng(np.random.SeedSequence([scene.seed, 5, i]))
+        _, f.depth_m = scene.room.render(f.pose @ shift, scene.intrinsics, w, h, rng=rng, kinect_noise=True)
 
 
 def main(argv=None):
@@ -25,10 +47,14 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=160)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--map-every", type=int, default=1, help="register every k-th frame of the first half")
+    ap.add_argument("--depth-baseline", type=float, default=0.0, metavar="M",
+                    help="record the depth from a camera this far to the side, as if co-located (default: 0)")
     args = ap.parse_args(argv)
     if args.seed < 200000:
         ap.error("use seeds >= 200000: lower ones are training or validation rooms")
     scene = generate_scene(args.seed, n_frames=args.frames, kinect_noise=True)
+    if args.depth_baseline:
+        displace_depth(scene, args.depth_baseline)
     write_7scenes_layout(scene, args.out)
     split = revisit_split([f.pose for f in scene.frames], args.frames // 2, map_every=args.map_every)
     (args.out / "split.json").write_text(json.dumps(split, indent=1))

@@ -46,12 +46,15 @@ def place_keypoints(store: SceneStore, scene_id: str, rec: FrameRecord) -> int:
     return n
 
 
-def register(store: SceneStore, backbone: Backbone, scene_id: str, frame: RGBDFrame) -> tuple[int, dict]:
-    """Persist one frame; returns its id and the time spent per step (ms)."""
+def register(store: SceneStore, backbone: Backbone, scene_id: str, frame: RGBDFrame,
+             triangulated: bool = True) -> tuple[int, dict]:
+    """Persist one frame; returns its id and the time spent per step (ms). ``triangulated=False``
+    keeps every keypoint depth-lifted (the benchmark's ``--map-points depth`` ablation)."""
     t0 = time.perf_counter()
     rec = frame_record(frame, backbone)
     t1 = time.perf_counter()
-    place_keypoints(store, scene_id, rec)
+    if triangulated:
+        place_keypoints(store, scene_id, rec)
     t2 = time.perf_counter()
     frame_id = store.add_frame(scene_id, rec)
     return frame_id, {"features": 1e3 * (t1 - t0), "triangulate": 1e3 * (t2 - t1),
