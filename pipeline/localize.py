@@ -61,15 +61,21 @@ class MethodConfig:
     # 131) leave it to both sets together.
     keypoints_alone_from: int = 0
     guided_last_radius_px: float = 4.0
+    # ... and those keypoints get their own RANSAC first, so that the final pose does not depend on
+    # which first estimate found them: refined from the dense pose alone, `dsm` and `top1` ended
+    # 1.5 cm apart on the same 670 keypoints (kitchen queries 632-640, 716-728)
+    keypoints_ransac: bool = False
 
 
 METHODS: dict[str, MethodConfig] = {
     # dense methods refine on their cells' sub-cell matches and on keypoints matched near the map's
     # pose; chosen on TUM fr3 cabinet (tuning scene): (1 cm, 1°) 51.7 -> 58.6 % (docs/benchmarks.md);
-    # on the keypoints alone where 200 or more match (unchanged on TUM, where none has that many;
-    # ICL: median 0.33 -> 0.27 cm)
-    "dsm": MethodConfig(DenseConfig(learned=True), min_confidence=0.3, guided=True, keypoints_alone_from=200),
-    "top1": MethodConfig(DenseConfig(learned=False), guided=True, keypoints_alone_from=200),
+    # on the keypoints alone, with their own RANSAC, where 200 or more match: chosen on a generated
+    # room with an unregistered depth camera (dsm median 0.16 -> 0.11 cm); unchanged on TUM, where
+    # no query has that many; ICL median 0.33 -> 0.23 cm (docs/benchmarks.md, tuning sets)
+    "dsm": MethodConfig(DenseConfig(learned=True), min_confidence=0.3, guided=True, keypoints_alone_from=200,
+                        keypoints_ransac=True),
+    "top1": MethodConfig(DenseConfig(learned=False), guided=True, keypoints_alone_from=200, keypoints_ransac=True),
     "sparse": MethodConfig(DenseConfig(learned=False), matcher="sparse", pnp_threshold_px=8.0),
 }
 
@@ -248,9 +254,10 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
     """The map's RANSAC pose refined on the keypoints matched near where that pose puts them and, unless
     there are enough of those to stand alone (``conf.keypoints_alone_from``), on every retrieved
     frame's sub-cell correspondences of (up to ``conf.refine_cells``) inlier cells; with a loss
-    threshold scaled to the map's own residuals. Keypoints standing alone are matched once more from
-    the refined pose, in a tighter disc. Returns the pose, that median residual (px) and the
-    correspondences' counts, which the benchmark records per query."""
+    threshold scaled to the map's own residuals. Keypoints standing alone get their own RANSAC
+    instead (``conf.keypoints_ransac``) and are matched once more from its pose, in a tighter disc.
+    Returns the pose, that median residual (px) and the correspondences' counts, which the benchmark
+    records per query."""
     k = p.pyr.intrinsics
     empty = (np.zeros((0, 2)), np.zeros((0, 3)))
     guided = (sparse.matches_by_projection(p.query_keypoints(), p.views, pnp.pose_c2w, k, conf.guided_radius_px)
@@ -268,8 +275,13 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
         counts["dense"] = len(cells[0])
     noise = np.median(reprojection_errors(pnp.pose_c2w, pix[pnp.inliers], pts[pnp.inliers], k))
     threshold = float(np.clip(conf.refine_residual_scale * noise, conf.refine_min_px, conf.pnp_threshold_px))
-    pose = refine_pose(pnp.pose_c2w, np.concatenate([cells[0], guided[0]]), np.concatenate([cells[1], guided[1]]),
-                       k, threshold, conf.refine_loss)
+    own = (solve_pnp(guided[0], guided[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers)
+           if alone and conf.keypoints_ransac else None)
+    if own is not None and own.ok:
+        pose = own.pose_c2w
+    else:
+        pose = refine_pose(pnp.pose_c2w, np.concatenate([cells[0], guided[0]]),
+                           np.concatenate([cells[1], guided[1]]), k, threshold, conf.refine_loss)
     if alone:
         again = sparse.matches_by_projection(p.query_keypoints(), p.views, pose, k, conf.guided_last_radius_px)
         pose = refine_pose(pose, again[0], again[1], k, threshold, conf.refine_loss)
