@@ -46,6 +46,30 @@ def place_keypoints(store: SceneStore, scene_id: str, rec: FrameRecord) -> int:
     return n
 
 
+def retriangulate(store: SceneStore, scene_id: str, frame_ids) -> int:
+    """The given frames' keypoints triangulated again, now against the registered frames on both sides
+    of them: registration could only use the frames before each one, which leaves the first frames
+    of a walk mostly depth-lifted (kitchen map frames 0-49: 7 % triangulated against 44 % overall).
+    Run when an import has registered all its frames. Each frame's points are replaced whole
+    (``SceneStore.replace_keypoints``), so a query meanwhile, or a crash, sees old or new points,
+    both valid. Neighbours only lend their pixels and descriptors, so the order does not matter.
+    Returns how many keypoints are triangulated now."""
+    ids, poses, _ = store.cameras(scene_id)
+    total = 0
+    for fid in frame_ids:
+        view = store.load_views(scene_id, [int(fid)])[0]
+        if view.kp_xyz is None or view.kp_uv is None or not len(view.kp_xyz):
+            continue
+        near = triangulate.neighbours(view.pose, ids, poses)
+        if not near:
+            continue
+        xyz, n = triangulate.triangulate(view.kp_uv, view.kp_xyz, view.kp_desc, view.pose, view.intrinsics,
+                                         store.load_views(scene_id, near))
+        store.replace_keypoints(scene_id, int(fid), xyz)
+        total += n
+    return total
+
+
 def register(store: SceneStore, backbone: Backbone, scene_id: str, frame: RGBDFrame,
              triangulated: bool = True) -> tuple[int, dict]:
     """Persist one frame; returns its id and the time spent per step (ms). ``triangulated=False``
@@ -122,6 +146,13 @@ def import_layout(store: SceneStore, backbone: Backbone, job: JobInfo, layout: S
                 job.errors.append({"frame": name, "error": str(e)})
             job.done += 1
             store.update_job(job)
+    try:
+        retriangulate(store, job.scene_id, job.frame_ids)
+    except NotFoundError:
+        job.status = "failed"
+        job.errors.append({"frame": None, "error": "scene was deleted during the import"})
+        store.update_job(job)
+        return job
     job.status = "done" if job.frame_ids or not job.total else "failed"
     store.update_job(job)
     return job

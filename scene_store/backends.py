@@ -62,6 +62,9 @@ class Blobs(Protocol):
         """Store a frame's arrays completely or not at all (raises, leaving nothing visible)."""
 
     def discard_frame(self, scene_id: str, uid: str) -> None: ...       # best effort
+    def replace_array(self, scene_id: str, uid: str, name: str, array: np.ndarray) -> None:
+        """Replace one of a stored frame's arrays whole: a reader sees the old one or the new one."""
+
     def frame_dir(self, scene_id: str, uid: str) -> Path:
         """A local folder holding the frame's ``.npy`` files (fetched into the cache if need be)."""
 

@@ -271,6 +271,16 @@ class FolderBlobs:
     def discard_frame(self, scene_id, uid):
         shutil.rmtree(self.scene_dir(scene_id) / "frames" / uid, ignore_errors=True)
 
+    def replace_array(self, scene_id, uid, name, array):
+        fdir = self.scene_dir(scene_id) / "frames" / uid
+        tmp = fdir / f".{name}.tmp"
+        try:
+            _fsync_write(tmp, array)
+            os.replace(tmp, fdir / name)    # a memory-mapped reader keeps the old file's pages
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+
     def frame_dir(self, scene_id, uid):
         return self.scene_dir(scene_id) / "frames" / uid
 

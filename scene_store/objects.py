@@ -242,6 +242,16 @@ class S3Blobs:
         np.savez(buf, **{name.removesuffix(".npy"): a for name, a in arrays.items()})
         self.put(self._frame_key(scene_id, uid), buf.getvalue())
 
+    def replace_array(self, scene_id, uid, name, array):
+        """The frame's object rewritten with the new array (one PUT: readers get either version) and
+        this replica's cached copy dropped; other replicas serve their cached copy until it is
+        evicted (a frame's old keypoints are still valid ones, only less precise)."""
+        fdir = self.frame_dir(scene_id, uid)
+        arrays = {p.name: np.load(p) for p in fdir.glob("*.npy")}
+        arrays[name] = array
+        self.put_frame(scene_id, uid, arrays)
+        self.cache.drop(uid)
+
     def discard_frame(self, scene_id, uid):
         self.cache.drop(uid)
         self._delete_quietly([self._frame_key(scene_id, uid)])

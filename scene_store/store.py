@@ -262,6 +262,20 @@ class SceneStore:
         self._append_camera(scene_id, frame_id, rec, version)
         return frame_id
 
+    def replace_keypoints(self, scene_id: str, frame_id: int, kp_xyz: np.ndarray) -> None:
+        """New world points for a stored frame's keypoints (the same keypoints, re-triangulated):
+        replaced whole, so a concurrent reader and a crash see the old points or the new ones."""
+        with self.writer():
+            r = self.meta.frame(scene_id, int(frame_id))
+            if r is None:
+                raise NotFoundError(f"unknown frame id {frame_id} in scene {scene_id!r}")
+            view = read_view(scene_id, self.blobs.frame_dir(scene_id, r["uid"]), r)
+            kp_xyz = np.asarray(kp_xyz, np.float32)
+            if view.kp_xyz is None or kp_xyz.shape != view.kp_xyz.shape:
+                raise ValueError(f"frame {frame_id}: {kp_xyz.shape} points for "
+                                 f"{None if view.kp_xyz is None else view.kp_xyz.shape} keypoints")
+            self.blobs.replace_array(scene_id, r["uid"], "kp_xyz.npy", kp_xyz)
+
     def _append_camera(self, scene_id: str, frame_id: int, rec: FrameRecord, version: int) -> None:
         """Extend the cached camera table by the frame just added when it is one version behind, as
         the index is: registration reads the table for every frame (its triangulation neighbours)."""

@@ -510,3 +510,15 @@ def test_job_queue_claims_each_job_once_resumes_dead_leases_and_gives_up_after_t
     for m in metas:
         m.close()
     a.close()
+
+
+def test_replaced_keypoints_reach_the_object_store(cluster_env, tmp_path):
+    """The cluster backend rewrites the frame's object: another replica with a cold cache reads the
+    new points."""
+    from test_store import check_replace_keypoints
+
+    a = store_for(tmp_path, cluster_env, "a")
+    sid, fid, new = check_replace_keypoints(a, np.random.default_rng(6))
+    b = store_for(tmp_path, cluster_env, "b")
+    assert np.array_equal(np.asarray(b.load_views(sid, [fid])[0].kp_xyz), new)
+    a.close(), b.close()

@@ -105,3 +105,39 @@ def test_deleting_a_frame_twice_is_not_found(tmp_path):
         store.delete_frame(scene.id, fid)
     with pytest.raises(NotFoundError):
         store.get_frame(scene.id, 2 ** 70)
+
+
+def with_keypoints(rec, rng, n=50):
+    rec.kp_xyz = rng.standard_normal((n, 3)).astype(np.float32)
+    rec.kp_desc = rng.integers(0, 255, (n, 128)).astype(np.uint8)
+    rec.kp_uv = rng.uniform(0, 640, (n, 2)).astype(np.float32)
+    return rec
+
+
+def check_replace_keypoints(store, rng):
+    """What both backends must do: new points replace the old whole, the rest of the frame untouched;
+    the wrong shape or an unknown frame is refused and changes nothing."""
+    from pipeline.errors import NotFoundError
+
+    scene = store.create_scene("kp")
+    rec = with_keypoints(record(rng, "f"), rng)
+    fid = store.add_frame(scene.id, rec)
+    new = rng.standard_normal(rec.kp_xyz.shape).astype(np.float32)
+    store.replace_keypoints(scene.id, fid, new)
+    view = store.load_views(scene.id, [fid])[0]
+    assert np.array_equal(np.asarray(view.kp_xyz), new)
+    assert np.array_equal(np.asarray(view.kp_uv), rec.kp_uv) and np.array_equal(np.asarray(view.kp_desc), rec.kp_desc)
+    assert np.array_equal(view.feats[0], rec.feats[0].astype(np.float16))
+    with pytest.raises(ValueError, match="points for"):
+        store.replace_keypoints(scene.id, fid, new[:10])
+    with pytest.raises(NotFoundError):
+        store.replace_keypoints(scene.id, fid + 99, new)
+    assert np.array_equal(np.asarray(store.load_views(scene.id, [fid])[0].kp_xyz), new)
+    return scene.id, fid, new
+
+
+def test_replace_keypoints_is_whole_and_leaves_no_temporary_file(tmp_path):
+    store = SceneStore(tmp_path)
+    sid, fid, _ = check_replace_keypoints(store, np.random.default_rng(5))
+    leftovers = [p.name for p in (tmp_path / "scenes" / sid / "frames").rglob("*") if p.name.startswith(".")]
+    assert leftovers == [] and store.damage(sid) is None

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline import sparse, triangulate
-from pipeline.camera import Intrinsics, transform
+from pipeline.camera import Intrinsics, invert_pose, project_elementwise, transform
 from pipeline.frames import RGBDFrame
 from pipeline.models import load_models
 from pipeline.register import frame_record, register
@@ -135,3 +135,39 @@ def test_neighbours_need_a_baseline_and_a_shared_view():
     turned[0, 3] = 0.1
     ids = np.array([5, 6, 7, 8])
     assert triangulate.neighbours(pose, ids, np.stack([near, same, far, turned])) == [5]
+
+
+def _triangulated_share(view) -> float:
+    """Share of a stored frame's keypoints whose point is not the depth-lifted one: a depth-lifted point
+    projects back onto its pixel exactly, a triangulated one only to within a pixel or two."""
+    u, v, _ = project_elementwise(np.asarray(view.kp_xyz, np.float64), invert_pose(view.pose), view.intrinsics)
+    return float(np.mean(np.hypot(u - view.kp_uv[:, 0], v - view.kp_uv[:, 1]) > 1e-3))
+
+
+def test_an_import_triangulates_its_first_frames_against_the_later_ones(tmp_path, demo_room, models):
+    """Registration can only use the frames before each one; the import's last step uses both sides,
+    so the walk's first frame ends up triangulated too."""
+    from dataclasses import replace
+
+    from pipeline.register import import_layout
+    from scene_store.layouts import read_layout
+    from scenegen.scene import write_7scenes_layout
+
+    write_7scenes_layout(replace(demo_room, frames=demo_room.frames[0:16:2]), tmp_path / "seq")
+    store = SceneStore(tmp_path / "store")
+    sid = store.create_scene("imported").id
+    job = import_layout(store, models.backbone, store.create_job(sid, 0), read_layout(tmp_path / "seq"),
+                        Intrinsics(*demo_room.intrinsics), None, None, 10 ** 8)
+    assert job.status == "done" and len(job.frame_ids) == 8, job.errors
+    ids, poses, _ = store.cameras(sid)
+    # the first frame that sees the same place as some other, but as none registered before it
+    n = next(i for i in range(len(ids)) if triangulate.neighbours(poses[i], ids, poses)
+             and not triangulate.neighbours(poses[i], ids[:i], poses[:i]))
+    first = store.load_views(sid, [int(ids[n])])[0]
+    assert _triangulated_share(first) > 0.15
+    # the same frame registered on its own, before any other: all its points lifted from depth
+    alone = SceneStore(tmp_path / "alone")
+    sid2 = alone.create_scene("alone").id
+    f = demo_room.frames[2 * n]
+    fid, _ = register(alone, models.backbone, sid2, RGBDFrame(f.rgb, f.depth_m, f.pose, Intrinsics(*demo_room.intrinsics)))
+    assert _triangulated_share(alone.load_views(sid2, [fid])[0]) == 0.0
