@@ -46,17 +46,23 @@ def place_keypoints(store: SceneStore, scene_id: str, rec: FrameRecord) -> int:
     return n
 
 
-def retriangulate(store: SceneStore, scene_id: str, frame_ids) -> int:
+def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None) -> int:
     """The given frames' keypoints triangulated again, now against the registered frames on both sides
     of them: registration could only use the frames before each one, which leaves the first frames
     of a walk mostly depth-lifted (kitchen map frames 0-49: 7 % triangulated against 44 % overall).
     Run when an import has registered all its frames. Each frame's points are replaced whole
     (``SceneStore.replace_keypoints``), so a query meanwhile, or a crash, sees old or new points,
     both valid. Neighbours only lend their pixels and descriptors, so the order does not matter.
-    Returns how many keypoints are triangulated now."""
+    ``stop()`` true ends the pass between two frames (a server shutting down). Returns how many
+    keypoints are triangulated now."""
     ids, poses, _ = store.cameras(scene_id)
+    known = {int(i) for i in ids}
     total = 0
     for fid in frame_ids:
+        if stop is not None and stop():
+            break
+        if int(fid) not in known:       # deleted since it was registered
+            continue
         view = store.load_views(scene_id, [int(fid)])[0]
         if view.kp_xyz is None or view.kp_uv is None or not len(view.kp_xyz):
             continue

@@ -16,6 +16,7 @@ from .deps import Runtime
 from .jobs import make_jobs
 from .limits import BodyLimit, Gate
 from .observability import Metrics, RequestContext
+from .refiner import MapRefiner
 from .routes import health, localize, scenes, stream, viewer
 from .settings import Settings
 
@@ -35,13 +36,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             ensure_demo_scene(store, models.backbone)
         jobs = make_jobs(store, models.backbone, settings)
         app.state.metrics = Metrics(store)
+        refiner = MapRefiner(store, settings.refine_after_s, app.state.metrics.refined)
         app.state.runtime = Runtime(settings, store, models, jobs,
                                     Gate(settings.localize_concurrency, settings.localize_queue, settings.localize_wait_s), app.state.metrics,
                                     Sequences(settings.max_sequences_per_scene, settings.sequence_idle_s,
-                                              settings.sequence_max_gap_s))
+                                              settings.sequence_max_gap_s), refiner)
         log.info("serving %d scene(s) from %s", len(store.list_scenes()),
                  "PostgreSQL + S3" if store.shared else settings.data_dir)
         yield
+        refiner.shutdown()
         jobs.shutdown()
         store.close()
 

@@ -12,6 +12,7 @@ from scene_store.store import SceneStore
 from .jobs import ImportJobs
 from .limits import Gate
 from .observability import Metrics
+from .refiner import MapRefiner
 from .settings import Settings
 
 
@@ -24,6 +25,7 @@ class Runtime:
     gate: Gate
     metrics: Metrics
     sequences: Sequences
+    refiner: MapRefiner
 
 
 def runtime(request: Request) -> Runtime:

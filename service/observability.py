@@ -45,12 +45,20 @@ class Metrics:
                                 buckets=_BUCKETS, registry=self.registry)
         self.outcomes = Counter("dsmloc_localize", "localize results", ["method", "outcome"],
                                 registry=self.registry)
+        self.refinements = Counter("dsmloc_map_refined_frames", "frames uploaded one by one and then "
+                                   "triangulated against neighbours on both sides", registry=self.registry)
+        self.refine_seconds = Histogram("dsmloc_map_refine_seconds", "time per map refinement", buckets=_BUCKETS,
+                                        registry=self.registry)
         if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
             self.exposition = CollectorRegistry()            # what /metrics serves: every worker's samples
             multiprocess.MultiProcessCollector(self.exposition)
         else:
             self.exposition = self.registry
         self.exposition.register(_StoreCollector(store))
+
+    def refined(self, scene_id: str, frames: int, seconds: float) -> None:
+        self.refinements.inc(frames)
+        self.refine_seconds.observe(seconds)
 
     def observe_localize(self, method: str, localized: bool, reason: str, timings_ms: dict) -> None:
         for stage, ms in timings_ms.items():

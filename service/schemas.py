@@ -16,6 +16,9 @@ class Scene(BaseModel):
     frames: int
     created_at: float = Field(description="Unix time, seconds")
     damaged: str | None = Field(None, description="why the scene cannot serve, when its files are damaged")
+    refining: bool = Field(False, description="frames uploaded one by one are being triangulated against "
+                                              "their neighbours on both sides (seconds after the last upload); "
+                                              "queries meanwhile are answered, a little less precisely")
 
 
 class Frame(BaseModel):

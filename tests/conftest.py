@@ -148,10 +148,21 @@ class Api:
         return self.c.post(f"/v1/scenes/{sid}/frames", data=data, files=files)
 
     def icl_scene(self, name: str, icl: IclData, frames) -> str:
-        """A new scene holding the given ICL frames; returns its id."""
+        """A new scene holding the given ICL frames, refined (:meth:`settle`); returns its id."""
         sid = self.create_scene(name)
         for i in frames:
             self.add_icl(sid, icl, i)
+        return self.settle(sid)
+
+    def settle(self, sid: str, timeout_s: float = 120) -> str:
+        """Wait until the service has refined the frames uploaded to the scene (``refining`` false),
+        as a client that wants the final map's answers does; returns the id."""
+        import time
+
+        end = time.monotonic() + timeout_s
+        while self.c.get(f"/v1/scenes/{sid}").json().get("refining"):
+            assert time.monotonic() < end, f"scene {sid} still refining after {timeout_s} s"
+            time.sleep(0.1)
         return sid
 
     def add_icl(self, sid: str, icl: IclData, i: int) -> int:
@@ -392,6 +403,7 @@ def demo_api(tmp_path_factory, demo_room):
             r = a.post_frame(a.scene, png_bytes(f.rgb), cv2.imencode(".png", mm)[1].tobytes(), f.pose, k,
                              name=f"demo-{i:03d}")
             assert r.status_code == 201, r.text
+        a.settle(a.scene)
         yield a
 
 

@@ -58,7 +58,7 @@ def register(api: Api, room, frames, name="room") -> str:
         img, depth = frame_files(room, i)
         r = api.post_frame(sid, img, depth, room.frames[i].pose, k_of(room), name=f"frame-{i:06d}")
         assert r.status_code == 201, r.text
-    return sid
+    return api.settle(sid)
 
 
 def localize(api: Api, sid, room, i):

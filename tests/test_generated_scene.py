@@ -19,6 +19,7 @@ def test_restart_keeps_scenes_frames_and_answers(tmp_path, demo_room):
             mm = np.round(f.depth_m * 1000).astype(np.uint16)
             assert a.post_frame(sid, png_bytes(f.rgb), cv2.imencode(".png", mm)[1].tobytes(), f.pose, k,
                                 name=f"f{i}").status_code == 201
+        a.settle(sid)
         before = (client.get("/v1/scenes").json(), client.get(f"/v1/scenes/{sid}/frames").json())
         first = a.localize(sid, png_bytes(rgb), qk.as_dict(), method="dsm").json()
     assert first["localized"], first

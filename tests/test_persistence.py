@@ -48,6 +48,7 @@ def two_scenes(tmp_path_factory, icl):
         ids = {"A": a.create_scene("A"), "B": a.create_scene("B"), "empty": a.create_scene("empty")}
         frames = {"A": {i: a.add_icl(ids["A"], icl, i) for i in A_FRAMES},
                   "B": {i: a.add_icl(ids["B"], icl, i) for i in B_FRAMES}}
+        a.settle(ids["A"]), a.settle(ids["B"])
         snapshot = _snapshot(a, [ids["A"], ids["B"], ids["empty"]], icl)
     assert snapshot["localize"]["anywhere"]["scene_id"] == ids["B"]
     with closing(sqlite3.connect(data / "dsmloc.sqlite")) as db:

@@ -171,3 +171,34 @@ def test_an_import_triangulates_its_first_frames_against_the_later_ones(tmp_path
     f = demo_room.frames[2 * n]
     fid, _ = register(alone, models.backbone, sid2, RGBDFrame(f.rgb, f.depth_m, f.pose, Intrinsics(*demo_room.intrinsics)))
     assert _triangulated_share(alone.load_views(sid2, [fid])[0]) == 0.0
+
+
+def test_frames_uploaded_one_by_one_are_refined_once_the_scene_is_quiet(tmp_path, demo_room):
+    """Over HTTP: the service triangulates uploaded frames again, against their neighbours on both
+    sides, once no frame has come for DSMLOC_REFINE_AFTER_S; the scene says so while it does."""
+    import cv2
+
+    from conftest import Api, make_client, metric_sample, png_bytes
+
+    client, app = make_client(tmp_path, refine_after_s=1.0)
+    k = dict(zip(("fx", "fy", "cx", "cy"), demo_room.intrinsics))
+    with client:
+        api = Api(client, tmp_path, app)
+        sid = api.create_scene("uploaded")
+        ids = []
+        for i in range(0, 16, 2):
+            f = demo_room.frames[i]
+            mm = np.clip(np.round(f.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+            r = api.post_frame(sid, png_bytes(f.rgb), cv2.imencode(".png", mm)[1].tobytes(), f.pose, k)
+            assert r.status_code == 201, r.text
+            ids.append(r.json()["id"])
+        assert api.scene(sid)["refining"] is True
+        refiner = app.state.runtime.refiner
+        assert refiner.wait_idle(60)
+        assert api.scene(sid)["refining"] is False
+        store = app.state.runtime.store
+        cams, poses, _ = store.cameras(sid)
+        n = next(i for i in range(len(cams)) if triangulate.neighbours(poses[i], cams, poses)
+                 and not triangulate.neighbours(poses[i], cams[:i], poses[:i]))
+        assert _triangulated_share(store.load_views(sid, [int(cams[n])])[0]) > 0.15
+        assert metric_sample(client.get("/metrics").text, "dsmloc_map_refined_frames_total") == len(ids)

@@ -18,8 +18,8 @@ from ..schemas import Frame, FrameCreated, Job, Scene, SceneCreate
 router = APIRouter(prefix="/v1", tags=["scenes"])
 
 
-def scene_out(s: SceneInfo) -> Scene:
-    return Scene(id=s.id, name=s.name, frames=s.frames, created_at=s.created_at, damaged=s.damaged)
+def scene_out(s: SceneInfo, refining: bool = False) -> Scene:
+    return Scene(id=s.id, name=s.name, frames=s.frames, created_at=s.created_at, damaged=s.damaged, refining=refining)
 
 
 def frame_out(f: FrameInfo) -> Frame:
@@ -40,13 +40,13 @@ def create_scene(body: SceneCreate, rt: Runtime = Depends(runtime)):
 
 @router.get("/scenes", response_model=list[Scene], summary="List scenes", dependencies=[Depends(require_read)])
 def list_scenes(rt: Runtime = Depends(runtime)):
-    return [scene_out(s) for s in rt.store.list_scenes()]
+    return [scene_out(s, rt.refiner.refining(s.id)) for s in rt.store.list_scenes()]
 
 
 @router.get("/scenes/{scene_id}", response_model=Scene, summary="Inspect a scene",
             dependencies=[Depends(require_read)])
 def get_scene(scene_id: str, rt: Runtime = Depends(runtime)):
-    return scene_out(rt.store.get_scene(scene_id))
+    return scene_out(rt.store.get_scene(scene_id), rt.refiner.refining(scene_id))
 
 
 @router.delete("/scenes/{scene_id}", status_code=204, summary="Delete a scene and all its frames",
@@ -75,6 +75,7 @@ def add_frame(scene_id: str,
                        intrinsics_field(intrinsics), intrinsics_field(depth_intrinsics, "depth_intrinsics", False),
                        depth_scale, name, rt.settings.max_image_pixels)
     frame_id, timings = register(rt.store, rt.models.backbone, scene_id, frame)
+    rt.refiner.touch(scene_id, frame_id)
     return FrameCreated(id=frame_id, scene_id=scene_id, timings_ms=timings)
 
 
