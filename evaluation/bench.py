@@ -275,7 +275,8 @@ def _register(store: SceneStore, scene_id: str, layout, names: list[str], index:
             "mean_ms": {"make_frame": 1e3 * float(np.mean(t_make)),
                         "frame_record": float(np.mean([s["features"] for s in steps])),
                         "triangulate": float(np.mean([s["triangulate"] for s in steps])),
-                        "add_frame": float(np.mean([s["store"] for s in steps])), "total": 1e3 * float(np.mean(t_frame))}
+                        "add_frame": float(np.mean([s["store"] for s in steps])),
+                        "total": 1e3 * float(np.mean(t_frame))}
             if names else {}}
 
 

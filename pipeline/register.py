@@ -42,7 +42,7 @@ def place_keypoints(store: SceneStore, scene_id: str, rec: FrameRecord) -> int:
     if not near:
         return 0
     rec.kp_xyz, n = triangulate.triangulate(rec.kp_uv, rec.kp_xyz, rec.kp_desc, rec.pose, rec.intrinsics,
-                                            store.load_views(scene_id, near))
+                                            store.load_views(scene_id, near, keypoints_only=True))
     return n
 
 
@@ -63,14 +63,14 @@ def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None) -> int
             break
         if int(fid) not in known:       # deleted since it was registered
             continue
-        view = store.load_views(scene_id, [int(fid)])[0]
+        view = store.load_views(scene_id, [int(fid)], keypoints_only=True)[0]
         if view.kp_xyz is None or view.kp_uv is None or not len(view.kp_xyz):
             continue
         near = triangulate.neighbours(view.pose, ids, poses)
         if not near:
             continue
         xyz, n = triangulate.triangulate(view.kp_uv, view.kp_xyz, view.kp_desc, view.pose, view.intrinsics,
-                                         store.load_views(scene_id, near))
+                                         store.load_views(scene_id, near, keypoints_only=True))
         store.replace_keypoints(scene_id, int(fid), xyz)
         total += n
     return total

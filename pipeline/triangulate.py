@@ -69,7 +69,7 @@ def _solve(rays: np.ndarray, w2c: np.ndarray, use: np.ndarray) -> np.ndarray:
     a = np.concatenate([rays[..., :1] * w2c[None, :, 2] - w2c[None, :, 0],
                         rays[..., 1:] * w2c[None, :, 2] - w2c[None, :, 1]], axis=1)    # (n, 2V, 4)
     a *= np.concatenate([use, use], axis=1)[..., None]
-    h = np.linalg.svd(a)[2][:, -1]
+    h = np.linalg.eigh(np.swapaxes(a, 1, 2) @ a)[1][:, :, 0]   # least squares: A^T A's smallest vector
     with np.errstate(divide="ignore", invalid="ignore"):
         x = h[:, :3] / h[:, 3:]
     return np.where(np.abs(h[:, 3:]) > 1e-12, x, np.nan)

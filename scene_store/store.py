@@ -120,14 +120,12 @@ def frame_arrays(rec: FrameRecord) -> tuple[list, dict[str, np.ndarray]]:
     return shapes, arrays
 
 
-def read_view(scene_id: str, fdir: Path, row) -> SceneView:
-    """One stored frame as a SceneView, its arrays memory-mapped from ``fdir`` (float16 features stay
-    float16). Raises DamagedSceneError when a file is missing, short or of the wrong shape."""
-    fid = row["id"]
+def _levels(scene_id: str, fdir: Path, row) -> tuple[list, list]:
+    """A stored frame's feature and coordinate levels, memory-mapped."""
+    f_levels, x_levels, o = [], [], 0
     try:
         feats = np.load(fdir / "feats.npy", mmap_mode="r")
         xyz = np.load(fdir / "xyz.npy", mmap_mode="r")
-        f_levels, x_levels, o = [], [], 0
         for h, w, c in json.loads(row["shapes"]):
             f_levels.append(feats[o:o + h * w].reshape(h, w, c))
             x_levels.append(np.asarray(xyz[o:o + h * w]).reshape(h, w, 3))
@@ -135,7 +133,17 @@ def read_view(scene_id: str, fdir: Path, row) -> SceneView:
         if o != len(feats) or o != len(xyz):
             raise ValueError("array sizes do not match the frame's shapes")
     except (OSError, ValueError, EOFError) as e:  # np.load raises EOFError on an empty file
-        raise DamagedSceneError(f"scene {scene_id}: frame {fid} is unreadable ({e})") from e
+        raise DamagedSceneError(f"scene {scene_id}: frame {row['id']} is unreadable ({e})") from e
+    return f_levels, x_levels
+
+
+def read_view(scene_id: str, fdir: Path, row, keypoints_only: bool = False) -> SceneView:
+    """One stored frame as a SceneView, its arrays memory-mapped from ``fdir`` (float16 features stay
+    float16); with ``keypoints_only`` no feature or coordinate levels (triangulation reads a dozen
+    frames per registered one and needs their keypoints alone). Raises DamagedSceneError when a file
+    is missing, short or of the wrong shape."""
+    fid = row["id"]
+    f_levels, x_levels = ([], []) if keypoints_only else _levels(scene_id, fdir, row)
     kp_xyz = kp_desc = kp_uv = None
     if (fdir / "kp_xyz.npy").exists():
         try:
@@ -269,7 +277,7 @@ class SceneStore:
             r = self.meta.frame(scene_id, int(frame_id))
             if r is None:
                 raise NotFoundError(f"unknown frame id {frame_id} in scene {scene_id!r}")
-            view = read_view(scene_id, self.blobs.frame_dir(scene_id, r["uid"]), r)
+            view = read_view(scene_id, self.blobs.frame_dir(scene_id, r["uid"]), r, keypoints_only=True)
             kp_xyz = np.asarray(kp_xyz, np.float32)
             if view.kp_xyz is None or kp_xyz.shape != view.kp_xyz.shape:
                 raise ValueError(f"frame {frame_id}: {kp_xyz.shape} points for "
@@ -332,16 +340,16 @@ class SceneStore:
             raise NotFoundError(f"unknown frame id {frame_id} in scene {scene_id!r}")
         return self._frame_info(r)
 
-    def load_views(self, scene_id: str, frame_ids: list[int]) -> list[SceneView]:
+    def load_views(self, scene_id: str, frame_ids: list[int], keypoints_only: bool = False) -> list[SceneView]:
         """The retrieved frames' arrays, memory-mapped from local files (the cluster backend fetches
-        those not in its cache first)."""
+        those not in its cache first); ``keypoints_only``: see :func:`read_view`."""
         rows = {r["id"]: r for r in self.meta.frames(scene_id, [int(f) for f in frame_ids])}
         views = []
         for fid in frame_ids:
             r = rows.get(fid)
             if r is None:
                 raise DamagedSceneError(f"scene {scene_id}: index names frame {fid} that is not stored")
-            views.append(read_view(scene_id, self.blobs.frame_dir(scene_id, r["uid"]), r))
+            views.append(read_view(scene_id, self.blobs.frame_dir(scene_id, r["uid"]), r, keypoints_only))
         return views
 
     # -- retrieval --------------------------------------------------------------------------

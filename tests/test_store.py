@@ -128,6 +128,8 @@ def check_replace_keypoints(store, rng):
     assert np.array_equal(np.asarray(view.kp_xyz), new)
     assert np.array_equal(np.asarray(view.kp_uv), rec.kp_uv) and np.array_equal(np.asarray(view.kp_desc), rec.kp_desc)
     assert np.array_equal(view.feats[0], rec.feats[0].astype(np.float16))
+    light = store.load_views(scene.id, [fid], keypoints_only=True)[0]     # what triangulation reads
+    assert light.feats == [] and light.xyz == [] and np.array_equal(np.asarray(light.kp_xyz), new)
     with pytest.raises(ValueError, match="points for"):
         store.replace_keypoints(scene.id, fid, new[:10])
     with pytest.raises(NotFoundError):

@@ -169,7 +169,8 @@ def test_an_import_triangulates_its_first_frames_against_the_later_ones(tmp_path
     alone = SceneStore(tmp_path / "alone")
     sid2 = alone.create_scene("alone").id
     f = demo_room.frames[2 * n]
-    fid, _ = register(alone, models.backbone, sid2, RGBDFrame(f.rgb, f.depth_m, f.pose, Intrinsics(*demo_room.intrinsics)))
+    k = Intrinsics(*demo_room.intrinsics)
+    fid, _ = register(alone, models.backbone, sid2, RGBDFrame(f.rgb, f.depth_m, f.pose, k))
     assert _triangulated_share(alone.load_views(sid2, [fid])[0]) == 0.0
 
 
