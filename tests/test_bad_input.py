@@ -43,6 +43,7 @@ def bad(tmp_path_factory, icl):
         a.empty = a.create_scene("empty")
         for i in (0, 12):
             a.add_icl(a.target, icl, i)
+        a.settle(a.target)                # the map refined: the scene list reads the same from now on
         depth16 = cv2.imdecode(np.frombuffer(icl.depth(0), np.uint8), cv2.IMREAD_UNCHANGED)
         a.good = {"image": icl.image(0), "depth": icl.depth(0), "pose": icl.pose(0).tolist(), "intrinsics": icl.K}
         a.depth16 = depth16
