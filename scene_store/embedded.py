@@ -330,8 +330,8 @@ class FolderBlobs:
                 fcntl.flock(f, fcntl.LOCK_UN)
 
     def sweep(self, meta: SqliteMetadata) -> None:
-        """Remove what a crash may have left: temp folders, frame folders without a row, and the
-        folders of deleted scenes; jobs that were running are marked interrupted. Only when no
+        """Remove what a crash may have left: temp folders, frame folders without a row, half-written
+        array replacements inside frame folders, and the folders of deleted scenes; jobs that were running are marked interrupted. Only when no
         process is writing: with several workers on one data dir, a busy sibling means nothing
         crashed, and its temp files are work in progress."""
         with self.exclusive(blocking=False) as alone:
@@ -348,5 +348,8 @@ class FolderBlobs:
                 for f in fdir.iterdir() if fdir.exists() else []:
                     if (sdir.name, f.name) not in uids:
                         shutil.rmtree(f, ignore_errors=True)
+                    elif f.is_dir():
+                        for tmp in f.glob(".*.tmp"):   # an array replacement a crash interrupted
+                            tmp.unlink(missing_ok=True)
                 for tmp in sdir.glob(".*.tmp"):
                     tmp.unlink(missing_ok=True)

@@ -140,6 +140,12 @@ def check_replace_keypoints(store, rng):
 
 def test_replace_keypoints_is_whole_and_leaves_no_temporary_file(tmp_path):
     store = SceneStore(tmp_path)
-    sid, fid, _ = check_replace_keypoints(store, np.random.default_rng(5))
-    leftovers = [p.name for p in (tmp_path / "scenes" / sid / "frames").rglob("*") if p.name.startswith(".")]
-    assert leftovers == [] and store.damage(sid) is None
+    sid, fid, new = check_replace_keypoints(store, np.random.default_rng(5))
+    frames = tmp_path / "scenes" / sid / "frames"
+    assert [p.name for p in frames.rglob("*") if p.name.startswith(".")] == [] and store.damage(sid) is None
+    # a process killed between writing the replacement and renaming it: the next start sweeps it away
+    (half,) = [p for p in frames.iterdir() if p.is_dir()]
+    (half / ".kp_xyz.npy.tmp").write_bytes(b"\x93NUMPY half")
+    reopened = SceneStore(tmp_path)
+    assert not (half / ".kp_xyz.npy.tmp").exists()
+    assert np.array_equal(np.asarray(reopened.load_views(sid, [fid])[0].kp_xyz), new)
