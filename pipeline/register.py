@@ -4,6 +4,8 @@ from __future__ import annotations
 import time
 from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
+
 from scene_store.layouts import SceneLayout
 from scene_store.store import FrameRecord, JobInfo, SceneStore
 
@@ -38,12 +40,19 @@ def place_keypoints(store: SceneStore, scene_id: str, rec: FrameRecord) -> int:
     if rec.kp_xyz is None or not len(rec.kp_xyz):
         return 0
     ids, poses, _ = store.cameras(scene_id)
-    near = triangulate.neighbours(rec.pose, ids, poses)
-    if not near:
-        return 0
-    rec.kp_xyz, n = triangulate.triangulate(rec.kp_uv, rec.kp_xyz, rec.kp_desc, rec.pose, rec.intrinsics,
-                                            store.load_views(scene_id, near, keypoints_only=True))
+    rec.kp_xyz, n = _against_neighbours(rec, ids, poses, lambda near: store.load_views(scene_id, near,
+                                                                                       keypoints_only=True))
     return n
+
+
+def _against_neighbours(frame, ids, poses, load) -> tuple[np.ndarray, int]:
+    """``frame``'s keypoints (a FrameRecord or a stored view) triangulated against its neighbours
+    among the cameras ``ids``/``poses``, whose keypoints ``load(ids)`` reads."""
+    near = triangulate.neighbours(frame.pose, ids, poses)
+    if not near:
+        return np.asarray(frame.kp_xyz, np.float32), 0
+    return triangulate.triangulate(frame.kp_uv, frame.kp_xyz, frame.kp_desc, frame.pose, frame.intrinsics,
+                                   load(near))
 
 
 def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None) -> int:
@@ -57,21 +66,29 @@ def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None) -> int
     keypoints are triangulated now."""
     ids, poses, _ = store.cameras(scene_id)
     known = {int(i) for i in ids}
+    views: dict[int, object] = {}       # the frames read lately (neighbours lend only pixels and
+                                        # descriptors, which a pass does not change), oldest first
+
+    def load(fids):
+        missing = [f for f in fids if f not in views]
+        views.update((v.frame_id, v) for v in store.load_views(scene_id, missing, keypoints_only=True))
+        wanted = [views[f] for f in fids]
+        while len(views) > 256:         # a bound on open memory maps, whatever the scene's size
+            del views[next(iter(views))]
+        return wanted
+
     total = 0
     for fid in frame_ids:
         if stop is not None and stop():
             break
         if int(fid) not in known:       # deleted since it was registered
             continue
-        view = store.load_views(scene_id, [int(fid)], keypoints_only=True)[0]
+        view = load([int(fid)])[0]
         if view.kp_xyz is None or view.kp_uv is None or not len(view.kp_xyz):
             continue
-        near = triangulate.neighbours(view.pose, ids, poses)
-        if not near:
-            continue
-        xyz, n = triangulate.triangulate(view.kp_uv, view.kp_xyz, view.kp_desc, view.pose, view.intrinsics,
-                                         store.load_views(scene_id, near, keypoints_only=True))
-        store.replace_keypoints(scene_id, int(fid), xyz)
+        xyz, n = _against_neighbours(view, ids, poses, load)
+        if n:
+            store.replace_keypoints(scene_id, int(fid), xyz)
         total += n
     return total
 

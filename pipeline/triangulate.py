@@ -75,15 +75,13 @@ def _solve(rays: np.ndarray, w2c: np.ndarray, use: np.ndarray) -> np.ndarray:
     return np.where(np.abs(h[:, 3:]) > 1e-12, x, np.nan)
 
 
-def _errors(x: np.ndarray, w2c: np.ndarray, ks: list[Intrinsics], uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel errors (n, V) of points x (n, 3) in each view, and whether each is in front."""
+def _errors(x: np.ndarray, w2c: np.ndarray, fx, fy, cx, cy, uv: np.ndarray) -> np.ndarray:
+    """Pixel errors (n, V) of points x (n, 3) in each view (per-view intrinsics arrays); inf behind it."""
     c = np.einsum("vij,nj->nvi", w2c[:, :, :3], x) + w2c[None, :, :, 3]
     front = c[..., 2] > 1e-6
     z = np.where(front, c[..., 2], 1.0)
-    fx = np.array([k.fx for k in ks]); fy = np.array([k.fy for k in ks])
-    cx = np.array([k.cx for k in ks]); cy = np.array([k.cy for k in ks])
     err = np.hypot(fx * c[..., 0] / z + cx - uv[..., 0], fy * c[..., 1] / z + cy - uv[..., 1])
-    return np.where(front, err, np.inf), front
+    return np.where(front, err, np.inf)
 
 
 def triangulate(uv: np.ndarray, xyz: np.ndarray, desc: np.ndarray, pose_c2w: np.ndarray, k: Intrinsics,
@@ -115,14 +113,13 @@ def triangulate(uv: np.ndarray, xyz: np.ndarray, desc: np.ndarray, pose_c2w: np.
     idx = np.flatnonzero(seen)
     o = obs[idx]
     use = np.isfinite(o[..., 0])
-    fx = np.array([q.fx for q in ks]); fy = np.array([q.fy for q in ks])
-    cx = np.array([q.cx for q in ks]); cy = np.array([q.cy for q in ks])
-    rays = np.stack([(np.nan_to_num(o[..., 0]) - cx) / fx, (np.nan_to_num(o[..., 1]) - cy) / fy], axis=-1)
+    fx, fy, cx, cy = np.array([[q.fx, q.fy, q.cx, q.cy] for q in ks]).T
+    o = np.nan_to_num(o)
+    rays = np.stack([(o[..., 0] - cx) / fx, (o[..., 1] - cy) / fy], axis=-1)
     x = _solve(rays, w2c, use)
-    err, _ = _errors(np.nan_to_num(x), w2c, ks, np.nan_to_num(o))
-    use &= err <= DROP_PX
+    use &= _errors(np.nan_to_num(x), w2c, fx, fy, cx, cy, o) <= DROP_PX
     x = _solve(rays, w2c, use)
-    err, _ = _errors(np.nan_to_num(x), w2c, ks, np.nan_to_num(o))
+    err = _errors(np.nan_to_num(x), w2c, fx, fy, cx, cy, o)
     ok = np.isfinite(x).all(axis=1) & use[:, 0] & (use.sum(axis=1) >= 2)
     ok &= np.where(use, err, 0.0).max(axis=1) <= MAX_PX
     centres = np.stack([p[:3, 3] for p in poses]) - centre                      # (V, 3), shifted world
