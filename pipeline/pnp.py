@@ -14,6 +14,13 @@ import numpy as np
 from .camera import Intrinsics, invert_pose, project_elementwise
 from .features import INPUT_HW
 
+# poselib's own floor is 1000 hypotheses whatever the inlier ratio, and every query's three RANSACs
+# ran exactly that (a median 1001 iterations each, 67 ms of a 231 ms kitchen dsm query). Above it,
+# RANSAC stops once the inliers found make a better model unlikely (success probability 0.9999):
+# about 20 hypotheses at the dense map's 70 % inliers. With 100: the same accuracy to the query on
+# kitchen-revisit-sfm (docs/benchmarks.md, "Speed"), PnP 46 -> 17 ms, refinement 34 -> 22 ms.
+MIN_ITERATIONS = 100
+
 
 @dataclass
 class PnPResult:
@@ -43,7 +50,8 @@ def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px:
 
         pose, info = poselib.estimate_absolute_pose(
             pts2d, pts3d, _camera(k),
-            {"max_reproj_error": threshold_px, "max_iterations": max_iterations, "seed": seed}, {})
+            {"max_reproj_error": threshold_px, "max_iterations": max_iterations,
+             "min_iterations": MIN_ITERATIONS, "seed": seed}, {})
         inliers = np.asarray(info["inliers"], bool)
         w2c = np.eye(4)
         w2c[:3, :4] = pose.Rt
