@@ -24,10 +24,12 @@ Crash safety, by construction rather than by recovery code, the same for both:
 from __future__ import annotations
 
 import json
+import os
 import re
 import threading
 import time
 import uuid
+from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -105,6 +107,12 @@ def check_id(value: str, what: str = "scene id") -> str:
 MAX_FRAMES_PER_SCENE = 10_000
 """Default frame limit per scene (DSMLOC_MAX_FRAMES_PER_SCENE)."""
 
+_VIEW_FILES = ("feats.npy", "xyz.npy", "kp_xyz.npy", "kp_desc.npy", "kp_uv.npy")
+VIEW_CACHE = 64
+"""Opened frames kept per process (:meth:`SceneStore.load_views`): opening one costs five
+memory-mapped ``np.load``s, 1.3 ms, and a query opens 5-10; each kept one holds two or three open
+memory maps (file descriptors), not memory of its own."""
+
 
 
 def frame_arrays(rec: FrameRecord) -> tuple[list, dict[str, np.ndarray]]:
@@ -178,6 +186,7 @@ class SceneStore:
         self.shared = self.blobs.shared   # state shared with other hosts (the cluster backend)
         self._indexes: dict[str, tuple[int, object]] = {}
         self._cameras: dict[str, tuple[int, tuple]] = {}
+        self._views: OrderedDict = OrderedDict()     # (uid, keypoints_only) -> (stamp, SceneView)
         self._lock = threading.Lock()
         self.sweep()
 
@@ -220,6 +229,7 @@ class SceneStore:
         self.meta.delete_scene(scene_id)
         self._indexes.pop(scene_id, None)
         self._cameras.pop(scene_id, None)
+        self._forget_views(scene_id)
         self.blobs.delete_scene(scene_id)
 
     def damage(self, scene_id: str) -> str | None:
@@ -283,6 +293,7 @@ class SceneStore:
                 raise ValueError(f"frame {frame_id}: {kp_xyz.shape} points for "
                                  f"{None if view.kp_xyz is None else view.kp_xyz.shape} keypoints")
             self.blobs.replace_array(scene_id, r["uid"], "kp_xyz.npy", kp_xyz)
+            self._forget_views(scene_id, r["uid"])
 
     def _append_camera(self, scene_id: str, frame_id: int, rec: FrameRecord, version: int) -> None:
         """Extend the cached camera table by the frame just added when it is one version behind, as
@@ -320,6 +331,7 @@ class SceneStore:
         if uid is None:   # deleted by a concurrent request
             raise NotFoundError(f"unknown frame id {frame_id} in scene {scene_id!r}")
         self.blobs.discard_frame(scene_id, uid)
+        self._forget_views(scene_id, uid)
         if self.blobs.index_on_append:
             self._refresh_index(scene_id)
 
@@ -349,8 +361,40 @@ class SceneStore:
             r = rows.get(fid)
             if r is None:
                 raise DamagedSceneError(f"scene {scene_id}: index names frame {fid} that is not stored")
-            views.append(read_view(scene_id, self.blobs.frame_dir(scene_id, r["uid"]), r, keypoints_only))
+            views.append(self._view(scene_id, r, keypoints_only))
         return views
+
+    def _view(self, scene_id: str, row, keypoints_only: bool) -> SceneView:
+        """A frame as :func:`read_view` opens it, kept while its files stay the same. A frame's uid
+        names immutable arrays but for its keypoints' points (:meth:`replace_keypoints`, here or in
+        another process), whose file is replaced whole; a file changed in any other way (damage) is
+        opened again too, so that the checks of :func:`read_view` see it."""
+        fdir = self.blobs.frame_dir(scene_id, row["uid"])
+        try:
+            stamp = tuple((st.st_ino, st.st_size, st.st_mtime_ns)
+                          for st in (os.stat(fdir / name) for name in _VIEW_FILES))
+        except FileNotFoundError:
+            stamp = None                    # a frame without keypoints, or gone: opened every time
+        key = (scene_id, row["uid"], keypoints_only)
+        with self._lock:
+            hit = self._views.get(key)
+            if stamp is not None and hit is not None and hit[0] == stamp:
+                self._views.move_to_end(key)
+                return hit[1]
+        view = read_view(scene_id, fdir, row, keypoints_only)
+        if stamp is not None:
+            with self._lock:
+                self._views[key] = (stamp, view)
+                while len(self._views) > VIEW_CACHE:
+                    self._views.popitem(last=False)
+        return view
+
+    def _forget_views(self, scene_id: str, uid: str | None = None) -> None:
+        """Close the kept views of one frame (or of the whole scene): their memory maps would hold
+        deleted files' disk space, and this process should see its own replacements at once."""
+        with self._lock:
+            for key in [k for k in self._views if k[0] == scene_id and uid in (None, k[1])]:
+                del self._views[key]
 
     # -- retrieval --------------------------------------------------------------------------
     def _descriptors(self, scene_id: str):

@@ -149,3 +149,28 @@ def test_replace_keypoints_is_whole_and_leaves_no_temporary_file(tmp_path):
     reopened = SceneStore(tmp_path)
     assert not (half / ".kp_xyz.npy.tmp").exists()
     assert np.array_equal(np.asarray(reopened.load_views(sid, [fid])[0].kp_xyz), new)
+
+
+def test_opened_frames_are_kept_only_while_their_files_stay_the_same(tmp_path):
+    """Queries reuse opened frames (SceneStore.load_views); what another process (a second worker,
+    the background refiner) changes on disk must show at the next load all the same."""
+    from pipeline.errors import DamagedSceneError
+
+    rng = np.random.default_rng(6)
+    store, other = SceneStore(tmp_path), SceneStore(tmp_path)
+    scene = store.create_scene("kept")
+    rec = with_keypoints(record(rng, "f"), rng)
+    fid = store.add_frame(scene.id, rec)
+    first = store.load_views(scene.id, [fid])[0]
+    assert store.load_views(scene.id, [fid])[0] is first                    # kept
+    for writer in (store, other):                                          # this process, then another one
+        new = rng.standard_normal(rec.kp_xyz.shape).astype(np.float32)
+        writer.replace_keypoints(scene.id, fid, new)
+        assert np.array_equal(np.asarray(store.load_views(scene.id, [fid])[0].kp_xyz), new)
+    feats = next((tmp_path / "scenes" / scene.id / "frames").iterdir()) / "feats.npy"
+    feats.write_bytes(feats.read_bytes()[:-64])                            # damaged in place, not replaced
+    with pytest.raises(DamagedSceneError):
+        store.load_views(scene.id, [fid])
+    other.delete_frame(scene.id, fid)
+    with pytest.raises(DamagedSceneError, match="not stored"):
+        store.load_views(scene.id, [fid])
