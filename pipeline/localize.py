@@ -34,6 +34,11 @@ class MethodConfig:
     min_confidence: float = 0.0     # cells below this confidence are left out of PnP
     keep_best: float = 1.0          # then only this share of the cells, the most confident first
     min_inliers: int = 20
+    # ... and for the dense map's PnP, over its 4800 cells: an image of nothing (grey, black, sensor
+    # noise, blocks) still has a best candidate in every cell, and RANSAC found 12-44 cells that agree
+    # by chance (a uniform grey image came back with a pose 6 m away); real queries of the tuning
+    # scenes have 783 or more inliers (TUM cabinet), 3200 or more (ICL)
+    min_cell_inliers: int = 100
     matcher: str = "dense"          # "dense" (coarse-to-fine correlation) or "sparse" (SIFT, mutual NN)
     covisible: bool = True          # retrieve again: the frames that see a first estimate's points
     prior_levels: int = 1           # levels (coarse first) of that first estimate: 1/32 was as good
@@ -234,7 +239,8 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
             use &= dense.confidence >= cut
         pix, pts = cell_centres(h, w)[use], dense.coords_world[use]
     t3 = time.perf_counter()
-    pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver, min_inliers=conf.min_inliers)
+    pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver,
+                    min_inliers=conf.min_inliers if dense is None else max(conf.min_inliers, conf.min_cell_inliers))
     timings["pnp"] = 1e3 * (time.perf_counter() - t3)
     extra = dict(p.extra)
     if dense is not None and conf.refine and pnp.ok:

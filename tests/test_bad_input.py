@@ -380,3 +380,24 @@ def test_outside_bad_input_tool(server_factory, tmp_path, shared_tools):
                        capture_output=True, text=True, timeout=180)
     assert p.returncode == 0, p.stdout + p.stderr + server.log.read_text()[-3000:]
     assert "13/13 bad inputs rejected cleanly" in p.stdout, p.stdout
+
+
+@pytest.mark.parametrize("method", ["dsm", "top1", "sparse"])
+def test_an_image_of_nothing_gets_no_pose(demo_api, demo_room, method):
+    """A lens cap, a blank wall, sensor noise: correlation always has a best candidate, so the dense
+    map of such an image is all outliers, and a RANSAC over 4800 cells still finds a few dozen that
+    agree by chance. Those must not come back as a pose; a real view of the room still does."""
+    rng = np.random.default_rng(11)
+    k = dict(zip(("fx", "fy", "cx", "cy"), demo_room.intrinsics))
+    h, w = demo_room.frames[1].rgb.shape[:2]
+    nothing = {"grey": np.full((h, w, 3), 128, np.uint8),
+               "noise": rng.integers(0, 256, (h, w, 3)).astype(np.uint8),
+               "blocks": np.kron(rng.integers(0, 256, (h // 32 + 1, w // 32 + 1, 3)),
+                                 np.ones((32, 32, 1)))[:h, :w].astype(np.uint8)}
+    for name, image in nothing.items():
+        r = demo_api.localize(demo_api.scene, png(image), k, method=method)
+        assert r.status_code == 200, (name, r.text)
+        body = r.json()
+        assert body["localized"] is False and body["reason"], (name, body)
+    real = demo_api.localize(demo_api.scene, png(demo_room.frames[1].rgb[..., ::-1]), k, method=method)
+    assert real.status_code == 200 and real.json()["localized"] is True, real.text
