@@ -30,6 +30,11 @@ CREATE TABLE IF NOT EXISTS frames (
     pose TEXT NOT NULL, intrinsics TEXT NOT NULL, shapes TEXT NOT NULL,
     width INTEGER NOT NULL, height INTEGER NOT NULL, descriptor BLOB NOT NULL);
 CREATE INDEX IF NOT EXISTS frames_scene ON frames(scene_id);
+CREATE TABLE IF NOT EXISTS refinements (
+    frame_id INTEGER PRIMARY KEY REFERENCES frames(id) ON DELETE CASCADE,
+    scene_id TEXT NOT NULL REFERENCES scenes(id) ON DELETE CASCADE,
+    queued_at REAL NOT NULL, owner TEXT, lease_until REAL);
+CREATE INDEX IF NOT EXISTS refinements_scene ON refinements(scene_id);
 CREATE TABLE IF NOT EXISTS jobs (
     id TEXT PRIMARY KEY, scene_id TEXT NOT NULL, status TEXT NOT NULL, done INTEGER NOT NULL,
     total INTEGER NOT NULL, frame_ids TEXT NOT NULL, errors TEXT NOT NULL,
@@ -166,6 +171,50 @@ class SqliteMetadata:
         return version["version"], rows
 
     # -- jobs -------------------------------------------------------------------------------
+    # -- map refinement queue (service.refiner) ------------------------------------------------
+    def queue_refinement(self, scene_id, frame_id, now):
+        with self._tx() as db:
+            db.execute("INSERT OR IGNORE INTO refinements (frame_id, scene_id, queued_at) VALUES (?, ?, ?)",
+                       (int(frame_id), scene_id, now))
+
+    def claim_refinement(self, owner, quiet_before, now, lease_s):
+        with self._tx() as db:   # IMMEDIATE: one claimer at a time on this host
+            r = db.execute("SELECT scene_id, MAX(queued_at) AS last FROM refinements GROUP BY scene_id "
+                           "HAVING MAX(queued_at) <= ? AND SUM(owner IS NULL OR lease_until < ?) > 0 "
+                           "ORDER BY last LIMIT 1", (quiet_before, now)).fetchone()
+            if r is None:
+                return None
+            free = "scene_id = ? AND (owner IS NULL OR lease_until < ?)"
+            ids = [row["frame_id"] for row in db.execute(f"SELECT frame_id FROM refinements WHERE {free} "
+                                                         "ORDER BY frame_id", (r["scene_id"], now))]
+            db.execute(f"UPDATE refinements SET owner = ?, lease_until = ? WHERE {free}",
+                       (owner, now + lease_s, r["scene_id"], now))
+        return r["scene_id"], ids
+
+    def _owned_rows(self, sql, owner, frame_ids, *before):
+        """``sql`` on this owner's rows of ``frame_ids`` (in chunks: SQLite binds 999 values at most in
+        older builds); how many rows it touched."""
+        ids, n = [int(f) for f in frame_ids], 0
+        with self._tx() as db:
+            for lo in range(0, len(ids), 500):
+                chunk = ids[lo:lo + 500]
+                n += db.execute(f"{sql} WHERE owner = ? AND frame_id IN ({', '.join('?' * len(chunk))})",
+                                (*before, owner, *chunk)).rowcount
+        return n
+
+    def renew_refinement(self, owner, frame_ids, until):
+        return self._owned_rows("UPDATE refinements SET lease_until = ?", owner, frame_ids, until)
+
+    def finish_refinement(self, owner, frame_ids):
+        self._owned_rows("DELETE FROM refinements", owner, frame_ids)
+
+    def release_refinement(self, owner, frame_ids):
+        self._owned_rows("UPDATE refinements SET owner = NULL, lease_until = NULL", owner, frame_ids)
+
+    def refining_scenes(self):
+        with self._db() as db:
+            return {r["scene_id"] for r in db.execute("SELECT DISTINCT scene_id FROM refinements")}
+
     def insert_job(self, job):
         with self._tx() as db:
             db.execute("INSERT INTO jobs VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",

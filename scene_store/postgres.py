@@ -248,6 +248,51 @@ class PostgresMetadata:
         with self._tx() as cur:
             cur.execute("UPDATE jobs SET owner=NULL, lease_until=NULL WHERE id=%s AND owner=%s", (job_id, owner))
 
+    # -- map refinement queue (service.refiner) ------------------------------------------------
+    def queue_refinement(self, scene_id, frame_id, now):
+        with self._tx() as cur:
+            cur.execute("INSERT INTO refinements (frame_id, scene_id, queued_at) VALUES (%s, %s, %s) "
+                        "ON CONFLICT DO NOTHING", (int(frame_id), scene_id, now))
+
+    def claim_refinement(self, owner, quiet_before, now, lease_s):
+        free = "(owner IS NULL OR lease_until < %s)"
+        with self._tx() as cur:
+            # rows, not tables, are what replicas race for: the chosen scene's free rows are locked
+            # and those another replica locked first are skipped (it claims them)
+            r = cur.execute("SELECT scene_id, MAX(queued_at) AS last FROM refinements GROUP BY scene_id "
+                            f"HAVING MAX(queued_at) <= %s AND bool_or{free} ORDER BY last LIMIT 1",
+                            (quiet_before, now)).fetchone()
+            if r is None:
+                return None
+            ids = [row["frame_id"] for row in cur.execute(
+                f"SELECT frame_id FROM refinements WHERE scene_id = %s AND {free} ORDER BY frame_id "
+                "FOR UPDATE SKIP LOCKED", (r["scene_id"], now))]
+            if not ids:
+                return None
+            cur.execute("UPDATE refinements SET owner = %s, lease_until = %s WHERE frame_id = ANY(%s)",
+                        (owner, now + lease_s, ids))
+        return r["scene_id"], ids
+
+    def renew_refinement(self, owner, frame_ids, until):
+        with self._tx() as cur:
+            cur.execute("UPDATE refinements SET lease_until = %s WHERE owner = %s AND frame_id = ANY(%s)",
+                        (until, owner, [int(f) for f in frame_ids]))
+            return cur.rowcount
+
+    def finish_refinement(self, owner, frame_ids):
+        with self._tx() as cur:
+            cur.execute("DELETE FROM refinements WHERE owner = %s AND frame_id = ANY(%s)",
+                        (owner, [int(f) for f in frame_ids]))
+
+    def release_refinement(self, owner, frame_ids):
+        with self._tx() as cur:
+            cur.execute("UPDATE refinements SET owner = NULL, lease_until = NULL WHERE owner = %s "
+                        "AND frame_id = ANY(%s)", (owner, [int(f) for f in frame_ids]))
+
+    def refining_scenes(self):
+        with self._tx() as cur:
+            return {r["scene_id"] for r in cur.execute("SELECT DISTINCT scene_id FROM refinements")}
+
     def uploads_in_use(self) -> set[str]:
         with self._tx() as cur:
             return {r["upload"] for r in cur.execute(

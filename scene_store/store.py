@@ -467,6 +467,33 @@ class SceneStore:
             self._cameras[scene_id] = (version, (ids, poses, k))
         return ids, poses, k
 
+    # -- map refinement queue ---------------------------------------------------------------
+    # Frames uploaded one by one wait in the metadata for the map's two-sided triangulation
+    # (service/refiner.py): every process sees which scenes are being refined, and a frame whose
+    # process stopped before refining it is refined by the next one, once its lease has run out.
+    def queue_refinement(self, scene_id: str, frame_id: int) -> None:
+        self.meta.queue_refinement(scene_id, frame_id, time.time())
+
+    def claim_refinement(self, owner: str, quiet_s: float, lease_s: float) -> tuple[str, list[int]] | None:
+        """The frames of the scene that has had no new one for ``quiet_s`` the longest, leased to
+        ``owner`` for ``lease_s``; None when no scene is due."""
+        now = time.time()
+        return self.meta.claim_refinement(owner, now - quiet_s, now, lease_s)
+
+    def renew_refinement(self, owner: str, frame_ids: list[int], lease_s: float) -> bool:
+        """Extend the lease; False when none of the frames is queued under ``owner`` any more (deleted)."""
+        return self.meta.renew_refinement(owner, frame_ids, time.time() + lease_s) > 0
+
+    def finish_refinement(self, owner: str, frame_ids: list[int]) -> None:
+        self.meta.finish_refinement(owner, frame_ids)
+
+    def release_refinement(self, owner: str, frame_ids: list[int]) -> None:
+        """Give the frames back unrefined (a process stopping), for any process to claim at once."""
+        self.meta.release_refinement(owner, frame_ids)
+
+    def refining_scenes(self) -> set[str]:
+        return self.meta.refining_scenes()
+
     # -- import jobs ------------------------------------------------------------------------
     def create_job(self, scene_id: str, total: int) -> JobInfo:
         self._require_scene(scene_id)

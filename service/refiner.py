@@ -3,19 +3,25 @@
 Registration triangulates a frame against the frames registered before it; an import then
 triangulates all its frames again against neighbours on both sides (``pipeline.register.retriangulate``),
 which on the kitchen took `dsm` from 79 to 89 % within (1 cm, 1°) on every 4th query. A client that
-uploads frames one by one (``POST /v1/scenes/{id}/frames``) never ends an import, so this process
-remembers the frames it registered and, once a scene has had no new frame for ``quiet_s`` seconds,
-refines them in a background thread. Queries meanwhile see each frame's old or new points, both
-valid; ``GET /v1/scenes/{id}`` says ``refining`` until it is done.
+uploads frames one by one (``POST /v1/scenes/{id}/frames``) never ends an import, so each uploaded
+frame is queued in the store's metadata, and once a scene has had no new frame for ``quiet_s``
+seconds a background thread refines its queued frames. Queries meanwhile see each frame's old or
+new points, both valid; ``GET /v1/scenes/{id}`` says ``refining`` until the queue has none of it.
 
-The pending set lives in this process: frames a process registered and did not refine before it
-stopped stay as registration left them (precise, a little less so).
+The queue is the store's (SQLite on one host, PostgreSQL in the cluster), not the process's: every
+worker and replica reports the same ``refining``, whichever took the uploads; each claims a scene's
+frames under a lease it renews while it works, so two never refine the same frames; and frames whose
+process stopped first are refined by the next one to look (at once when it stopped cleanly and gave
+them back, once the lease has run out when it died).
 """
 from __future__ import annotations
 
 import logging
+import os
+import socket
 import threading
 import time
+import uuid
 
 from pipeline.errors import DsmlocError
 from pipeline.register import retriangulate
@@ -24,14 +30,15 @@ from scene_store.store import SceneStore
 
 log = logging.getLogger("dsmloc.refiner")
 
+LEASE_S = 60.0      # a process that stops renewing for this long is taken for dead
+
 
 class MapRefiner:
     def __init__(self, store: SceneStore, quiet_s: float = 2.0, on_done=None):
         self.store = store
         self.quiet_s = quiet_s
         self.on_done = on_done                    # (scene_id, frames, seconds) -> None, for metrics
-        self._pending: dict[str, tuple[set[int], float]] = {}
-        self._running: str | None = None
+        self.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self._cv = threading.Condition()
         self._stop = False
         self._thread = threading.Thread(target=self._loop, name="map-refiner", daemon=True)
@@ -39,69 +46,75 @@ class MapRefiner:
 
     def touch(self, scene_id: str, frame_id: int) -> None:
         """A frame was registered: refine it (with the scene's others) once the scene is quiet."""
+        self.store.queue_refinement(scene_id, frame_id)
         with self._cv:
-            frames, _ = self._pending.get(scene_id, (set(), 0.0))
-            frames.add(int(frame_id))
-            self._pending[scene_id] = (frames, time.monotonic())
             self._cv.notify_all()
 
-    def refining(self, scene_id: str) -> bool:
-        """Whether frames of the scene wait for refinement or are being refined."""
-        with self._cv:
-            return scene_id in self._pending or self._running == scene_id
+    def refining(self) -> set[str]:
+        """The scenes with frames queued or being refined, by any process."""
+        return self.store.refining_scenes()
 
     def wait_idle(self, timeout_s: float) -> bool:
-        """Block until nothing is pending (tests, shutdown); whether that happened in time."""
+        """Block until no scene has frames queued (tests, shutdown); whether that happened in time."""
         end = time.monotonic() + timeout_s
-        with self._cv:
-            while self._pending or self._running:
-                left = end - time.monotonic()
-                if left <= 0:
-                    return False
-                self._cv.wait(min(left, 0.2))
+        while self.refining():
+            if time.monotonic() > end:
+                return False
+            time.sleep(0.1)
         return True
 
-    def _next(self) -> tuple[str, set[int]] | None:
-        """The scene quiet the longest, taken out of the pending set; None when none is quiet yet."""
-        now = time.monotonic()
-        ready = [(t, s) for s, (_, t) in self._pending.items() if now - t >= self.quiet_s]
-        if not ready:
-            return None
-        _, scene_id = min(ready)
-        frames, _ = self._pending.pop(scene_id)
-        self._running = scene_id
-        return scene_id, frames
-
     def _loop(self) -> None:
-        while True:
-            with self._cv:
-                while not self._stop and (job := self._next()) is None:
-                    self._cv.wait(self.quiet_s / 2 if self._pending else None)
-                if self._stop:
-                    return
-            scene_id, frames = job
-            t0 = time.monotonic()
+        while not self._stop:
             try:
-                retriangulate(self.store, scene_id, sorted(frames), stop=lambda: self._stop)
-                if self.on_done:
-                    self.on_done(scene_id, len(frames), time.monotonic() - t0)
-                log.info("refined %d frame(s) of scene %s in %.1f s", len(frames), scene_id, time.monotonic() - t0)
-            except StoreUnavailable:                # the store is down: try again once it is quiet again
+                job = self.store.claim_refinement(self.owner, self.quiet_s, LEASE_S)
+            except StoreUnavailable:
+                job = None
+            if job is None:
                 with self._cv:
-                    old, _ = self._pending.get(scene_id, (set(), 0.0))
-                    self._pending[scene_id] = (old | frames, time.monotonic())
-            except DsmlocError as e:                # the scene or a frame was deleted meanwhile
-                log.info("refinement of scene %s skipped: %s", scene_id, e)
-            except Exception:                       # never take the thread down with one scene
-                log.exception("refinement of scene %s failed", scene_id)
-            finally:
-                with self._cv:
-                    self._running = None
-                    self._cv.notify_all()
+                    if not self._stop:
+                        self._cv.wait(max(self.quiet_s / 2, 0.05))
+                continue
+            self._refine(*job)
+
+    def _refine(self, scene_id: str, frames: list[int]) -> None:
+        t0 = renewed = time.monotonic()
+
+        def stop() -> bool:                       # between two frames: shutting down, or the lease lost
+            nonlocal renewed
+            if self._stop:
+                return True
+            if time.monotonic() - renewed > LEASE_S / 3:
+                renewed = time.monotonic()
+                return not self.store.renew_refinement(self.owner, frames, LEASE_S)
+            return False
+
+        try:
+            retriangulate(self.store, scene_id, frames, stop=stop)
+            if self._stop:
+                self.store.release_refinement(self.owner, frames)   # for the next process, at once
+                return
+            self.store.finish_refinement(self.owner, frames)
+            if self.on_done:
+                self.on_done(scene_id, len(frames), time.monotonic() - t0)
+            log.info("refined %d frame(s) of scene %s in %.1f s", len(frames), scene_id, time.monotonic() - t0)
+        except StoreUnavailable:                  # the store is down: the lease runs out, and they are
+            log.warning("refinement of scene %s postponed: store unavailable", scene_id)   # claimed again
+        except DsmlocError as e:                  # the scene or a frame was deleted meanwhile
+            log.info("refinement of scene %s skipped: %s", scene_id, e)
+            self._finish_quietly(frames)
+        except Exception:                         # never take the thread down with one scene
+            log.exception("refinement of scene %s failed", scene_id)
+            self._finish_quietly(frames)
+
+    def _finish_quietly(self, frames: list[int]) -> None:
+        try:
+            self.store.finish_refinement(self.owner, frames)
+        except StoreUnavailable:
+            pass
 
     def shutdown(self) -> None:
-        """Stop after the frame being refined (pending ones stay as registration left them), before
-        the store closes."""
+        """Stop after the frame being refined (the rest are given back to the queue), before the
+        store closes."""
         with self._cv:
             self._stop = True
             self._cv.notify_all()

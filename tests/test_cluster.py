@@ -385,7 +385,7 @@ def test_object_store_unreachable_503_for_uncached_frames(postgres, server_facto
 
 
 def test_an_older_schema_is_upgraded_in_place(postgres, seaweed, tmp_path, monkeypatch):
-    """A database at schema 1 (a replica of the previous release made it) gets migration 2 and keeps its rows."""
+    """A database at schema 1 (a replica of an early release made it) gets the later migrations and keeps its rows."""
     from scene_store.postgres import migrations
 
     for k, v in seaweed.env().items():
@@ -403,7 +403,8 @@ def test_an_older_schema_is_upgraded_in_place(postgres, seaweed, tmp_path, monke
     store = open_store(tmp_path / "s", database_url=url, object_store="s3://dsmloc-test/upgrade")
     assert [s.name for s in store.list_scenes()] == ["from release 1"]
     with psycopg.connect(url) as c:
-        assert [r[0] for r in c.execute("SELECT version FROM schema_version ORDER BY version")] == [1, 2]
+        assert [r[0] for r in c.execute("SELECT version FROM schema_version ORDER BY version")] == \
+            [n for n, _, _ in migrations()]
         assert c.execute("SELECT column_name FROM information_schema.columns WHERE table_name = 'jobs' "
                          "AND column_name = 'attempts'").fetchone() == ("attempts",)
     store.close()
@@ -521,4 +522,20 @@ def test_replaced_keypoints_reach_the_object_store(cluster_env, tmp_path):
     sid, fid, new = check_replace_keypoints(a, np.random.default_rng(6))
     b = store_for(tmp_path, cluster_env, "b")
     assert np.array_equal(np.asarray(b.load_views(sid, [fid])[0].kp_xyz), new)
+    a.close(), b.close()
+
+
+def test_refinement_queue_is_shared_by_replicas(postgres, seaweed, tmp_path, monkeypatch):
+    """The same contract as the embedded queue's, two replicas on one database (a database of its
+    own: the queue is global, and other tests' scenes would be due first)."""
+    from test_store import check_refinement_queue
+
+    for k, v in seaweed.env().items():
+        monkeypatch.setenv(k, v)
+    with psycopg.connect(postgres.url, autocommit=True) as c:
+        c.execute("CREATE DATABASE refine_queue_test")
+    url = postgres.url.rsplit("/", 1)[0] + "/refine_queue_test"
+    a = open_store(tmp_path / "a", database_url=url, object_store="s3://dsmloc-test/refine-queue")
+    b = open_store(tmp_path / "b", database_url=url, object_store="s3://dsmloc-test/refine-queue")
+    check_refinement_queue(a, b)
     a.close(), b.close()

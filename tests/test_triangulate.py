@@ -203,3 +203,41 @@ def test_frames_uploaded_one_by_one_are_refined_once_the_scene_is_quiet(tmp_path
                  and not triangulate.neighbours(poses[i], cams[:i], poses[:i]))
         assert _triangulated_share(store.load_views(sid, [int(cams[n])])[0]) > 0.15
         assert metric_sample(client.get("/metrics").text, "dsmloc_map_refined_frames_total") == len(ids)
+
+
+def test_frames_left_unrefined_by_one_process_are_refined_by_another(tmp_path, demo_room):
+    """The refinement queue is the store's: a second worker on the same data says ``refining`` for
+    frames the first one took, and refines them, here while the first one (which would wait an hour
+    of quiet) is still up, and after it has stopped."""
+    import cv2
+
+    from conftest import Api, make_client, metric_sample, png_bytes
+
+    k = dict(zip(("fx", "fy", "cx", "cy"), demo_room.intrinsics))
+    first, first_app = make_client(tmp_path, refine_after_s=3600.0)
+    with first:
+        a = Api(first, tmp_path, first_app)
+        sid = a.create_scene("uploaded")
+        ids = []
+        for i in range(0, 16, 2):
+            f = demo_room.frames[i]
+            mm = np.clip(np.round(f.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+            r = a.post_frame(sid, png_bytes(f.rgb), cv2.imencode(".png", mm)[1].tobytes(), f.pose, k)
+            assert r.status_code == 201, r.text
+            ids.append(r.json()["id"])
+        second, second_app = make_client(tmp_path, refine_after_s=0.2)
+        with second:
+            b = Api(second, tmp_path, second_app)
+            assert [s["refining"] for s in second.get("/v1/scenes").json()] == [True]
+            b.settle(sid, timeout_s=60)
+            assert a.scene(sid)["refining"] is False                  # the first worker sees it too
+            assert metric_sample(second.get("/metrics").text, "dsmloc_map_refined_frames_total") == len(ids)
+            assert metric_sample(first.get("/metrics").text, "dsmloc_map_refined_frames_total", 0) == 0
+        f = demo_room.frames[16]
+        mm = np.clip(np.round(f.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+        r = a.post_frame(sid, png_bytes(f.rgb), cv2.imencode(".png", mm)[1].tobytes(), f.pose, k)
+        assert r.status_code == 201 and a.scene(sid)["refining"] is True
+    again, again_app = make_client(tmp_path, refine_after_s=0.2)      # the first worker has stopped
+    with again:
+        Api(again, tmp_path, again_app).settle(sid, timeout_s=60)
+        assert metric_sample(again.get("/metrics").text, "dsmloc_map_refined_frames_total") == 1

@@ -40,13 +40,14 @@ def create_scene(body: SceneCreate, rt: Runtime = Depends(runtime)):
 
 @router.get("/scenes", response_model=list[Scene], summary="List scenes", dependencies=[Depends(require_read)])
 def list_scenes(rt: Runtime = Depends(runtime)):
-    return [scene_out(s, rt.refiner.refining(s.id)) for s in rt.store.list_scenes()]
+    refining = rt.refiner.refining()
+    return [scene_out(s, s.id in refining) for s in rt.store.list_scenes()]
 
 
 @router.get("/scenes/{scene_id}", response_model=Scene, summary="Inspect a scene",
             dependencies=[Depends(require_read)])
 def get_scene(scene_id: str, rt: Runtime = Depends(runtime)):
-    return scene_out(rt.store.get_scene(scene_id), rt.refiner.refining(scene_id))
+    return scene_out(rt.store.get_scene(scene_id), scene_id in rt.refiner.refining())
 
 
 @router.delete("/scenes/{scene_id}", status_code=204, summary="Delete a scene and all its frames",
