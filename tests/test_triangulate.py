@@ -174,25 +174,33 @@ def test_an_import_triangulates_its_first_frames_against_the_later_ones(tmp_path
     assert _triangulated_share(alone.load_views(sid2, [fid])[0]) == 0.0
 
 
+def upload(api, sid: str, room, frames) -> list[int]:
+    """The room's ``frames`` POSTed one by one, as a client without an archive does; their ids."""
+    import cv2
+
+    from conftest import png_bytes
+
+    k = dict(zip(("fx", "fy", "cx", "cy"), room.intrinsics))
+    ids = []
+    for i in frames:
+        f = room.frames[i]
+        mm = np.clip(np.round(f.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+        r = api.post_frame(sid, png_bytes(f.rgb), cv2.imencode(".png", mm)[1].tobytes(), f.pose, k)
+        assert r.status_code == 201, r.text
+        ids.append(r.json()["id"])
+    return ids
+
+
 def test_frames_uploaded_one_by_one_are_refined_once_the_scene_is_quiet(tmp_path, demo_room):
     """Over HTTP: the service triangulates uploaded frames again, against their neighbours on both
     sides, once no frame has come for DSMLOC_REFINE_AFTER_S; the scene says so while it does."""
-    import cv2
-
-    from conftest import Api, make_client, metric_sample, png_bytes
+    from conftest import Api, make_client, metric_sample
 
     client, app = make_client(tmp_path, refine_after_s=1.0)
-    k = dict(zip(("fx", "fy", "cx", "cy"), demo_room.intrinsics))
     with client:
         api = Api(client, tmp_path, app)
         sid = api.create_scene("uploaded")
-        ids = []
-        for i in range(0, 16, 2):
-            f = demo_room.frames[i]
-            mm = np.clip(np.round(f.depth_m * 1000.0), 0, 65535).astype(np.uint16)
-            r = api.post_frame(sid, png_bytes(f.rgb), cv2.imencode(".png", mm)[1].tobytes(), f.pose, k)
-            assert r.status_code == 201, r.text
-            ids.append(r.json()["id"])
+        ids = upload(api, sid, demo_room, range(0, 16, 2))
         assert api.scene(sid)["refining"] is True
         refiner = app.state.runtime.refiner
         assert refiner.wait_idle(60)
@@ -209,22 +217,13 @@ def test_frames_left_unrefined_by_one_process_are_refined_by_another(tmp_path, d
     """The refinement queue is the store's: a second worker on the same data says ``refining`` for
     frames the first one took, and refines them, here while the first one (which would wait an hour
     of quiet) is still up, and after it has stopped."""
-    import cv2
+    from conftest import Api, make_client, metric_sample
 
-    from conftest import Api, make_client, metric_sample, png_bytes
-
-    k = dict(zip(("fx", "fy", "cx", "cy"), demo_room.intrinsics))
     first, first_app = make_client(tmp_path, refine_after_s=3600.0)
     with first:
         a = Api(first, tmp_path, first_app)
         sid = a.create_scene("uploaded")
-        ids = []
-        for i in range(0, 16, 2):
-            f = demo_room.frames[i]
-            mm = np.clip(np.round(f.depth_m * 1000.0), 0, 65535).astype(np.uint16)
-            r = a.post_frame(sid, png_bytes(f.rgb), cv2.imencode(".png", mm)[1].tobytes(), f.pose, k)
-            assert r.status_code == 201, r.text
-            ids.append(r.json()["id"])
+        ids = upload(a, sid, demo_room, range(0, 16, 2))
         second, second_app = make_client(tmp_path, refine_after_s=0.2)
         with second:
             b = Api(second, tmp_path, second_app)
@@ -233,10 +232,8 @@ def test_frames_left_unrefined_by_one_process_are_refined_by_another(tmp_path, d
             assert a.scene(sid)["refining"] is False                  # the first worker sees it too
             assert metric_sample(second.get("/metrics").text, "dsmloc_map_refined_frames_total") == len(ids)
             assert metric_sample(first.get("/metrics").text, "dsmloc_map_refined_frames_total", 0) == 0
-        f = demo_room.frames[16]
-        mm = np.clip(np.round(f.depth_m * 1000.0), 0, 65535).astype(np.uint16)
-        r = a.post_frame(sid, png_bytes(f.rgb), cv2.imencode(".png", mm)[1].tobytes(), f.pose, k)
-        assert r.status_code == 201 and a.scene(sid)["refining"] is True
+        upload(a, sid, demo_room, [16])
+        assert a.scene(sid)["refining"] is True
     again, again_app = make_client(tmp_path, refine_after_s=0.2)      # the first worker has stopped
     with again:
         Api(again, tmp_path, again_app).settle(sid, timeout_s=60)
