@@ -178,6 +178,9 @@ class SqliteMetadata:
                        (int(frame_id), scene_id, now))
 
     def claim_refinement(self, owner, quiet_before, now, lease_s):
+        with self._db() as db:   # every worker asks every second: most often a read finds nothing
+            if db.execute("SELECT 1 FROM refinements LIMIT 1").fetchone() is None:
+                return None
         with self._tx() as db:   # IMMEDIATE: one claimer at a time on this host
             r = db.execute("SELECT scene_id, MAX(queued_at) AS last FROM refinements GROUP BY scene_id "
                            "HAVING MAX(queued_at) <= ? AND SUM(owner IS NULL OR lease_until < ?) > 0 "
