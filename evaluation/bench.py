@@ -47,7 +47,7 @@ from pipeline.frames import decode_image, make_frame
 from pipeline.localize import METHODS, localize, localize_video, method_config, parse_method
 from pipeline.sequences import Sequences
 from pipeline.models import Models, load_models
-from pipeline.register import register, retriangulate
+from pipeline.register import register_frames, retriangulate
 from pipeline.scene_coords import coordinate_pyramid
 from scene_store.layouts import read_layout
 from scene_store.store import SceneStore
@@ -250,33 +250,33 @@ def read_poses(folder: Path, names: list[str]) -> dict[str, np.ndarray]:
 def _register(store: SceneStore, scene_id: str, layout, names: list[str], index: dict, image_k: Intrinsics,
               depth_k: Intrinsics | None, scale: float, models: Models, say, poses: dict | None = None,
               triangulated: bool = True) -> dict:
-    """The service's registration path, frame by frame, timed (seconds) per stage and end to end;
-    ``poses`` replaces the layout's poses by name."""
-    t_frame, t_make, steps, ids = [], [], [], []
-    for i, name in enumerate(names):
-        lf = layout.frames[index[name]]  # reading the files is not registration: outside the timing
-        t0 = time.perf_counter()
-        frame = make_frame(lf.image, lf.depth, (poses or {}).get(name, lf.pose), image_k, depth_k, scale, name=name)
-        t1 = time.perf_counter()
-        fid, ms = register(store, models.backbone, scene_id, frame, triangulated)
-        ids.append(fid)
-        t_make.append(t1 - t0)
-        steps.append(ms)
-        t_frame.append(time.perf_counter() - t0)
-        if (i + 1) % 25 == 0 or i + 1 == len(names):
-            say(f"registered {i + 1}/{len(names)} map frames ({(i + 1) / sum(t_frame):.2f} frames/s)")
+    """The service's import path (``register_frames``: the next frame read and its features computed
+    while this one is triangulated and stored), timed per step and end to end; ``poses`` replaces
+    the layout's poses by name. Reading the files is outside the timing, as an import's archive is
+    on disk before it starts."""
+    raw = [layout.frames[index[name]] for name in names]
+    makers = [lambda lf=lf, name=name: make_frame(lf.image, lf.depth, (poses or {}).get(name, lf.pose), image_k,
+                                                  depth_k, scale, name=name) for lf, name in zip(raw, names)]
+    steps, ids = [], []
     t0 = time.perf_counter()
+    for i, (fid, ms) in enumerate(register_frames(store, models.backbone, scene_id, makers, triangulated)):
+        if isinstance(fid, Exception):
+            raise fid
+        ids.append(fid)
+        steps.append(ms)
+        if (i + 1) % 25 == 0 or i + 1 == len(names):
+            say(f"registered {i + 1}/{len(names)} map frames ({(i + 1) / (time.perf_counter() - t0):.2f} frames/s)")
+    t_frames = time.perf_counter() - t0
     if triangulated:            # as an import ends: every frame against its neighbours on both sides
         retriangulate(store, scene_id, ids)
-    t_again = time.perf_counter() - t0
-    total = float(sum(t_frame)) + t_again
+    t_again = time.perf_counter() - t0 - t_frames
+    total = t_frames + t_again
+    mean = lambda key: float(np.mean([s[key] for s in steps]))
     return {"frames": len(names), "total_s": total, "frames_per_s": len(names) / total if total else None,
             "retriangulate_s": t_again,
-            "mean_ms": {"make_frame": 1e3 * float(np.mean(t_make)),
-                        "frame_record": float(np.mean([s["features"] for s in steps])),
-                        "triangulate": float(np.mean([s["triangulate"] for s in steps])),
-                        "add_frame": float(np.mean([s["store"] for s in steps])),
-                        "total": 1e3 * float(np.mean(t_frame))}
+            "mean_ms": {"make_frame": mean("make_frame"), "frame_record": mean("features"),
+                        "triangulate": mean("triangulate"), "add_frame": mean("store"),
+                        "total": 1e3 * t_frames / len(names)}
             if names else {}}
 
 
@@ -335,10 +335,10 @@ def report(result: dict) -> str:
     if reg.get("frames"):
         ms = reg["mean_ms"]
         lines.append(f"registration: {reg['frames_per_s']:.2f} frames/s ({reg['frames']} frames in "
-                     f"{reg['total_s']:.1f} s; per frame {ms['make_frame']:.0f} ms make_frame + "
-                     f"{ms['frame_record']:.0f} ms frame_record + {ms['triangulate']:.0f} ms triangulate + "
-                     f"{ms['add_frame']:.0f} ms add_frame; then {reg.get('retriangulate_s', 0):.1f} s "
-                     f"re-triangulating)")
+                     f"{reg['total_s']:.1f} s; {ms['total']:.0f} ms a frame, of which, overlapping, "
+                     f"{ms['make_frame']:.0f} ms make_frame + {ms['frame_record']:.0f} ms frame_record "
+                     f"(read ahead) and {ms['triangulate']:.0f} ms triangulate + {ms['add_frame']:.0f} ms "
+                     f"add_frame; then {reg.get('retriangulate_s', 0):.1f} s re-triangulating)")
     return "\n".join(lines)
 
 

@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import closing
 
 import numpy as np
 
@@ -99,13 +101,52 @@ def register(store: SceneStore, backbone: Backbone, scene_id: str, frame: RGBDFr
     keeps every keypoint depth-lifted (the benchmark's ``--map-points depth`` ablation)."""
     t0 = time.perf_counter()
     rec = frame_record(frame, backbone)
-    t1 = time.perf_counter()
+    frame_id, ms = _persist(store, scene_id, rec, triangulated)
+    return frame_id, {"features": 1e3 * (time.perf_counter() - t0) - ms["triangulate"] - ms["store"], **ms}
+
+
+def _persist(store: SceneStore, scene_id: str, rec: FrameRecord, triangulated: bool) -> tuple[int, dict]:
+    """A frame's keypoints placed against the frames stored before it, then the frame stored."""
+    t0 = time.perf_counter()
     if triangulated:
         place_keypoints(store, scene_id, rec)
-    t2 = time.perf_counter()
+    t1 = time.perf_counter()
     frame_id = store.add_frame(scene_id, rec)
-    return frame_id, {"features": 1e3 * (t1 - t0), "triangulate": 1e3 * (t2 - t1),
-                      "store": 1e3 * (time.perf_counter() - t2)}
+    return frame_id, {"triangulate": 1e3 * (t1 - t0), "store": 1e3 * (time.perf_counter() - t1)}
+
+
+def register_frames(store: SceneStore, backbone: Backbone, scene_id: str, makers: list,
+                    triangulated: bool = True) -> Iterator[tuple[int | DsmlocError, dict]]:
+    """Register many frames in order (an import, the benchmark, the demo scene): ``makers`` are
+    callables that read and validate each frame (``make_frame``; a DsmlocError refuses it). The
+    next frame is read, validated and its features computed in a worker thread while this one is
+    triangulated against the frames before it and written (fsynced): the two overlap as far as two
+    cores allow. Yields, per frame in order, its id or the DsmlocError that refused it, and the
+    time of each step (ms: make_frame, features, triangulate, store)."""
+    def features(make):
+        t0 = time.perf_counter()
+        try:
+            frame = make()
+            t1 = time.perf_counter()
+            rec = frame_record(frame, backbone)
+        except DsmlocError as e:
+            return e, {}
+        return rec, {"make_frame": 1e3 * (t1 - t0), "features": 1e3 * (time.perf_counter() - t1)}
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="register-ahead") as ahead:
+        upcoming = ahead.submit(features, makers[0]) if makers else None
+        for n in range(len(makers)):
+            rec, ms = upcoming.result()
+            upcoming = ahead.submit(features, makers[n + 1]) if n + 1 < len(makers) else None
+            if isinstance(rec, DsmlocError):
+                yield rec, ms
+                continue
+            try:
+                frame_id, stored = _persist(store, scene_id, rec, triangulated)
+            except DsmlocError as e:
+                yield e, ms
+                continue
+            yield frame_id, {**ms, **stored}
 
 
 def import_layout(store: SceneStore, backbone: Backbone, job: JobInfo, layout: SceneLayout,
@@ -138,35 +179,24 @@ def import_layout(store: SceneStore, backbone: Backbone, job: JobInfo, layout: S
     todo = [i for i, name in enumerate(names) if name not in skip]
     job.done += len(names) - len(todo)          # already registered (a resumed job)
 
-    def prepared(i: int):
-        """Frame ``i`` read and validated, or the refusal to record for it (in order)."""
-        try:
+    def maker(i: int):
+        def make():
             raw = layout.frames[i]
             return make_frame(raw.image, raw.depth, raw.pose, intrinsics or raw.intrinsics or k, dk, scale,
-                              names[i], max_pixels), None
-        except DsmlocError as e:
-            return None, e
+                              names[i], max_pixels)
+        return make
 
-    # the next frame is read and validated while this one is registered: decoding overlaps the
-    # backbone, SIFT and the fsynced write
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="import-read") as ahead:
-        upcoming = ahead.submit(prepared, todo[0]) if todo else None
-        for n, i in enumerate(todo):
-            name = names[i]
-            frame, refusal = upcoming.result()
-            upcoming = ahead.submit(prepared, todo[n + 1]) if n + 1 < len(todo) else None
-            try:
-                if refusal is not None:
-                    raise refusal
-                frame_id, _ = register(store, backbone, job.scene_id, frame)
-                job.frame_ids.append(frame_id)
-            except NotFoundError:          # the scene was deleted while importing: nothing left to do
+    with closing(register_frames(store, backbone, job.scene_id, [maker(i) for i in todo])) as results:
+        for i, (result, _) in zip(todo, results):
+            if isinstance(result, NotFoundError):     # the scene was deleted while importing: nothing left to do
                 job.status = "failed"
-                job.errors.append({"frame": name, "error": "scene was deleted during the import"})
+                job.errors.append({"frame": names[i], "error": "scene was deleted during the import"})
                 store.update_job(job)
                 return job
-            except DsmlocError as e:
-                job.errors.append({"frame": name, "error": str(e)})
+            if isinstance(result, DsmlocError):
+                job.errors.append({"frame": names[i], "error": str(result)})
+            else:
+                job.frame_ids.append(result)
             job.done += 1
             store.update_job(job)
     try:

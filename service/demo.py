@@ -10,7 +10,7 @@ import numpy as np
 
 from pipeline.camera import Intrinsics
 from pipeline.frames import RGBDFrame
-from pipeline.register import register, retriangulate
+from pipeline.register import register_frames, retriangulate
 from scene_store.store import SceneStore
 
 DEMO_SEED = 7
@@ -42,8 +42,13 @@ def _register_demo(store: SceneStore, backbone, marker) -> str:
     scene = demo_scene()
     k = Intrinsics(*scene.intrinsics)
     info = store.create_scene(DEMO_NAME)
-    ids = [register(store, backbone, info.id, RGBDFrame(f.rgb, f.depth_m, f.pose, k, f"demo-{2 * i:03d}"))[0]
-           for i, f in enumerate(scene.frames[::2])]
+    makers = [lambda f=f, i=i: RGBDFrame(f.rgb, f.depth_m, f.pose, k, f"demo-{2 * i:03d}")
+              for i, f in enumerate(scene.frames[::2])]
+    ids = []
+    for fid, _ in register_frames(store, backbone, info.id, makers):
+        if isinstance(fid, Exception):      # a generated frame is always valid: a bug, not bad input
+            raise fid
+        ids.append(fid)
     retriangulate(store, info.id, ids)      # as an import ends (pipeline.register.retriangulate)
     marker.write_text(info.id)
     log.info("registered demo scene %s (%d frames)", info.id, len(scene.frames[::2]))
