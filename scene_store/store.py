@@ -107,6 +107,11 @@ def check_id(value: str, what: str = "scene id") -> str:
 MAX_FRAMES_PER_SCENE = 10_000
 """Default frame limit per scene (DSMLOC_MAX_FRAMES_PER_SCENE)."""
 
+DAMAGE_RECHECK_S = 10.0
+"""A scene's files are checked for damage (:meth:`SceneStore.damage`) when its frames change, and
+otherwise at most this often per process: damage done behind the store's back shows within this
+long (and at once in the frames a query reads, which :func:`read_view` checks)."""
+
 _VIEW_FILES = ("feats.npy", "xyz.npy", "kp_xyz.npy", "kp_desc.npy", "kp_uv.npy")
 VIEW_CACHE = 64
 """Opened frames kept per process (:meth:`SceneStore.load_views`): opening one costs five
@@ -186,7 +191,8 @@ class SceneStore:
         self.shared = self.blobs.shared   # state shared with other hosts (the cluster backend)
         self._indexes: dict[str, tuple[int, object]] = {}
         self._cameras: dict[str, tuple[int, tuple]] = {}
-        self._views: OrderedDict = OrderedDict()     # (uid, keypoints_only) -> (stamp, SceneView)
+        self._views: OrderedDict = OrderedDict()     # (scene, uid, keypoints_only) -> (stamp, SceneView)
+        self._damage: dict[str, tuple[int, float, str | None]] = {}   # scene -> (version, checked at, problem)
         self._lock = threading.Lock()
         self.sweep()
 
@@ -213,7 +219,21 @@ class SceneStore:
         return SceneInfo(scene_id, name.strip(), now, 0)
 
     def _scene_info(self, row) -> SceneInfo:
-        return SceneInfo(row["id"], row["name"], row["created_at"], row["n"], self.damage(row["id"]))
+        return SceneInfo(row["id"], row["name"], row["created_at"], row["n"], self._damage_of(row["id"], row["version"]))
+
+    def _damage_of(self, scene_id: str, version: int) -> str | None:
+        """:meth:`damage`, checked again when the scene's frames change and at least every
+        DAMAGE_RECHECK_S: the check opens every frame's files (12 ms a request at 200 frames, and
+        linear in them), and every localize request asks."""
+        now = time.monotonic()
+        with self._lock:
+            hit = self._damage.get(scene_id)
+        if hit is not None and hit[0] == version and now - hit[1] < DAMAGE_RECHECK_S:
+            return hit[2]
+        problem = self.damage(scene_id)
+        with self._lock:
+            self._damage[scene_id] = (version, now, problem)
+        return problem
 
     def list_scenes(self) -> list[SceneInfo]:
         return [self._scene_info(r) for r in self.meta.scenes()]
@@ -229,6 +249,7 @@ class SceneStore:
         self.meta.delete_scene(scene_id)
         self._indexes.pop(scene_id, None)
         self._cameras.pop(scene_id, None)
+        self._damage.pop(scene_id, None)
         self._forget_views(scene_id)
         self.blobs.delete_scene(scene_id)
 

@@ -207,3 +207,28 @@ def check_refinement_queue(store, other):
 
 def test_refinement_queue(tmp_path):
     check_refinement_queue(SceneStore(tmp_path), SceneStore(tmp_path))
+
+
+def test_damage_is_checked_again_when_frames_change_and_after_a_while(tmp_path, monkeypatch):
+    """Every request asks whether its scene is damaged; the answer is the check's (every frame's
+    files), kept until the scene's frames change or DAMAGE_RECHECK_S has passed."""
+    import scene_store.store as module
+
+    rng = np.random.default_rng(9)
+    store = SceneStore(tmp_path)
+    scene = store.create_scene("d")
+    fid = store.add_frame(scene.id, record(rng, "a"))
+    assert store.get_scene(scene.id).damaged is None
+    (feats,) = (tmp_path / "scenes" / scene.id / "frames").glob("*/feats.npy")
+    feats.write_bytes(feats.read_bytes()[:-64])
+    assert store.get_scene(scene.id).damaged is None                 # the answer of a moment ago
+    monkeypatch.setattr(module, "DAMAGE_RECHECK_S", 0.0)
+    assert f"frame {fid}" in store.get_scene(scene.id).damaged       # ... until it is checked again
+    monkeypatch.setattr(module, "DAMAGE_RECHECK_S", 3600.0)
+    store.delete_frame(scene.id, fid)                                # the frames changed: at once
+    assert store.get_scene(scene.id).damaged is None
+    fid = store.add_frame(scene.id, record(rng, "b"))
+    (feats,) = (tmp_path / "scenes" / scene.id / "frames").glob("*/feats.npy")
+    feats.write_bytes(b"")
+    store.add_frame(scene.id, record(rng, "c"))
+    assert f"frame {fid}" in store.get_scene(scene.id).damaged
