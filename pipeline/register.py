@@ -68,16 +68,9 @@ def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None) -> int
     keypoints are triangulated now."""
     ids, poses, _ = store.cameras(scene_id)
     known = {int(i) for i in ids}
-    views: dict[int, object] = {}       # the frames read lately (neighbours lend only pixels and
-                                        # descriptors, which a pass does not change), oldest first
 
-    def load(fids):
-        missing = [f for f in fids if f not in views]
-        views.update((v.frame_id, v) for v in store.load_views(scene_id, missing, keypoints_only=True))
-        wanted = [views[f] for f in fids]
-        while len(views) > 256:         # a bound on open memory maps, whatever the scene's size
-            del views[next(iter(views))]
-        return wanted
+    def load(fids):                     # the store keeps the frames it opened lately
+        return store.load_views(scene_id, fids, keypoints_only=True)
 
     total = 0
     for fid in frame_ids:
@@ -101,8 +94,9 @@ def register(store: SceneStore, backbone: Backbone, scene_id: str, frame: RGBDFr
     keeps every keypoint depth-lifted (the benchmark's ``--map-points depth`` ablation)."""
     t0 = time.perf_counter()
     rec = frame_record(frame, backbone)
+    features_ms = 1e3 * (time.perf_counter() - t0)
     frame_id, ms = _persist(store, scene_id, rec, triangulated)
-    return frame_id, {"features": 1e3 * (time.perf_counter() - t0) - ms["triangulate"] - ms["store"], **ms}
+    return frame_id, {"features": features_ms, **ms}
 
 
 def _persist(store: SceneStore, scene_id: str, rec: FrameRecord, triangulated: bool) -> tuple[int, dict]:

@@ -78,18 +78,20 @@ class MapRefiner:
 
     def _refine(self, scene_id: str, frames: list[int]) -> None:
         t0 = renewed = time.monotonic()
+        lost = False
 
         def stop() -> bool:                       # between two frames: shutting down, or the lease lost
-            nonlocal renewed
-            if self._stop:
-                return True
-            if time.monotonic() - renewed > LEASE_S / 3:
+            nonlocal renewed, lost
+            if not self._stop and time.monotonic() - renewed > LEASE_S / 3:
                 renewed = time.monotonic()
-                return not self.store.renew_refinement(self.owner, frames, LEASE_S)
-            return False
+                lost = not self.store.renew_refinement(self.owner, frames, LEASE_S)
+            return self._stop or lost
 
         try:
             retriangulate(self.store, scene_id, frames, stop=stop)
+            if lost:                              # deleted meanwhile, or taken over: not ours to count
+                log.info("refinement of scene %s given up: its frames are no longer queued here", scene_id)
+                return
             if self._stop:
                 self.store.release_refinement(self.owner, frames)   # for the next process, at once
                 return
