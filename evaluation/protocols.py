@@ -12,6 +12,11 @@
 
     python -m evaluation.protocols self-check ../shared/data/7scenes_redkitchen --out SPLIT.json
     dsmloc bench ../shared/data/7scenes_redkitchen --split SPLIT.json --methods top1,dsm,sparse ...
+
+The revisit rule on a trainable scene is the two-pass tuning protocol (a viewpoint gap, as the
+kitchen's second pass has), e.g. ``evaluation/splits/icl_livingroom1_revisit.json``:
+
+    python -m evaluation.protocols revisit ../shared/data/icl_livingroom1 --map-every 2 --out SPLIT.json
 """
 from __future__ import annotations
 
@@ -75,7 +80,15 @@ def main(argv=None) -> int:
     sc.add_argument("--gap", type=int, default=10, help="map frames left out between the halves")
     sc.add_argument("--within", type=float, default=REVISIT_M, help="metres from a registered frame (default 0.5)")
     sc.add_argument("--out", type=Path, required=True)
+    rv = sub.add_parser("revisit", help="the kitchen-revisit rule on any walk: map = its first part, queries = "
+                                        "later frames near some map frame (a two-pass tuning protocol)")
+    rv.add_argument("data_dir", type=Path)
+    rv.add_argument("--map-frames", type=int, help="frames of the first part (default: half the walk)")
+    rv.add_argument("--map-every", type=int, default=1, help="register every k-th frame of the first part")
+    rv.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
+    if args.rule == "revisit":
+        return _write_revisit(args)
     try:
         frames = read_layout(args.data_dir).frames
         split_path = args.split or args.data_dir / "split.json"
@@ -94,6 +107,24 @@ def main(argv=None) -> int:
         reg = [poses[n] for n in split["map"]]
         dist = [min(pose_errors(r, poses[n])[0] for r in reg) for n in split["query"]]
         print(f"queries: a median {np.median(dist):.2f} m from the nearest registered frame")
+    return 0
+
+
+def _write_revisit(args) -> int:
+    from scene_store.layouts import read_layout
+
+    try:
+        frames = read_layout(args.data_dir).frames
+    except (DsmlocError, OSError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    expected = [f"frame-{i:06d}" for i in range(len(frames.names))]
+    if list(frames.names) != expected:
+        print(f"error: {args.data_dir}: frames are not named frame-000000 ... in walk order", file=sys.stderr)
+        return 2
+    split = revisit_split(list(frames.poses), args.map_frames or len(expected) // 2, map_every=args.map_every)
+    args.out.write_text(json.dumps(split, indent=1) + "\n")
+    print(f"{args.out}: {len(split['map'])} map frames, {len(split['query'])} queries")
     return 0
 
 

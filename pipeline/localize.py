@@ -41,6 +41,7 @@ class MethodConfig:
     min_cell_inliers: int = 100
     matcher: str = "dense"          # "dense" (coarse-to-fine correlation) or "sparse" (SIFT, mutual NN)
     covisible: bool = True          # retrieve again: the frames that see a first estimate's points
+    covisible_soft: bool = True     # ... each point weighted by how alike the two views of it are
     prior_levels: int = 1           # levels (coarse first) of that first estimate: 1/32 was as good
     prior_threshold_px: float = 32.0  # as 1/16 on generated rooms, and cheaper; PnP threshold one cell
     refine: bool = True             # PnP on per-frame, sub-cell correspondences (pipeline/refine.py)
@@ -205,7 +206,7 @@ def _retrieve_covisible(p: Prepared, store: SceneStore, conf: MethodConfig) -> N
         return
     centre, points = pnp.pose_c2w[:3, 3], pts[pnp.inliers]
     ids, poses, ks = store.cameras(p.scene_id)
-    hits = retrieval.covisible(ids, poses, ks, points, centre, conf.retrieve)
+    hits = retrieval.covisible(ids, poses, ks, points, centre, conf.retrieve, conf.covisible_soft)
     if not hits:
         p.extra["retrieval"] = "appearance"
         return

@@ -49,11 +49,19 @@ def subsample(points: np.ndarray) -> np.ndarray:
 
 
 def covisible(ids: np.ndarray, poses_c2w: np.ndarray, ks: np.ndarray, points: np.ndarray, centre: np.ndarray,
-              n: int) -> list[tuple[int, float]]:
+              n: int, soft: bool = True) -> list[tuple[int, float]]:
     """The ``n`` frames (ids with their camera-to-world poses and fx, fy, cx, cy at the backbone
     resolution) that see the largest share of ``points`` (world, m x 3) from a viewpoint like the one at
     ``centre``: in front of the camera, inside the image, ray angle and distance ratio bounded.
-    Returns (frame id, share seen), best first; frames that see none are left out."""
+
+    With ``soft`` each point a frame sees counts by how alike the two views of it are: 1 for the
+    query's own ray, falling linearly to 0 at the bounds, in the ray angle and in the log of the
+    distance ratio (the product of the two). Why: with all-or-nothing counting a frame a metre behind
+    the query, which sees all of it from afar, beats the frames beside it that see most of it as the
+    query does; the kitchen's second pass was matched to such frames (95-110 cm away while frames
+    24-40 cm away were registered) and every method missed those queries by 3-17 cm. The bounds stay
+    the only constants. Returns (frame id, weighted share seen), best first; frames that see none are
+    left out."""
     if len(points) == 0 or len(ids) == 0:
         return []
     points = subsample(points).astype(np.float64)
@@ -76,8 +84,13 @@ def covisible(ids: np.ndarray, poses_c2w: np.ndarray, ks: np.ndarray, points: np
     df = np.sqrt(np.einsum("fmi,fmi->fm", rel, rel))
     cos = np.einsum("fmi,mi->fm", rel, q) / np.maximum(df * dq[None], 1e-9)
     ratio = df / np.maximum(dq[None], 1e-9)
-    alike = (cos >= np.cos(np.radians(MAX_RAY_ANGLE_DEG))) & (ratio <= MAX_DISTANCE_RATIO) \
-        & (ratio >= 1 / MAX_DISTANCE_RATIO)
-    share = (inside & alike).mean(axis=1)
+    if soft:
+        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        alike = np.clip(1 - angle / MAX_RAY_ANGLE_DEG, 0, 1) \
+            * np.clip(1 - np.abs(np.log(np.maximum(ratio, 1e-9))) / np.log(MAX_DISTANCE_RATIO), 0, 1)
+    else:
+        alike = (cos >= np.cos(np.radians(MAX_RAY_ANGLE_DEG))) & (ratio <= MAX_DISTANCE_RATIO) \
+            & (ratio >= 1 / MAX_DISTANCE_RATIO)
+    share = (inside * alike).mean(axis=1)
     order = np.argsort(-share, kind="stable")[:n]
     return [(int(ids[i]), float(share[i])) for i in order if share[i] > 0]

@@ -48,6 +48,21 @@ def test_frames_ranked_by_shared_view_and_bounded_by_angle_and_scale():
     assert covisible(ids, poses, ks, points, np.array([2.0, 0.0, 0.0]), n=2) == hits[:2]
 
 
+def test_the_nearer_viewpoint_wins_when_both_frames_see_everything():
+    """A frame from 1.4x the distance sees the whole object, as one from the query's distance 12
+    degrees around does: the share alone ties them, the soft rule prefers the view more like the
+    query's (the kitchen's second pass was matched to frames a metre behind it)."""
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-0.2, 0.2, (400, 3))
+    behind, around = look_at(np.array([2.8, 0.0, 0.0])), ring([12], 2.0)[0]
+    poses = np.stack([behind, around])
+    ks = np.tile(K, (2, 1))
+    hard = covisible(np.array([1, 2]), poses, ks, points, np.array([2.0, 0.0, 0.0]), n=2, soft=False)
+    soft = covisible(np.array([1, 2]), poses, ks, points, np.array([2.0, 0.0, 0.0]), n=2)
+    assert [s for _, s in hard] == [pytest.approx(1.0), pytest.approx(1.0)] and hard[0][0] == 1
+    assert soft[0][0] == 2 and soft[0][1] > 0.5 > soft[1][1] > 0
+
+
 def test_no_points_or_no_frames_give_nothing():
     poses = ring([0], 2.0)
     assert covisible(np.array([1]), poses, K[None], np.zeros((0, 3)), np.zeros(3), 5) == []
