@@ -68,3 +68,21 @@ def test_self_check_of_a_folder_that_is_no_scene_says_so(tmp_path):
                         "--out", str(tmp_path / "split.json")], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "error: archive: neither 7-Scenes layout" in r.stderr
     assert not (tmp_path / "split.json").exists()
+
+
+def test_the_committed_revisit_split_is_what_the_command_makes(shared_data, tmp_path):
+    out = tmp_path / "split.json"
+    r = subprocess.run([sys.executable, "-m", "evaluation.protocols", "revisit", str(shared_data / "icl_livingroom1"),
+                        "--map-every", "2", "--out", str(out)], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "53 map frames, 25 queries" in r.stdout
+    committed = REPO / "evaluation/splits/icl_livingroom1_revisit.json"
+    assert json.loads(out.read_text()) == json.loads(committed.read_text())
+
+
+def test_revisit_needs_frames_named_in_walk_order(shared_data, tmp_path):
+    """TUM names frames by timestamp: the rule's frame-XXXXXX names would not be the folder's."""
+    r = subprocess.run([sys.executable, "-m", "evaluation.protocols", "revisit", str(shared_data / "tum_fr3_cabinet"),
+                        "--out", str(tmp_path / "split.json")], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "frames are not named frame-000000" in r.stderr
+    assert not (tmp_path / "split.json").exists()
