@@ -58,8 +58,8 @@ def covisible(ids: np.ndarray, poses_c2w: np.ndarray, ks: np.ndarray, points: np
     query's own ray, falling linearly to 0 at the bounds, in the ray angle and in the log of the
     distance ratio (the product of the two). Why: with all-or-nothing counting a frame a metre behind
     the query, which sees all of it from afar, beats the frames beside it that see most of it as the
-    query does; the kitchen's second pass was matched to such frames (95-110 cm away while frames
-    24-40 cm away were registered) and every method missed those queries by 3-17 cm. The bounds stay
+    query does; the kitchen's second pass was matched to such frames (56-110 cm away while frames
+    24-41 cm away were registered) and every method missed those queries by 3-17 cm. The bounds stay
     the only constants. Returns (frame id, weighted share seen), best first; frames that see none are
     left out."""
     if len(points) == 0 or len(ids) == 0:
