@@ -13,8 +13,9 @@
     python -m evaluation.protocols self-check ../shared/data/7scenes_redkitchen --out SPLIT.json
     dsmloc bench ../shared/data/7scenes_redkitchen --split SPLIT.json --methods top1,dsm,sparse ...
 
-The revisit rule on a trainable scene is the two-pass tuning protocol (a viewpoint gap, as the
-kitchen's second pass has), e.g. ``evaluation/splits/icl_livingroom1_revisit.json``:
+The revisit rule on a trainable scene makes a tuning protocol with a viewpoint gap, as the
+kitchen's second pass has one: ``evaluation/splits/icl_livingroom1_revisit.json`` (ICL's walk does
+not come back, so its queries are the frames after the map, 2-49 cm from it):
 
     python -m evaluation.protocols revisit ../shared/data/icl_livingroom1 --map-every 2 --out SPLIT.json
 """
@@ -67,8 +68,6 @@ def self_check_split(map_names: list[str], poses: dict[str, np.ndarray], gap: in
 
 
 def main(argv=None) -> int:
-    from scene_store.layouts import read_layout
-
     from .bench import load_split
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -81,7 +80,7 @@ def main(argv=None) -> int:
     sc.add_argument("--within", type=float, default=REVISIT_M, help="metres from a registered frame (default 0.5)")
     sc.add_argument("--out", type=Path, required=True)
     rv = sub.add_parser("revisit", help="the kitchen-revisit rule on any walk: map = its first part, queries = "
-                                        "later frames near some map frame (a two-pass tuning protocol)")
+                                        "later frames near some map frame (a tuning protocol with a viewpoint gap)")
     rv.add_argument("data_dir", type=Path)
     rv.add_argument("--map-frames", type=int, help="frames of the first part (default: half the walk)")
     rv.add_argument("--map-every", type=int, default=1, help="register every k-th frame of the first part")
@@ -89,8 +88,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.rule == "revisit":
         return _write_revisit(args)
+    frames = _frames(args.data_dir)
+    if frames is None:
+        return 2
     try:
-        frames = read_layout(args.data_dir).frames
         split_path = args.split or args.data_dir / "split.json"
         map_names = load_split(split_path)[0] if args.split or split_path.is_file() else frames.names
     except (DsmlocError, OSError, ValueError) as e:
@@ -111,12 +112,8 @@ def main(argv=None) -> int:
 
 
 def _write_revisit(args) -> int:
-    from scene_store.layouts import read_layout
-
-    try:
-        frames = read_layout(args.data_dir).frames
-    except (DsmlocError, OSError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    frames = _frames(args.data_dir)
+    if frames is None:
         return 2
     expected = [f"frame-{i:06d}" for i in range(len(frames.names))]
     if list(frames.names) != expected:
@@ -126,6 +123,17 @@ def _write_revisit(args) -> int:
     args.out.write_text(json.dumps(split, indent=1) + "\n")
     print(f"{args.out}: {len(split['map'])} map frames, {len(split['query'])} queries")
     return 0
+
+
+def _frames(data_dir: Path):
+    """The folder's frames, or None after saying on stderr why it has none."""
+    from scene_store.layouts import read_layout
+
+    try:
+        return read_layout(data_dir).frames
+    except (DsmlocError, OSError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return None
 
 
 if __name__ == "__main__":

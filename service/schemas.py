@@ -60,8 +60,9 @@ class RetrievedFrame(BaseModel):
     frame_id: int
     score: float = Field(description="with retrieval 'covisible': the share of the first estimate's points "
                                      "this frame sees, each weighted by how alike its view of the point is "
-                                     "to the query's (ray angle, distance ratio; 0 for a frame kept from appearance retrieval to fill "
-                                     "up N); with 'appearance': cosine similarity of the global descriptors")
+                                     "to the query's (ray angle, distance ratio); 0 for a frame kept from "
+                                     "appearance retrieval to fill up N; with 'appearance': cosine "
+                                     "similarity of the global descriptors")
 
 
 class DenseMap(BaseModel):
