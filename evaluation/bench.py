@@ -273,7 +273,7 @@ def _register(store: SceneStore, scene_id: str, layout, names: list[str], index:
     total = t_frames + t_again
     mean = lambda key: float(np.mean([s[key] for s in steps]))
     return {"frames": len(names), "total_s": total, "frames_per_s": len(names) / total if total else None,
-            "retriangulate_s": t_again,
+            "retriangulate_s": t_again, "frame_ids": ids,     # in map order: what `retrieved` names
             "mean_ms": {"make_frame": mean("make_frame"), "frame_record": mean("features"),
                         "triangulate": mean("triangulate"), "add_frame": mean("store"),
                         "total": 1e3 * t_frames / len(names)}
