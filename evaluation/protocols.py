@@ -119,7 +119,12 @@ def _write_revisit(args) -> int:
     if list(frames.names) != expected:
         print(f"error: {args.data_dir}: frames are not named frame-000000 ... in walk order", file=sys.stderr)
         return 2
-    split = revisit_split(list(frames.poses), args.map_frames or len(expected) // 2, map_every=args.map_every)
+    n_map = len(expected) // 2 if args.map_frames is None else args.map_frames
+    if not 0 < n_map < len(expected) or args.map_every < 1:
+        print(f"error: --map-frames must be 1 to {len(expected) - 1} (the walk has {len(expected)} frames) and "
+              f"--map-every at least 1", file=sys.stderr)
+        return 2
+    split = revisit_split(list(frames.poses), n_map, map_every=args.map_every)
     args.out.write_text(json.dumps(split, indent=1) + "\n")
     print(f"{args.out}: {len(split['map'])} map frames, {len(split['query'])} queries")
     return 0

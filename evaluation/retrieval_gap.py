@@ -1,8 +1,8 @@
 """How far from the query were the frames it was matched to? A diagnosis of retrieval in a bench run.
 
 For each query of a ``dsmloc bench --json`` run: the camera-centre distance from its true pose to each
-frame the method retrieved, against the nearest registered frame that looks the same way (optical
-axes within the revisit rule's 30 degrees). A query matched to frames much further away than the
+frame the method retrieved, against the nearest registered frame that looks the same way (rotation
+within the revisit rule's 30 degrees). A query matched to frames much further away than the
 nearest one is a retrieval failure, whatever the matcher does afterwards; this is how the kitchen's
 second pass was found matched to frames a metre behind it (docs/benchmarks.md).
 
@@ -18,19 +18,20 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.camera import pose_errors
+
 from .bench import load_split, read_poses
 from .protocols import REVISIT_DEG
 
 
 def gaps(query_pose: np.ndarray, map_poses: np.ndarray, retrieved: list[int]) -> tuple[np.ndarray, float]:
     """(distances in m from the query's camera centre to each retrieved map frame, given as indices into
-    ``map_poses`` (m, 4, 4)), and the distance to the nearest map frame within REVISIT_DEG of its axis
-    (inf if none)."""
-    centres = map_poses[:, :3, 3]
-    dist = np.linalg.norm(centres - query_pose[:3, 3], axis=1)
-    alike = map_poses[:, :3, 2] @ query_pose[:3, 2] >= np.cos(np.radians(REVISIT_DEG))
-    nearest = float(dist[alike].min()) if alike.any() else float("inf")
-    return dist[np.asarray(retrieved, int)], nearest
+    ``map_poses`` (m, 4, 4)), and the distance to the nearest map frame whose rotation is within the
+    revisit rule's angle of the query's (inf if none), as :func:`evaluation.protocols.near_some` judges."""
+    errors = np.array([pose_errors(m, query_pose) for m in map_poses]).reshape(-1, 2)
+    alike = errors[:, 1] < REVISIT_DEG
+    nearest = float(errors[alike, 0].min()) if alike.any() else float("inf")
+    return errors[np.asarray(retrieved, int), 0], nearest
 
 
 def report(result: dict, method: str, poses_dir: Path | None = None, data_dir: Path | None = None) -> list[dict]:
@@ -77,6 +78,7 @@ def main(argv=None) -> int:
                   f" cm away, nearest registered frame {r['nearest_cm']:.0f} cm")
     for label, sel in (("within", [r for r in rows if r["error_cm"] <= args.beyond_cm]),
                        ("beyond", [r for r in rows if r["error_cm"] > args.beyond_cm])):
+        sel = [r for r in sel if r["retrieved_cm"]]      # a query that failed before retrieval has none
         if sel:
             excess = [np.mean(r["retrieved_cm"]) - r["nearest_cm"] for r in sel]
             print(f"{len(sel)} queries {label} {args.beyond_cm:g} cm: retrieved frames a median "

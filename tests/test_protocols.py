@@ -86,3 +86,12 @@ def test_revisit_needs_frames_named_in_walk_order(shared_data, tmp_path):
                         "--out", str(tmp_path / "split.json")], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "frames are not named frame-000000" in r.stderr
     assert not (tmp_path / "split.json").exists()
+
+
+@pytest.mark.parametrize("option", [["--map-frames", "0"], ["--map-frames", "211"], ["--map-every", "0"]])
+def test_revisit_refuses_a_first_part_that_is_not_one(shared_data, tmp_path, option):
+    r = subprocess.run([sys.executable, "-m", "evaluation.protocols", "revisit", str(shared_data / "icl_livingroom1"),
+                        *option, "--out", str(tmp_path / "split.json")], cwd=REPO, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and "--map-frames must be 1 to 210 (the walk has 211 frames)" in r.stderr
+    assert not (tmp_path / "split.json").exists()
