@@ -37,6 +37,11 @@ def coord_key(t_m: float) -> str:
     return f"coord_pct_{_num(100 * t_m)}cm"
 
 
+REACHABLE_KEY = "coord_reachable_pct_10cm"
+"""Dict key of the share of cells that some retrieved frame holds a point within 10 cm for
+(:mod:`evaluation.reachable`): the ceiling of ``coord_pct_10cm``."""
+
+
 def _num(x: float) -> str:
     return f"{x:g}"
 
@@ -56,20 +61,23 @@ def share_within(errors: np.ndarray | Sequence[float], threshold: float) -> floa
 
 
 def summarize(errors: Sequence[tuple[float, float]], latencies_s: Sequence[float],
-              coord_errors: np.ndarray | Iterable[np.ndarray] | None = None) -> dict:
+              coord_errors: np.ndarray | Iterable[np.ndarray] | None = None,
+              reachable_errors: Iterable[np.ndarray] | None = None) -> dict:
     """Score one method over a query set.
 
     ``errors``: one ``(translation metres, rotation degrees)`` per query; ``(inf, inf)`` (or anything
     non-finite) = no pose. ``latencies_s``: one wall time in seconds per query (failures included, they
     cost time too), or empty if not measured. ``coord_errors``: optional scene-coordinate errors in
     metres, pooled over all queries (one array, or one array per query, concatenated here), e.g. from
-    :func:`coordinate_accuracy`.
+    :func:`coordinate_accuracy`; ``reachable_errors`` likewise, from
+    :func:`evaluation.reachable.reachable_errors`.
 
     Returns ``n_queries``, ``n_localized``, ``failures``, ``median_t_cm`` / ``median_r_deg`` (over all
     queries, failures as inf), ``mean_t_cm`` / ``mean_r_deg`` (over localized queries; None if none),
     one ``pct_<t>cm_<r>deg`` per :data:`POSE_THRESHOLDS` (over all queries), ``latency_p50_ms`` /
     ``latency_p90_ms`` (linear-interpolated percentiles), and with ``coord_errors`` also ``n_coord_cells``
-    and one ``coord_pct_<t>cm`` per :data:`COORD_THRESHOLDS_M`. Undefined figures (no queries) are None.
+    and one ``coord_pct_<t>cm`` per :data:`COORD_THRESHOLDS_M`, and with ``reachable_errors``
+    :data:`REACHABLE_KEY`. Undefined figures (no queries) are None.
     """
     lat = np.asarray(list(latencies_s), dtype=np.float64).reshape(-1)
     if lat.size and lat.size != len(errors):
@@ -93,15 +101,20 @@ def summarize(errors: Sequence[tuple[float, float]], latencies_s: Sequence[float
     out["latency_p50_ms"] = _percentile_ms(lat, 50)
     out["latency_p90_ms"] = _percentile_ms(lat, 90)
     if coord_errors is not None:
-        if isinstance(coord_errors, np.ndarray):
-            pooled = coord_errors.reshape(-1)
-        else:
-            parts = [np.asarray(c, np.float64).reshape(-1) for c in coord_errors]
-            pooled = np.concatenate(parts) if parts else np.zeros(0)
+        pooled = _pooled(coord_errors)
         out["n_coord_cells"] = int(pooled.size)
         for thr in COORD_THRESHOLDS_M:
             out[coord_key(thr)] = share_within(pooled, thr)
+    if reachable_errors is not None:
+        out[REACHABLE_KEY] = share_within(_pooled(reachable_errors), 0.10)
     return out
+
+
+def _pooled(errors: np.ndarray | Iterable[np.ndarray]) -> np.ndarray:
+    if isinstance(errors, np.ndarray):
+        return errors.reshape(-1)
+    parts = [np.asarray(c, np.float64).reshape(-1) for c in errors]
+    return np.concatenate(parts) if parts else np.zeros(0)
 
 
 def query_records(query: dict, methods: Sequence[str]) -> list[dict]:
@@ -146,6 +159,7 @@ def _columns() -> list[tuple[str, str, str]]:
     cols += [("failures", "failures", "d"), ("p50 ms", "latency_p50_ms", ".0f"),
              ("p90 ms", "latency_p90_ms", ".0f")]
     cols += [(f"coords <{_num(100 * t)}cm %", coord_key(t), ".1f") for t in COORD_THRESHOLDS_M]
+    cols += [("reachable <10cm %", REACHABLE_KEY, ".1f")]
     return cols
 
 

@@ -42,6 +42,10 @@ class MethodConfig:
     matcher: str = "dense"          # "dense" (coarse-to-fine correlation) or "sparse" (SIFT, mutual NN)
     covisible: bool = True          # retrieve again: the frames that see a first estimate's points
     covisible_soft: bool = True     # ... each point weighted by how alike the two views of it are
+    # ... and chosen to cover the first estimate's points together rather than ranked by share: a
+    # fuller coordinate map (kitchen cells within 10 cm 71.8 -> 75.0 %) but the pose worse there
+    # (dsm (2 cm, 2°) 96.7 -> 93.9 %; better on TUM and ICL revisit), so an ablation, off
+    covisible_cover: bool = False
     prior_levels: int = 1           # levels (coarse first) of that first estimate: 1/32 was as good
     prior_threshold_px: float = 32.0  # as 1/16 on generated rooms, and cheaper; PnP threshold one cell
     refine: bool = True             # PnP on per-frame, sub-cell correspondences (pipeline/refine.py)
@@ -206,7 +210,8 @@ def _retrieve_covisible(p: Prepared, store: SceneStore, conf: MethodConfig) -> N
         return
     centre, points = pnp.pose_c2w[:3, 3], pts[pnp.inliers]
     ids, poses, ks = store.cameras(p.scene_id)
-    hits = retrieval.covisible(ids, poses, ks, points, centre, conf.retrieve, conf.covisible_soft)
+    hits = retrieval.covisible(ids, poses, ks, points, centre, conf.retrieve, conf.covisible_soft,
+                                conf.covisible_cover)
     if not hits:
         p.extra["retrieval"] = "appearance"
         return

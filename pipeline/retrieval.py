@@ -5,11 +5,12 @@ Two rules, one per situation:
 * **appearance** (the paper): the N frames whose global descriptor (VLAD, FAISS) is closest to the
   query's. It needs nothing but the image, so it is the first step of every query;
 * **co-visibility**: the N frames that see most of a set of world points, with a viewpoint close
-  enough to match (ray angle and distance ratio bounded). The points come from a first, cheap pose
-  estimate of the same query (or, in a video, from the previous frame). Appearance retrieval only
-  needs one good frame among its N for that estimate to land; the frames it then brings are the ones
-  a pose oracle would pick, not the ones that merely look alike: on the kitchen notes, oracle
-  retrieval lifted dense top-1 from 78 % to 84 % within 5 cm / 5 degrees (REFERENCE_NOTES).
+  enough to match (ray angle and distance ratio bounded), or that together see them best. The
+  points come from a first, cheap pose estimate of the same query (or, in a video, from the
+  previous frame). Appearance retrieval only needs one good frame among its N for that estimate to
+  land; the frames it then brings are the ones a pose oracle would pick, not the ones that merely
+  look alike: on the kitchen notes, oracle retrieval lifted dense top-1 from 78 % to 84 % within
+  5 cm / 5 degrees (REFERENCE_NOTES).
 """
 from __future__ import annotations
 
@@ -49,7 +50,7 @@ def subsample(points: np.ndarray) -> np.ndarray:
 
 
 def covisible(ids: np.ndarray, poses_c2w: np.ndarray, ks: np.ndarray, points: np.ndarray, centre: np.ndarray,
-              n: int, soft: bool = True) -> list[tuple[int, float]]:
+              n: int, soft: bool = True, cover: bool = False) -> list[tuple[int, float]]:
     """The ``n`` frames (ids with their camera-to-world poses and fx, fy, cx, cy at the backbone
     resolution) that see the largest share of ``points`` (world, m x 3) from a viewpoint like the one at
     ``centre``: in front of the camera, inside the image, ray angle and distance ratio bounded.
@@ -60,7 +61,13 @@ def covisible(ids: np.ndarray, poses_c2w: np.ndarray, ks: np.ndarray, points: np
     the query, which sees all of it from afar, beats the frames beside it that see most of it as the
     query does; the kitchen's second pass was matched to such frames (56-110 cm away while frames
     24-41 cm away were registered) and every method missed those queries by 3-17 cm. The bounds stay
-    the only constants. Returns (frame id, weighted share seen), best first; frames that see none are
+    the only constants.
+
+    With ``cover`` the frames are chosen greedily instead of ranked: each next one for the most it
+    adds, per point, over the best view of that point among the frames already chosen. Why: ranked
+    by share, the first places go to near-twins of the best frame, which add candidates for the same
+    cells and none for the rest of the view; on the kitchen 11 % of the query cells fell outside all
+    5 frames. Returns (frame id, weighted share seen), in the order chosen; frames that see none are
     left out."""
     if len(points) == 0 or len(ids) == 0:
         return []
@@ -91,6 +98,19 @@ def covisible(ids: np.ndarray, poses_c2w: np.ndarray, ks: np.ndarray, points: np
     else:
         alike = (cos >= np.cos(np.radians(MAX_RAY_ANGLE_DEG))) & (ratio <= MAX_DISTANCE_RATIO) \
             & (ratio >= 1 / MAX_DISTANCE_RATIO)
-    share = (inside * alike).mean(axis=1)
-    order = np.argsort(-share, kind="stable")[:n]
+    seen = inside * alike                                                 # (F, m)
+    share = seen.mean(axis=1)
+    if not cover:
+        order = np.argsort(-share, kind="stable")[:n]
+    else:
+        order, best = [], np.zeros(seen.shape[1])
+        for _ in range(min(n, len(ids))):
+            gain = np.maximum(seen - best, 0).sum(axis=1)
+            gain[order] = -1.0
+            i = int(np.argmax(gain))
+            if gain[i] <= 0:     # nothing adds any more: the rest by share
+                order += [j for j in np.argsort(-share, kind="stable") if j not in order][:n - len(order)]
+                break
+            order.append(i)
+            best = np.maximum(best, seen[i])
     return [(int(ids[i]), float(share[i])) for i in order if share[i] > 0]

@@ -63,6 +63,26 @@ def test_the_nearer_viewpoint_wins_when_both_frames_see_everything():
     assert soft[0][0] == 2 and soft[0][1] > 0.5 > soft[1][1] > 0
 
 
+def test_cover_adds_the_frame_that_sees_what_the_first_ones_miss():
+    """Three near-twin frames see the left half of the query's view, one frame a little further back
+    sees the right half: ranked by share the twins fill the first places; chosen to cover, the second
+    frame is the one that sees the other half, and the twins follow."""
+    rng = np.random.default_rng(2)
+    left = rng.uniform(-0.05, 0.05, (200, 3)) + [0.0, 0.4, 0.0]
+    right = rng.uniform(-0.05, 0.05, (200, 3)) + [0.0, -0.4, 0.0]
+    points = np.concatenate([left, right])
+    twins = [look_at(np.array([1.0, 0.1 + d, 0.0]), target=(0.0, 0.4, 0.0)) for d in (0.0, 0.02, 0.04)]
+    other = look_at(np.array([1.2, -0.1, 0.0]), target=(0.0, -0.4, 0.0))
+    poses, ids = np.stack(twins + [other]), np.array([1, 2, 3, 4])
+    ks, centre = np.tile(K, (4, 1)), np.array([1.0, 0.0, 0.0])
+    ranked = covisible(ids, poses, ks, points, centre, n=4)
+    assert [f for f, _ in ranked] == [1, 2, 3, 4]
+    covered = covisible(ids, poses, ks, points, centre, n=4, cover=True)
+    assert [f for f, _ in covered] == [1, 4, 2, 3]
+    assert dict(covered) == pytest.approx(dict(ranked))      # the same shares, another order
+    assert covisible(ids, poses, ks, points, centre, n=2, cover=True) == covered[:2]
+
+
 def test_no_points_or_no_frames_give_nothing():
     poses = ring([0], 2.0)
     assert covisible(np.array([1]), poses, K[None], np.zeros((0, 3)), np.zeros(3), 5) == []
