@@ -324,7 +324,8 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
            "true_position": np.asarray(true_pose)[:3, 3].tolist(),
            "temporal": res.extra.get("temporal") if res is not None else None,
            "retrieval": res.extra.get("retrieval", "appearance") if res is not None else None,
-           # median reprojection error of the map's RANSAC inliers, which sets the refinement's threshold
+           # the median reprojection error at the map's pose that set the refinement's threshold (of the
+           # map's RANSAC inliers, or of the keypoints where they stand alone)
            "refine_noise_px": res.extra.get("refine_noise_px") if res is not None else None,
            "refine_matches": res.extra.get("refine_matches") if res is not None else None}
     for thr in COORD_THRESHOLDS_M:

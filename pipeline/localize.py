@@ -75,6 +75,10 @@ class MethodConfig:
     # which first estimate found them: refined from the dense pose alone, `dsm` and `top1` ended
     # 1.5 cm apart on the same 670 keypoints (kitchen queries 632-640, 716-728)
     keypoints_ransac: bool = False
+    # ... with a threshold scaled to their own residuals at the map's pose rather than to the cells':
+    # Net_coords' smoother map has smaller residuals (kitchen 2.3-3.0 px against top-1's 3.1-3.6), which
+    # tightened dsm's keypoint RANSAC below top1's; ICL revisit dsm 52 -> 60 % within (1 cm, 1°)
+    keypoints_own_noise: bool = True
 
 
 METHODS: dict[str, MethodConfig] = {
@@ -266,10 +270,11 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
     """The map's RANSAC pose refined on the keypoints matched near where that pose puts them and, unless
     there are enough of those to stand alone (``conf.keypoints_alone_from``), on every retrieved
     frame's sub-cell correspondences of (up to ``conf.refine_cells``) inlier cells; with a loss
-    threshold scaled to the map's own residuals. Keypoints standing alone get their own RANSAC
-    instead (``conf.keypoints_ransac``) and are matched once more from its pose, in a tighter disc.
-    Returns the pose, that median residual (px) and the correspondences' counts, which the benchmark
-    records per query."""
+    threshold scaled to the median residual at the map's pose of the map's RANSAC inliers, or of the
+    keypoints where they stand alone (``conf.keypoints_own_noise``). Keypoints standing alone get
+    their own RANSAC instead (``conf.keypoints_ransac``) and are matched once more from its pose, in a
+    tighter disc. Returns the pose, that median residual (px) and the correspondences' counts, which
+    the benchmark records per query."""
     k = p.pyr.intrinsics
     empty = (np.zeros((0, 2)), np.zeros((0, 3)))
     guided = (sparse.matches_by_projection(p.query_keypoints(), p.views, pnp.pose_c2w, k, conf.guided_radius_px)
@@ -285,7 +290,8 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
                                        refine.spread(chosen, conf.refine_cells), cell_centres(h, w),
                                        conf.refine_window)
         counts["dense"] = len(cells[0])
-    noise = np.median(reprojection_errors(pnp.pose_c2w, pix[pnp.inliers], pts[pnp.inliers], k))
+    scored = guided if alone and conf.keypoints_own_noise else (pix[pnp.inliers], pts[pnp.inliers])
+    noise = np.median(reprojection_errors(pnp.pose_c2w, scored[0], scored[1], k))
     threshold = float(np.clip(conf.refine_residual_scale * noise, conf.refine_min_px, conf.pnp_threshold_px))
     own = (solve_pnp(guided[0], guided[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers)
            if alone and conf.keypoints_ransac else None)

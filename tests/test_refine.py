@@ -126,3 +126,34 @@ def test_reprojection_errors_measure_pixels_and_refuse_points_behind():
     pts3d = np.array([[0.1, 0.0, 2.0], [0.3, 0.2, 4.0], [0.1, 0.0, -1.0]])
     pix = np.array([[319.5, 239.5], [319.5 + 25.0 + 3.0, 239.5 + 25.0 - 4.0], [319.5, 239.5]])
     np.testing.assert_allclose(reprojection_errors(pose, pix, pts3d, k), [0.0, 5.0, np.inf])
+
+
+def test_keypoints_standing_alone_set_the_loss_threshold_from_their_own_residuals(api, icl):
+    """Where enough keypoints match near the map's pose to refine it alone, the threshold of their
+    RANSAC and refinement is scaled to their median residual at that pose, not to the cells' (which
+    Net_coords' smoother map makes smaller: it tightened dsm's keypoint RANSAC below top1's)."""
+    from dataclasses import replace
+
+    from pipeline import sparse
+    from pipeline.camera import Intrinsics
+    from pipeline.frames import decode_image
+    from pipeline.localize import estimate, method_config, prepare
+    from pipeline.pnp import reprojection_errors
+
+    rt = api.app.state.runtime
+    conf = method_config("dsm", rt.models)
+    p = prepare(decode_image(icl.image(45)), Intrinsics(**icl.K), rt.store, api.icl_scene, rt.models, conf)
+    k = p.pyr.intrinsics
+    own = estimate(p, conf, rt.models, "dsm")
+    cells = estimate(p, replace(conf, keypoints_own_noise=False), rt.models, "dsm")
+    at_map = estimate(p, replace(conf, refine=False), rt.models, "dsm")     # the same seeded RANSAC: the map's pose
+    assert own.extra["refine_matches"]["keypoints_alone"]
+    guided = sparse.matches_by_projection(p.query_keypoints(), p.views, at_map.pose_c2w, k, conf.guided_radius_px)
+    assert own.extra["refine_noise_px"] == pytest.approx(
+        float(np.median(reprojection_errors(at_map.pose_c2w, guided[0], guided[1], k))))
+    assert cells.extra["refine_noise_px"] == pytest.approx(float(np.median(reprojection_errors(
+        at_map.pose_c2w, at_map.extra["inliers_px"], at_map.extra["inliers_xyz"], k))))
+    assert own.extra["refine_noise_px"] != pytest.approx(cells.extra["refine_noise_px"])
+    for r in (own, cells):
+        t, deg = pose_errors(r.pose_c2w, icl.pose(45))
+        assert t < 0.02 and deg < 1.0, (t, deg)
