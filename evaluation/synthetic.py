@@ -15,6 +15,13 @@ and stored as if it were the RGB camera's. The depth then disagrees with the pos
 depends on the geometry, not by a scale. The poses, the scoring truth, stay exact:
 
     python -m evaluation.synthetic --seed 200003 --frames 160 --depth-baseline 0.025 --out /tmp/synth-kinect
+
+``--changes N`` makes the second pass find the room changed, as the kitchen's did (objects on the
+table moved between its passes): the queries' half is rendered with ``N`` of the room's movable
+objects (items, crates, benches) taken away or turned where they stand, the map's half as it was.
+The truth stays exact; what changes is what there is to match:
+
+    python -m evaluation.synthetic --seed 200009 --frames 240 --changes 3 --out /tmp/synth-changed
 """
 from __future__ import annotations
 
@@ -36,7 +43,7 @@ def displace_depth(scene, baseline_m: float) -> None:
     for i, f in enumerate(scene.frames):
         h, w = f.depth_m.shape
         rng = np.random.default_rng(np.random.SeedSequence([scene.seed, 5, i]))
-        _, f.depth_m = scene.room.render(f.pose @ shift, scene.intrinsics, w, h, rng=rng, kinect_noise=True)
+        _, f.depth_m = scene.room_of(i).render(f.pose @ shift, scene.intrinsics, w, h, rng=rng, kinect_noise=True)
 
 
 def main(argv=None):
@@ -49,16 +56,23 @@ def main(argv=None):
     ap.add_argument("--map-every", type=int, default=1, help="register every k-th frame of the first half")
     ap.add_argument("--depth-baseline", type=float, default=0.0, metavar="M",
                     help="record the depth from a camera this far to the side, as if co-located (default: 0)")
+    ap.add_argument("--changes", type=int, default=0, metavar="N",
+                    help="the queries' half sees N movable objects taken away or turned (default: 0)")
     args = ap.parse_args(argv)
     if args.seed < 200000:
         ap.error("use seeds >= 200000: lower ones are training or validation rooms")
-    scene = generate_scene(args.seed, n_frames=args.frames, kinect_noise=True)
+    if args.changes < 0:
+        ap.error("--changes must be >= 0")
+    scene = generate_scene(args.seed, n_frames=args.frames, kinect_noise=True, changes=args.changes,
+                           changed_from=args.frames // 2)
     if args.depth_baseline:
         displace_depth(scene, args.depth_baseline)
     write_7scenes_layout(scene, args.out)
     split = revisit_split([f.pose for f in scene.frames], args.frames // 2, map_every=args.map_every)
     (args.out / "split.json").write_text(json.dumps(split, indent=1))
-    print(f"{args.out}: {len(split['map'])} map frames, {len(split['query'])} queries")
+    print(f"{args.out}: {len(split['map'])} map frames, {len(split['query'])} queries"
+          + (f"; the queries' half changed: {', '.join(scene.changes) or 'nothing movable in this room'}"
+             if args.changes else ""))
 
 
 if __name__ == "__main__":

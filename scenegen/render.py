@@ -85,6 +85,7 @@ class Room:
     def __init__(self, layout: Layout, seed: int, photos: tuple[np.ndarray, ...] | None = None):
         self.layout = layout
         self.seed = seed
+        self.photos = photos
         tex_seeds = np.random.SeedSequence([seed, 2]).spawn(6 * len(layout.boxes))
         frames, images, levels = [], [], []
         for b, box in enumerate(layout.boxes):

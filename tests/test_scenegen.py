@@ -157,3 +157,30 @@ def test_photo_textures_are_free_and_only_where_asked():
     assert all(np.array_equal(x.rgb, y.rgb) for x, y in zip(a.frames, b.frames))
     assert not all(np.array_equal(x.rgb, y.rgb) for x, y in zip(a.frames, plain.frames))
     assert all(np.array_equal(x.depth_m, y.depth_m) for x, y in zip(a.frames, plain.frames))  # same room
+
+
+def test_a_changed_second_pass_moves_only_what_it_says():
+    """``changes``: the second half sees some movable objects taken away or turned; the first half is
+    the unchanged room's, frame for frame, and the second half's other surfaces render as before."""
+    plain = generate_scene(seed=200009, n_frames=12, width=W, height=H)
+    changed = generate_scene(seed=200009, n_frames=12, width=W, height=H, changes=3)
+    assert changed.changed_from == 6 and len(changed.changes) == 3
+    for a, b in zip(plain.frames[:6], changed.frames[:6]):
+        np.testing.assert_array_equal(a.rgb, b.rgb)
+    before, after = plain.room.layout.boxes, changed.changed_room.layout.boxes
+    moved = [i for i, (x, y) in enumerate(zip(before, after)) if x.yaw != y.yaw or not np.array_equal(x.centre, y.centre)]
+    assert len(moved) == 3 and all(before[i].name in ("item", "crate", "bench") for i in moved)
+    for i in moved:
+        what = next(c for c in changed.changes if c.startswith(f"{before[i].name} {i} "))
+        if what.endswith("removed"):
+            assert after[i].centre[2] < -5                       # sunk below the floor
+        else:
+            assert after[i].yaw != before[i].yaw and np.array_equal(after[i].centre, before[i].centre)
+            later = np.array([f.pose[:3, 3] for f in changed.frames[6:]])
+            assert after[i].distance(later).min() >= 0.1
+    # the textures of every box are the unchanged room's (seeded per box)
+    np.testing.assert_array_equal(plain.room.atlas, changed.changed_room.atlas)
+    assert any(not np.array_equal(a.depth_m, b.depth_m) for a, b in zip(plain.frames[6:], changed.frames[6:]))
+    again = generate_scene(seed=200009, n_frames=12, width=W, height=H, changes=3)
+    assert again.changes == changed.changes
+    np.testing.assert_array_equal(again.frames[-1].rgb, changed.frames[-1].rgb)
