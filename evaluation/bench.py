@@ -52,8 +52,8 @@ from pipeline.scene_coords import coordinate_pyramid
 from scene_store.layouts import read_layout
 from scene_store.store import SceneStore
 
-from .metrics import (COORD_THRESHOLDS_M, REACHABLE_KEY, coord_key, coordinate_accuracy, format_table, share_within,
-                      summarize)
+from .metrics import (CONFIDENT_KEY, CONFIDENT_SHARE_KEY, COORD_THRESHOLDS_M, REACHABLE_KEY, coord_key,
+                      coordinate_accuracy, format_table, share_within, summarize)
 from .profile import format_profile, peak_rss_mb
 from .reachable import reachable_errors
 
@@ -185,7 +185,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
         registration = _register(store, scene.id, layout, map_names, index, image_k, depth_intrinsics, scale,
                                  models, say, truth, map_points == "triangulated")
         per_query = []
-        acc = {m: {"errors": [], "lat": [], "coord": [], "reach": [], "maps": {}} for m in runnable}
+        acc = {m: {"errors": [], "lat": [], "coord": [], "reach": [], "confident": [], "maps": {}} for m in runnable}
         true_maps = {}
         # "<method>@video": the queries in frame order as one sequence, with temporal fusion
         sequences = {m: Sequences(idle_s=1e9) for m in runnable if "@" in m}
@@ -211,7 +211,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
     for m in runnable:
         dense = parse_method(m.split("@")[0]).matcher == "dense"   # sparse makes no coordinate map: "—"
         summary[m] = summarize(acc[m]["errors"], acc[m]["lat"], acc[m]["coord"] if dense else None,
-                               acc[m]["reach"] if dense else None)
+                               acc[m]["reach"] if dense else None, acc[m]["confident"] if dense else None)
     summary = {m: summary[m] for m in methods}  # the order asked for
     config = {"data_dir": str(data_dir), "split": str(split_path), "methods": list(methods),
               "map_points": map_points,
@@ -283,6 +283,10 @@ def _register(store: SceneStore, scene_id: str, layout, names: list[str], index:
             if names else {}}
 
 
+CONFIDENT = METHODS["dsm"].min_confidence
+"""The confidence from which a cell counts as confident: the cells `dsm`'s PnP uses."""
+
+
 def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true_xyz, acc,
                   sequences: Sequences | None = None, keep_name: str | None = None) -> dict:
     """Localize one query with ``method``, score it, append to ``acc`` (and its predicted coordinate map
@@ -307,12 +311,16 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
         if keep_name is not None:
             acc["maps"][keep_name] = res.dense.coords_world
         reach = reachable_errors(true_xyz, store.load_views(scene_id, [fid for fid, _ in res.retrieved]))
+        known = np.isfinite(true_xyz).all(axis=-1)
+        confident = cerr[res.dense.confidence[known] >= CONFIDENT]
     else:  # nothing predicted: every cell with known truth is a miss
         cerr = reach = np.full(int(np.isfinite(true_xyz).all(axis=-1).sum()), math.inf)
+        confident = np.zeros(0)
     acc["errors"].append((t_m, r_deg))
     acc["lat"].append(latency)
     acc["coord"].append(cerr)
     acc["reach"].append(reach)
+    acc["confident"].append(confident)
     rec = {"localized": pose is not None, "t_m": t_m, "r_deg": r_deg, "latency_ms": 1e3 * latency,
            "reason": error or (res.reason if res is not None else ""),
            "inliers": res.inliers if res is not None else 0,
@@ -331,6 +339,8 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
     for thr in COORD_THRESHOLDS_M:
         rec[coord_key(thr)] = share_within(cerr, thr)
     rec[REACHABLE_KEY] = share_within(reach, 0.10)
+    rec[CONFIDENT_SHARE_KEY] = 100.0 * confident.size / cerr.size if cerr.size else None
+    rec[CONFIDENT_KEY] = share_within(confident, 0.10)
     return rec
 
 

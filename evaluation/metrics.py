@@ -41,6 +41,10 @@ REACHABLE_KEY = "coord_reachable_pct_10cm"
 """Dict key of the share of cells that some retrieved frame holds a point within 10 cm for
 (:mod:`evaluation.reachable`): the ceiling of ``coord_pct_10cm``."""
 
+CONFIDENT_SHARE_KEY, CONFIDENT_KEY = "confident_cells_pct", "coord_confident_pct_10cm"
+"""Dict keys of the share of cells the method is confident of, and of those the share within 10 cm:
+what a user who keeps only the confident part of the coordinate map gets."""
+
 
 def _num(x: float) -> str:
     return f"{x:g}"
@@ -62,7 +66,8 @@ def share_within(errors: np.ndarray | Sequence[float], threshold: float) -> floa
 
 def summarize(errors: Sequence[tuple[float, float]], latencies_s: Sequence[float],
               coord_errors: np.ndarray | Iterable[np.ndarray] | None = None,
-              reachable_errors: Iterable[np.ndarray] | None = None) -> dict:
+              reachable_errors: Iterable[np.ndarray] | None = None,
+              confident_errors: Iterable[np.ndarray] | None = None) -> dict:
     """Score one method over a query set.
 
     ``errors``: one ``(translation metres, rotation degrees)`` per query; ``(inf, inf)`` (or anything
@@ -70,14 +75,16 @@ def summarize(errors: Sequence[tuple[float, float]], latencies_s: Sequence[float
     cost time too), or empty if not measured. ``coord_errors``: optional scene-coordinate errors in
     metres, pooled over all queries (one array, or one array per query, concatenated here), e.g. from
     :func:`coordinate_accuracy`; ``reachable_errors`` likewise, from
-    :func:`evaluation.reachable.reachable_errors`.
+    :func:`evaluation.reachable.reachable_errors`; ``confident_errors`` the coordinate errors of the
+    cells the method was confident of, a subset of ``coord_errors``.
 
     Returns ``n_queries``, ``n_localized``, ``failures``, ``median_t_cm`` / ``median_r_deg`` (over all
     queries, failures as inf), ``mean_t_cm`` / ``mean_r_deg`` (over localized queries; None if none),
     one ``pct_<t>cm_<r>deg`` per :data:`POSE_THRESHOLDS` (over all queries), ``latency_p50_ms`` /
     ``latency_p90_ms`` (linear-interpolated percentiles), and with ``coord_errors`` also ``n_coord_cells``
     and one ``coord_pct_<t>cm`` per :data:`COORD_THRESHOLDS_M`, and with ``reachable_errors``
-    :data:`REACHABLE_KEY`. Undefined figures (no queries) are None.
+    :data:`REACHABLE_KEY`, and with ``confident_errors`` :data:`CONFIDENT_SHARE_KEY` and
+    :data:`CONFIDENT_KEY`. Undefined figures (no queries) are None.
     """
     lat = np.asarray(list(latencies_s), dtype=np.float64).reshape(-1)
     if lat.size and lat.size != len(errors):
@@ -107,6 +114,10 @@ def summarize(errors: Sequence[tuple[float, float]], latencies_s: Sequence[float
             out[coord_key(thr)] = share_within(pooled, thr)
     if reachable_errors is not None:
         out[REACHABLE_KEY] = share_within(_pooled(reachable_errors), 0.10)
+    if confident_errors is not None and coord_errors is not None:
+        confident = _pooled(confident_errors)
+        out[CONFIDENT_SHARE_KEY] = 100.0 * confident.size / pooled.size if pooled.size else None
+        out[CONFIDENT_KEY] = share_within(confident, 0.10)
     return out
 
 
@@ -159,7 +170,8 @@ def _columns() -> list[tuple[str, str, str]]:
     cols += [("failures", "failures", "d"), ("p50 ms", "latency_p50_ms", ".0f"),
              ("p90 ms", "latency_p90_ms", ".0f")]
     cols += [(f"coords <{_num(100 * t)}cm %", coord_key(t), ".1f") for t in COORD_THRESHOLDS_M]
-    cols += [("reachable <10cm %", REACHABLE_KEY, ".1f")]
+    cols += [("reachable <10cm %", REACHABLE_KEY, ".1f"), ("confident cells %", CONFIDENT_SHARE_KEY, ".1f"),
+             ("confident <10cm %", CONFIDENT_KEY, ".1f")]
     return cols
 
 

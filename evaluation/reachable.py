@@ -1,34 +1,34 @@
 """How much of a query's coordinate map the frames it was matched against could have got right at all.
 
-The dense stage can only answer a query cell with a point some retrieved frame holds. For each cell
-whose true point is known, the error of the best such point is the distance to the nearest of the
-retrieved frames' finest cells at the true point's projection: ``inf`` where it projects outside every
-one of them or onto a cell without depth. The share of cells within 10 cm by that measure is the
-ceiling of the ``coords <10cm`` column; the benchmark prints both, so that a short map can be told
-apart from a wrong match (on the kitchen 18 % of the cells were out of reach of their 5 frames).
+The dense stage answers each query cell with a point of one of the retrieved frames (top-1) or a
+blend of such points (Net_coords). For each cell whose true point is known, the distance to the
+nearest point the retrieved frames hold (their finest cells, anywhere in the frame) bounds how well
+a method that picks held points can do: ``inf`` where the frames hold no point at all. The share of
+cells within 10 cm by that measure is the ceiling of top-1's ``coords <10cm`` column (a blend can
+pass it, barely); the benchmark prints both, so that a map short of frames can be told apart from
+a wrong match (on the kitchen a quarter of the cells were out of reach of their 5 frames).
 """
 from __future__ import annotations
 
+import faiss
 import numpy as np
 
-from pipeline.camera import invert_pose, project_elementwise
-from pipeline.correlation import SceneView, level_intrinsics
+from pipeline.correlation import SceneView
 
 
 def reachable_errors(true_world: np.ndarray, views: list[SceneView]) -> np.ndarray:
     """Per cell with finite truth (row-major, as :func:`evaluation.metrics.coordinate_accuracy`), the
-    distance in metres from its true point (``(h, w, 3)`` world) to the nearest point the ``views``
-    hold for it (their finest level, at the cell the true point projects to); ``inf`` where none does."""
+    distance in metres from its true point (``(h, w, 3)`` world) to the nearest finest-level point
+    any of the ``views`` holds; ``inf`` where they hold none."""
     true = np.asarray(true_world, np.float64)
     pts = true[np.isfinite(true).all(axis=-1)]
-    best = np.full(len(pts), np.inf)
-    for v in views:
-        xyz = np.asarray(v.xyz[-1], np.float64)
-        hs, ws = xyz.shape[:2]
-        u, w, front = project_elementwise(pts, invert_pose(v.pose), level_intrinsics(v.intrinsics, len(v.xyz) - 1))
-        iu, iv = np.rint(np.where(front, u, -1)).astype(np.int64), np.rint(np.where(front, w, -1)).astype(np.int64)
-        inside = front & (iu >= 0) & (iu < ws) & (iv >= 0) & (iv < hs)
-        held = xyz[np.clip(iv, 0, hs - 1), np.clip(iu, 0, ws - 1)]
-        err = np.linalg.norm(held - pts, axis=-1)
-        best = np.minimum(best, np.where(inside & np.isfinite(err), err, np.inf))
-    return best
+    held = np.concatenate([np.asarray(v.xyz[-1], np.float64).reshape(-1, 3) for v in views]) if views \
+        else np.zeros((0, 3))
+    held = held[np.isfinite(held).all(axis=1)]
+    if not len(held) or not len(pts):
+        return np.full(len(pts), np.inf)
+    origin = held.mean(axis=0)           # float32 search near the origin: sub-millimetre exact
+    index = faiss.IndexFlatL2(3)
+    index.add((held - origin).astype(np.float32))
+    d2, _ = index.search((pts - origin).astype(np.float32), 1)
+    return np.sqrt(np.maximum(d2[:, 0].astype(np.float64), 0.0))

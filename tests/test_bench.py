@@ -43,6 +43,10 @@ def test_bench_scores_every_method_side_by_side(tmp_path):
         assert s["median_t_cm"] < 5, (m, s)
     assert result["summary"]["sparse"].get("coord_pct_5cm") is None          # no dense map: no figure
     assert 0 < result["summary"]["dsm"]["coord_pct_5cm"] <= 100
+    dsm = result["summary"]["dsm"]   # the map's ceiling and its confident part, beside the share within 10 cm
+    assert dsm["coord_pct_10cm"] <= dsm["coord_reachable_pct_10cm"] + 1e-9 <= 100 + 1e-9
+    assert 0 < dsm["confident_cells_pct"] <= 100 and 0 < dsm["coord_confident_pct_10cm"] <= 100
+    assert result["summary"]["sparse"].get("confident_cells_pct") is None
     recs = [q["methods"]["dsm"] for q in result["queries"]]
     assert all(rec["retrieval"] in ("covisible", "appearance") and len(rec["retrieved"]) == 5 for rec in recs)
     for q, rec in zip(result["queries"], recs):     # the record holds the estimate: it can be scored again
