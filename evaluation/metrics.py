@@ -39,7 +39,7 @@ def coord_key(t_m: float) -> str:
 
 REACHABLE_KEY = "coord_reachable_pct_10cm"
 """Dict key of the share of cells that some retrieved frame holds a point within 10 cm for
-(:mod:`evaluation.reachable`): the ceiling of ``coord_pct_10cm``."""
+(:mod:`evaluation.reachable`): the ceiling of top-1's ``coord_pct_10cm``."""
 
 CONFIDENT_SHARE_KEY, CONFIDENT_KEY = "confident_cells_pct", "coord_confident_pct_10cm"
 """Dict keys of the share of cells the method is confident of, and of those the share within 10 cm:

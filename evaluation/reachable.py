@@ -6,7 +6,7 @@ nearest point the retrieved frames hold (their finest cells, anywhere in the fra
 a method that picks held points can do: ``inf`` where the frames hold no point at all. The share of
 cells within 10 cm by that measure is the ceiling of top-1's ``coords <10cm`` column (a blend can
 pass it, barely); the benchmark prints both, so that a map short of frames can be told apart from
-a wrong match (on the kitchen a quarter of the cells were out of reach of their 5 frames).
+a wrong match (on the kitchen 15 % of the cells are out of reach of their 5 frames).
 """
 from __future__ import annotations
 

@@ -66,9 +66,9 @@ def covisible(ids: np.ndarray, poses_c2w: np.ndarray, ks: np.ndarray, points: np
     With ``cover`` the frames are chosen greedily instead of ranked: each next one for the most it
     adds, per point, over the best view of that point among the frames already chosen. Why: ranked
     by share, the first places go to near-twins of the best frame, which add candidates for the same
-    cells and none for the rest of the view; on the kitchen 11 % of the query cells fell outside all
-    5 frames. Returns (frame id, weighted share seen), in the order chosen; frames that see none are
-    left out."""
+    cells and none for the rest of the view; on the kitchen 15 % of the query cells have no point
+    within 10 cm in any of the 5 (``reachable`` in the benchmark). Returns (frame id, weighted share
+    seen), in the order chosen; frames that see none are left out."""
     if len(points) == 0 or len(ids) == 0:
         return []
     points = subsample(points).astype(np.float64)
