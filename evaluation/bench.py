@@ -306,15 +306,15 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
     latency = time.perf_counter() - t0
     pose = res.pose_c2w if res is not None and res.localized else None
     t_m, r_deg = pose_errors(pose, true_pose)
+    known = np.isfinite(true_xyz).all(axis=-1)
     if res is not None and res.dense is not None:
         cerr = coordinate_accuracy(res.dense.coords_world, true_xyz)
         if keep_name is not None:
             acc["maps"][keep_name] = res.dense.coords_world
         reach = reachable_errors(true_xyz, store.load_views(scene_id, [fid for fid, _ in res.retrieved]))
-        known = np.isfinite(true_xyz).all(axis=-1)
         confident = cerr[res.dense.confidence[known] >= CONFIDENT]
     else:  # nothing predicted: every cell with known truth is a miss
-        cerr = reach = np.full(int(np.isfinite(true_xyz).all(axis=-1).sum()), math.inf)
+        cerr = reach = np.full(int(known.sum()), math.inf)
         confident = np.zeros(0)
     acc["errors"].append((t_m, r_deg))
     acc["lat"].append(latency)
