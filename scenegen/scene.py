@@ -60,7 +60,7 @@ def rearranged(room: Room, n: int, rng: np.random.Generator, keep_clear: np.ndar
         box = layout.boxes[i]
         turned = copy.deepcopy(box)
         turned.yaw += float(rng.choice([-1.0, 1.0]) * rng.uniform(np.pi / 4, 3 * np.pi / 4))
-        if rng.random() < 0.5 and turned.distance(keep_clear).min() >= TURN_CLEARANCE:
+        if rng.random() < 0.5 and np.min(turned.distance(keep_clear), initial=np.inf) >= TURN_CLEARANCE:
             layout.boxes[i] = turned
             changes.append(f"{box.name} {i} turned")
         else:

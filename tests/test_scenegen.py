@@ -184,3 +184,7 @@ def test_a_changed_second_pass_moves_only_what_it_says():
     again = generate_scene(seed=200009, n_frames=12, width=W, height=H, changes=3)
     assert again.changes == changed.changes
     np.testing.assert_array_equal(again.frames[-1].rgb, changed.frames[-1].rgb)
+    # a change after the last frame: nothing to keep clear of, every frame the unchanged room's
+    late = generate_scene(seed=200009, n_frames=12, width=W, height=H, changes=3, changed_from=12)
+    assert len(late.changes) == 3
+    np.testing.assert_array_equal(late.frames[-1].rgb, plain.frames[-1].rgb)
