@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -261,7 +262,7 @@ def _register(store: SceneStore, scene_id: str, layout, names: list[str], index:
     makers = [lambda lf=lf, name=name: make_frame(lf.image, lf.depth, (poses or {}).get(name, lf.pose), image_k,
                                                   depth_k, scale, name=name) for lf, name in zip(raw, names)]
     steps, ids = [], []
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     for i, (fid, ms) in enumerate(register_frames(store, models.backbone, scene_id, makers, triangulated)):
         if isinstance(fid, Exception):
             raise fid
@@ -269,14 +270,15 @@ def _register(store: SceneStore, scene_id: str, layout, names: list[str], index:
         steps.append(ms)
         if (i + 1) % 25 == 0 or i + 1 == len(names):
             say(f"registered {i + 1}/{len(names)} map frames ({(i + 1) / (time.perf_counter() - t0):.2f} frames/s)")
-    t_frames = time.perf_counter() - t0
+    t_frames, cpu_frames = time.perf_counter() - t0, time.process_time() - cpu0
     if triangulated:            # as an import ends: every frame against its neighbours on both sides
         retriangulate(store, scene_id, ids)
     t_again = time.perf_counter() - t0 - t_frames
-    total = t_frames + t_again
+    total, cpu = t_frames + t_again, time.process_time() - cpu0   # all threads' CPU: how busy the cores were
     mean = lambda key: float(np.mean([s[key] for s in steps]))
     return {"frames": len(names), "total_s": total, "frames_per_s": len(names) / total if total else None,
-            "retriangulate_s": t_again, "frame_ids": ids,     # in map order: what `retrieved` names
+            "retriangulate_s": t_again, "cpu_s": cpu, "frames_cpu_s": cpu_frames, "frames_s": t_frames,
+            "frame_ids": ids,     # in map order: what `retrieved` names
             "mean_ms": {"make_frame": mean("make_frame"), "frame_record": mean("features"),
                         "triangulate": mean("triangulate"), "add_frame": mean("store"),
                         "total": 1e3 * t_frames / len(names)}
@@ -356,6 +358,11 @@ def report(result: dict) -> str:
                      f"{ms['make_frame']:.0f} ms make_frame + {ms['frame_record']:.0f} ms frame_record "
                      f"(read ahead) and {ms['triangulate']:.0f} ms triangulate + {ms['add_frame']:.0f} ms "
                      f"add_frame; then {reg.get('retriangulate_s', 0):.1f} s re-triangulating)")
+        if reg.get("cpu_s") is not None:     # runs before this figure was recorded have none
+            lines.append(f"registration CPU: {1e3 * reg['cpu_s'] / reg['frames']:.0f} ms a frame, "
+                         f"{reg['cpu_s'] / reg['total_s']:.2f} of {os.cpu_count()} cores busy; the pipelined "
+                         f"pass alone {1e3 * reg['frames_cpu_s'] / reg['frames']:.0f} ms a frame, "
+                         f"{reg['frames_cpu_s'] / reg['frames_s']:.2f} cores")
     return "\n".join(lines)
 
 

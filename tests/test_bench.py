@@ -1,5 +1,6 @@
 """The benchmark and ablation commands end to end on a generated room (never the evaluation scene)."""
 import json
+import os
 import subprocess
 import sys
 
@@ -33,10 +34,11 @@ def test_bench_scores_every_method_side_by_side(tmp_path):
     r = run("evaluation.bench", str(room), "--methods", "top1,dsm,sparse,dsm@video", "--limit-queries", "4",
             "--json", str(out), "--quiet")
     assert r.returncode == 0, r.stderr
-    assert "| dsm@video" in r.stdout and "registration:" in r.stdout
+    assert "| dsm@video" in r.stdout and "registration:" in r.stdout and "registration CPU:" in r.stdout
     result = json.loads(out.read_text())
     assert list(result["summary"]) == ["top1", "dsm", "sparse", "dsm@video"]
     assert len(result["queries"]) == 4
+    assert 0 < result["registration"]["cpu_s"] <= (os.cpu_count() or 1) * result["registration"]["total_s"] * 1.05
     for m in ("top1", "dsm", "dsm@video"):
         s = result["summary"][m]
         assert s["n_queries"] == 4 and s["failures"] == 0, (m, s)
