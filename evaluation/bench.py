@@ -186,7 +186,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
         registration = _register(store, scene.id, layout, map_names, index, image_k, depth_intrinsics, scale,
                                  models, say, truth, map_points == "triangulated")
         per_query = []
-        acc = {m: {"errors": [], "lat": [], "coord": [], "reach": [], "confident": [], "maps": {}} for m in runnable}
+        acc = {m: {"errors": [], "lat": [], "coord": [], "reach": [], "confident": [], "before": [], "maps": {}} for m in runnable}
         true_maps = {}
         # "<method>@video": the queries in frame order as one sequence, with temporal fusion
         sequences = {m: Sequences(idle_s=1e9) for m in runnable if "@" in m}
@@ -212,7 +212,8 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
     for m in runnable:
         dense = parse_method(m.split("@")[0]).matcher == "dense"   # sparse makes no coordinate map: "—"
         summary[m] = summarize(acc[m]["errors"], acc[m]["lat"], acc[m]["coord"] if dense else None,
-                               acc[m]["reach"] if dense else None, acc[m]["confident"] if dense else None)
+                               acc[m]["reach"] if dense else None, acc[m]["confident"] if dense else None,
+                               acc[m]["before"] if dense else None)
     summary = {m: summary[m] for m in methods}  # the order asked for
     config = {"data_dir": str(data_dir), "split": str(split_path), "methods": list(methods),
               "map_points": map_points,
@@ -311,18 +312,21 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
     known = np.isfinite(true_xyz).all(axis=-1)
     if res is not None and res.dense is not None:
         cerr = coordinate_accuracy(res.dense.coords_world, true_xyz)
+        before = (cerr if res.dense.network_coords is None
+                  else coordinate_accuracy(res.dense.network_coords, true_xyz))
         if keep_name is not None:
             acc["maps"][keep_name] = res.dense.coords_world
         reach = reachable_errors(true_xyz, store.load_views(scene_id, [fid for fid, _ in res.retrieved]))
         confident = cerr[res.dense.confidence[known] >= CONFIDENT]
     else:  # nothing predicted: every cell with known truth is a miss
-        cerr = reach = np.full(int(known.sum()), math.inf)
+        cerr = reach = before = np.full(int(known.sum()), math.inf)
         confident = np.zeros(0)
     acc["errors"].append((t_m, r_deg))
     acc["lat"].append(latency)
     acc["coord"].append(cerr)
     acc["reach"].append(reach)
     acc["confident"].append(confident)
+    acc["before"].append(before)
     rec = {"localized": pose is not None, "t_m": t_m, "r_deg": r_deg, "latency_ms": 1e3 * latency,
            "reason": error or (res.reason if res is not None else ""),
            "inliers": res.inliers if res is not None else 0,

@@ -41,6 +41,10 @@ REACHABLE_KEY = "coord_reachable_pct_10cm"
 """Dict key of the share of cells that some retrieved frame holds a point within 10 cm for
 (:mod:`evaluation.reachable`): the ceiling of top-1's ``coord_pct_10cm``."""
 
+BEFORE_POSE_KEY = "coord_before_pose_pct_10cm"
+"""Dict key of the share of cells within 10 cm in the map as the dense stage left it, before it was
+matched again from the pose (:mod:`pipeline.posed_map`): what the heads (or top-1) achieved alone."""
+
 CONFIDENT_SHARE_KEY, CONFIDENT_KEY = "confident_cells_pct", "coord_confident_pct_10cm"
 """Dict keys of the share of cells the method is confident of, and of those the share within 10 cm:
 what a user who keeps only the confident part of the coordinate map gets."""
@@ -67,7 +71,8 @@ def share_within(errors: np.ndarray | Sequence[float], threshold: float) -> floa
 def summarize(errors: Sequence[tuple[float, float]], latencies_s: Sequence[float],
               coord_errors: np.ndarray | Iterable[np.ndarray] | None = None,
               reachable_errors: Iterable[np.ndarray] | None = None,
-              confident_errors: Iterable[np.ndarray] | None = None) -> dict:
+              confident_errors: Iterable[np.ndarray] | None = None,
+              before_pose_errors: Iterable[np.ndarray] | None = None) -> dict:
     """Score one method over a query set.
 
     ``errors``: one ``(translation metres, rotation degrees)`` per query; ``(inf, inf)`` (or anything
@@ -76,7 +81,8 @@ def summarize(errors: Sequence[tuple[float, float]], latencies_s: Sequence[float
     metres, pooled over all queries (one array, or one array per query, concatenated here), e.g. from
     :func:`coordinate_accuracy`; ``reachable_errors`` likewise, from
     :func:`evaluation.reachable.reachable_errors`; ``confident_errors`` the coordinate errors of the
-    cells the method was confident of, a subset of ``coord_errors``.
+    cells the method was confident of, a subset of ``coord_errors``; ``before_pose_errors`` those of
+    the map before it was matched again from the pose.
 
     Returns ``n_queries``, ``n_localized``, ``failures``, ``median_t_cm`` / ``median_r_deg`` (over all
     queries, failures as inf), ``mean_t_cm`` / ``mean_r_deg`` (over localized queries; None if none),
@@ -84,7 +90,7 @@ def summarize(errors: Sequence[tuple[float, float]], latencies_s: Sequence[float
     ``latency_p90_ms`` (linear-interpolated percentiles), and with ``coord_errors`` also ``n_coord_cells``
     and one ``coord_pct_<t>cm`` per :data:`COORD_THRESHOLDS_M`, and with ``reachable_errors``
     :data:`REACHABLE_KEY`, and with ``confident_errors`` :data:`CONFIDENT_SHARE_KEY` and
-    :data:`CONFIDENT_KEY`. Undefined figures (no queries) are None.
+    :data:`CONFIDENT_KEY`, and with ``before_pose_errors`` :data:`BEFORE_POSE_KEY`. Undefined figures (no queries) are None.
     """
     lat = np.asarray(list(latencies_s), dtype=np.float64).reshape(-1)
     if lat.size and lat.size != len(errors):
@@ -114,6 +120,8 @@ def summarize(errors: Sequence[tuple[float, float]], latencies_s: Sequence[float
             out[coord_key(thr)] = share_within(pooled, thr)
     if reachable_errors is not None:
         out[REACHABLE_KEY] = share_within(_pooled(reachable_errors), 0.10)
+    if before_pose_errors is not None:
+        out[BEFORE_POSE_KEY] = share_within(_pooled(before_pose_errors), 0.10)
     if confident_errors is not None and coord_errors is not None:
         confident = _pooled(confident_errors)
         out[CONFIDENT_SHARE_KEY] = 100.0 * confident.size / pooled.size if pooled.size else None
@@ -170,7 +178,7 @@ def _columns() -> list[tuple[str, str, str]]:
     cols += [("failures", "failures", "d"), ("p50 ms", "latency_p50_ms", ".0f"),
              ("p90 ms", "latency_p90_ms", ".0f")]
     cols += [(f"coords <{_num(100 * t)}cm %", coord_key(t), ".1f") for t in COORD_THRESHOLDS_M]
-    cols += [("reachable <10cm %", REACHABLE_KEY, ".1f"), ("confident cells %", CONFIDENT_SHARE_KEY, ".1f"),
+    cols += [("before pose <10cm %", BEFORE_POSE_KEY, ".1f"), ("reachable <10cm %", REACHABLE_KEY, ".1f"), ("confident cells %", CONFIDENT_SHARE_KEY, ".1f"),
              ("confident <10cm %", CONFIDENT_KEY, ".1f")]
     return cols
 

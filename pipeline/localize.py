@@ -14,7 +14,7 @@ import numpy as np
 
 from scene_store.store import SceneStore
 
-from . import lens, refine, retrieval, sparse
+from . import lens, posed_map, refine, retrieval, sparse
 from .camera import Intrinsics
 from .correlation import Temporal
 from .dense import DenseConfig, DenseResult, regress
@@ -79,6 +79,15 @@ class MethodConfig:
     # Net_coords' smoother map has smaller residuals (kitchen 2.3-3.0 px against top-1's 3.1-3.6), which
     # tightened dsm's keypoint RANSAC below top1's; ICL revisit dsm 52 -> 60 % within (1 cm, 1°)
     keypoints_own_noise: bool = True
+    # The coordinate map matched again from the final pose (pipeline/posed_map.py): each cell's point
+    # chosen among the retrieved frames' points that the pose puts in the cell, by correlation
+    # ("corr") or nearest the camera ("nearest", an ablation)
+    pose_map: bool = True
+    pose_map_score: str = "corr"
+    # ... where the pose does not already accept the cell's own estimate: its reprojection at the pose
+    # more than this far from the cell's centre (one finest cell); ICL sparse map 97.2 -> 98.1 % within
+    # 10 cm with it, other tuning sets the same
+    pose_map_keep_px: float = 8.0
 
 
 METHODS: dict[str, MethodConfig] = {
@@ -258,6 +267,13 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
         pnp.pose_c2w, extra["refine_noise_px"], extra["refine_matches"] = _refined_pose(p, conf, models, dense, use,
                                                                                         pix, pts, pnp)
         timings["refine"] = 1e3 * (time.perf_counter() - t4)
+    if dense is not None and conf.pose_map and pnp.ok:
+        t5 = time.perf_counter()
+        dense.network_coords = dense.coords_world
+        dense.coords_world, dense.posed = posed_map.rematch(dense.coords_world, p.pyr.feats[-1], p.views,
+                                                            pnp.pose_c2w, p.pyr.intrinsics, conf.pose_map_score,
+                                                            conf.pose_map_keep_px)
+        timings["pose_map"] = 1e3 * (time.perf_counter() - t5)
     timings["total"] = 1e3 * (time.perf_counter() - p.t0)
     n_in = int(pnp.inliers.sum())
     extra["inliers_px"], extra["inliers_xyz"] = pix[pnp.inliers], pts[pnp.inliers]   # backbone pixels (viewer)

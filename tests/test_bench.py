@@ -46,9 +46,11 @@ def test_bench_scores_every_method_side_by_side(tmp_path):
     assert result["summary"]["sparse"].get("coord_pct_5cm") is None          # no dense map: no figure
     assert 0 < result["summary"]["dsm"]["coord_pct_5cm"] <= 100
     dsm = result["summary"]["dsm"]   # the map's ceiling and its confident part, beside the share within 10 cm
-    assert dsm["coord_pct_10cm"] <= dsm["coord_reachable_pct_10cm"] + 1e-9 <= 100 + 1e-9
-    top1 = result["summary"]["top1"]   # top-1 answers with held points: the ceiling binds it exactly
-    assert top1["coord_pct_10cm"] <= top1["coord_reachable_pct_10cm"] + 1e-9
+    assert dsm["coord_before_pose_pct_10cm"] <= dsm["coord_reachable_pct_10cm"] + 1e-9 <= 100 + 1e-9
+    # ... and matched again from the pose (pipeline/posed_map.py), the map is at least as good
+    assert dsm["coord_pct_10cm"] >= dsm["coord_before_pose_pct_10cm"]
+    top1 = result["summary"]["top1"]   # top-1's map answers with held points: the ceiling binds it exactly
+    assert top1["coord_before_pose_pct_10cm"] <= top1["coord_reachable_pct_10cm"] + 1e-9
     assert 0 < dsm["confident_cells_pct"] <= 100 and 0 < dsm["coord_confident_pct_10cm"] <= 100
     assert result["summary"]["sparse"].get("confident_cells_pct") is None
     recs = [q["methods"]["dsm"] for q in result["queries"]]

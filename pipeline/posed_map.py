@@ -1,0 +1,75 @@
+"""The coordinate map matched again once the pose is known: each cell's 3D point chosen among the
+retrieved frames' points that the pose puts in that cell.
+
+Why: coarse to fine, a cell can only find its point inside the window its parent's estimate points
+at. Where the parent was wrong the right point is never among the candidates, and Net_coords has
+nothing right to regress from (on kitchen-revisit-sfm 13 of the 28 points between the map's 71.8 %
+within 10 cm and 100 % were cells whose point a retrieved frame did hold). The final pose, fixed by
+thousands of cells and keypoints together, is far more reliable than any one cell, and with it the
+search for a cell's point is no longer a window but the cell itself: a retrieved frame's point
+belongs to a query cell when the pose projects it there. Among the points of several frames and
+surfaces (one seen through a gap, one occluded), the cell's feature picks the best-correlated, as
+the correlation stage does. Cells that no retrieved point reaches keep Net_coords' estimate.
+
+The point is placed on the ray through the cell's centre at the depth the chosen point has in the
+query camera: the cell's own coordinate, rather than that of a neighbouring pixel of another frame.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .camera import Intrinsics, invert_pose, transform
+from .correlation import SceneView, level_intrinsics
+
+
+def _project(pts: np.ndarray, w2c: np.ndarray, k: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel (u, v) at ``k``'s resolution and depth of world points (n, 3); u, v NaN behind the camera."""
+    cam = transform(np.asarray(pts, np.float64), w2c)
+    z = cam[:, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        front = np.where(z > 1e-3, z, np.nan)
+        return k.fx * cam[:, 0] / front + k.cx, k.fy * cam[:, 1] / front + k.cy, z
+
+
+def rematch(coords_world: np.ndarray, query_feats: np.ndarray, views: list[SceneView], pose_c2w: np.ndarray,
+            intrinsics: Intrinsics, score: str = "corr", keep_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(h, w, 3) world coordinates at the finest level and (h, w) bool: the cells that got a point
+    from the pose. ``coords_world`` (h, w, 3) is the dense stage's map, kept where no point lands and
+    where its own estimate reprojects within ``keep_px`` pixels (backbone resolution) of the cell's
+    centre; ``query_feats`` (h, w, C) the query's finest features, L2-normalised; ``intrinsics``
+    those of the backbone resolution. ``score``: "corr" (the best-correlated point) or "nearest" (the
+    point closest to the camera, a z-buffer: an ablation)."""
+    h, w, c = query_feats.shape
+    level = len(views[0].feats) - 1
+    k = level_intrinsics(intrinsics, level)
+    w2c = invert_pose(pose_c2w)
+    out = coords_world.reshape(-1, 3).copy()
+    free = np.ones(h * w, bool)
+    if keep_px > 0:   # cells whose own estimate the pose already accepts keep it
+        eu, ev, _ = _project(out, w2c, k)
+        gy, gx = np.divmod(np.arange(h * w), w)
+        with np.errstate(invalid="ignore"):
+            free = ~(np.hypot(eu - gx, ev - gy) * (intrinsics.fx / k.fx) <= keep_px)
+    pts = np.concatenate([np.asarray(v.xyz[level]).reshape(-1, 3) for v in views])
+    u, v, z = _project(pts, w2c, k)
+    iu, iv = np.rint(u), np.rint(v)
+    with np.errstate(invalid="ignore"):
+        land = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
+    at = np.flatnonzero(land)
+    cell = (iv[at] * w + iu[at]).astype(np.int64)
+    at, cell = at[free[cell]], cell[free[cell]]
+    if score == "nearest":
+        rank = z[at]
+    else:
+        feats = np.concatenate([np.asarray(v.feats[level]).reshape(-1, c) for v in views])
+        rank = -np.einsum("ij,ij->i", query_feats.reshape(-1, c)[cell], feats[at].astype(np.float32))
+    order = np.lexsort((rank, cell))
+    first = np.ones(len(order), bool)
+    first[1:] = cell[order[1:]] != cell[order[:-1]]
+    best, chosen = cell[order[first]], at[order[first]]
+    ys, xs = np.divmod(best, w)
+    ray = np.stack([(xs - k.cx) / k.fx, (ys - k.cy) / k.fy, np.ones(len(best))], axis=-1)
+    out[best] = transform(ray * z[chosen, None], pose_c2w).astype(out.dtype)
+    got = np.zeros(h * w, bool)
+    got[best] = True
+    return out.reshape(h, w, 3), got.reshape(h, w)
