@@ -51,25 +51,33 @@ def rematch(coords_world: np.ndarray, query_feats: np.ndarray, views: list[Scene
         with np.errstate(invalid="ignore"):
             free = ~(np.hypot(eu - gx, ev - gy) * (intrinsics.fx / k.fx) <= keep_px)
     pts = np.concatenate([np.asarray(v.xyz[level]).reshape(-1, 3) for v in views])
+    feats = np.concatenate([np.asarray(v.feats[level]).reshape(-1, c) for v in views])
     u, v, z = _project(pts, w2c, k)
     iu, iv = np.rint(u), np.rint(v)
-    with np.errstate(invalid="ignore"):
-        land = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
-    at = np.flatnonzero(land)
-    cell = (iv[at] * w + iu[at]).astype(np.int64)
-    at, cell = at[free[cell]], cell[free[cell]]
-    if score == "nearest":
-        rank = z[at]
-    else:
-        feats = np.concatenate([np.asarray(v.feats[level]).reshape(-1, c) for v in views])
-        rank = -np.einsum("ij,ij->i", query_feats.reshape(-1, c)[cell], feats[at].astype(np.float32))
-    order = np.lexsort((rank, cell))
-    first = np.ones(len(order), bool)
-    first[1:] = cell[order[1:]] != cell[order[:-1]]
-    best, chosen = cell[order[first]], at[order[first]]
-    ys, xs = np.divmod(best, w)
-    ray = np.stack([(xs - k.cx) / k.fx, (ys - k.cy) / k.fy, np.ones(len(best))], axis=-1)
-    out[best] = transform(ray * z[chosen, None], pose_c2w).astype(out.dtype)
     got = np.zeros(h * w, bool)
-    got[best] = True
+    # the cells a point lands in first; then the holes between them (a frame nearer the surface than
+    # the query spreads its points apart) from the points landing next to them: +0.4 to +0.6 points
+    # of cells within 10 cm on the tuning sets
+    for offsets in ([(0, 0)], [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]):
+        at, cell = [], []
+        for dy, dx in offsets:
+            with np.errstate(invalid="ignore"):
+                a = np.flatnonzero((iu + dx >= 0) & (iu + dx < w) & (iv + dy >= 0) & (iv + dy < h))
+            c_ = ((iv[a] + dy) * w + iu[a] + dx).astype(np.int64)
+            keep = free[c_] & ~got[c_]
+            at.append(a[keep])
+            cell.append(c_[keep])
+        at, cell = np.concatenate(at), np.concatenate(cell)
+        if score == "nearest":
+            rank = z[at]
+        else:
+            rank = -np.einsum("ij,ij->i", query_feats.reshape(-1, c)[cell], feats[at].astype(np.float32))
+        order = np.lexsort((rank, cell))
+        first = np.ones(len(order), bool)
+        first[1:] = cell[order[1:]] != cell[order[:-1]]
+        best, chosen = cell[order[first]], at[order[first]]
+        ys, xs = np.divmod(best, w)
+        ray = np.stack([(xs - k.cx) / k.fx, (ys - k.cy) / k.fy, np.ones(len(best))], axis=-1)
+        out[best] = transform(ray * z[chosen, None], pose_c2w).astype(out.dtype)
+        got[best] = True
     return out.reshape(h, w, 3), got.reshape(h, w)

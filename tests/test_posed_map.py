@@ -61,7 +61,8 @@ def test_estimates_the_pose_accepts_are_kept_and_cells_no_point_reaches_are_left
     assert not posed.any() and np.array_equal(out, own)
     far_off = own + np.array([0.5, 0, 0], np.float32)           # 50 cm off: rejected where a point lands
     out, posed = rematch(far_off, np.roll(feats, 26, axis=1), [view], np.eye(4), K, keep_px=8.0)
-    assert posed[:, 26:].all() and not posed[:, :26].any()
+    # points land in columns 26 and up; column 25, next to them, is a hole they fill; the rest is left
+    assert posed[:, 25:].all() and not posed[:, :25].any()
     assert np.array_equal(out[~posed], far_off[~posed])
     assert np.allclose(out[posed][:, 2], 2.0, atol=1e-4)
 
