@@ -18,6 +18,7 @@ def test_ablation_variants_say_what_they_change():
     assert "appearance retrieval only" in describe("dsm+covisible=false", "dsm")
     assert describe("dsm+retrieve=3", "dsm") == "3 retrieved frames"
     assert describe("dsm+refine=false", "dsm").startswith("PnP on the coordinate map only")
+    assert "not matched again from the pose" in describe("dsm+pose_map=false", "dsm")
     assert describe("dsm+retrieve=5", "dsm") == "same configuration as the baseline"
 
 

@@ -68,6 +68,11 @@ def test_coordinate_accuracy_and_pooled_shares():
     s = summarize([(0.01, 1.0), (0.01, 1.0)], [], coord_errors=[err, np.array([0.01])])
     assert s["n_coord_cells"] == 4
     assert s["coord_pct_5cm"] == pytest.approx(50.0) and s["coord_pct_10cm"] == pytest.approx(75.0)
+    assert "coord_before_pose_pct_10cm" not in s
+    # the map before it was matched again from the pose: its own share, beside the final one
+    s = summarize([(0.01, 1.0), (0.01, 1.0)], [], coord_errors=[err, np.array([0.01])],
+                  before_pose_errors=[np.array([0.2, 0.08, INF]), np.array([0.3])])
+    assert s["coord_before_pose_pct_10cm"] == pytest.approx(25.0) and s["coord_pct_10cm"] == pytest.approx(75.0)
     with pytest.raises(ValueError):
         coordinate_accuracy(pred[:1], true)
 
