@@ -15,7 +15,7 @@ import numpy as np
 from scene_store.store import SceneStore
 
 from . import lens, posed_map, refine, retrieval, sparse
-from .camera import Intrinsics
+from .camera import Intrinsics, invert_pose, transform
 from .correlation import Temporal
 from .dense import DenseConfig, DenseResult, regress
 from .errors import ConflictError
@@ -88,6 +88,11 @@ class MethodConfig:
     # more than this far from the cell's centre (one finest cell); ICL sparse map 97.2 -> 98.1 % within
     # 10 cm with it, other tuning sets the same
     pose_map_keep_px: float = 8.0
+    # ... from the N retrieved frames and this many more, chosen to cover the query's view from the pose
+    # (retrieval.covisible, cover=True): the frames the pose was solved from stay those of the ranking,
+    # only the map gets more (cells within 10 cm: ICL revisit 91.9 -> 94.4 %, generated room 84.3 ->
+    # 87.8 %, TUM 91.1 -> 91.2 %; 10 frames no better than 5)
+    pose_map_frames: int = 5
 
 
 METHODS: dict[str, MethodConfig] = {
@@ -175,6 +180,7 @@ class Prepared:
     t0: float
     extra: dict = field(default_factory=dict)
     keypoints: Future | None = None         # the query's SIFT keypoints, extracted beside the backbone
+    store: SceneStore | None = None         # where more of the scene's frames can be opened
 
     def query_keypoints(self) -> sparse.Keypoints:
         return (self.keypoints.result() if self.keypoints is not None
@@ -198,7 +204,7 @@ def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id
         retrieved = store.search(scene_id, pyr.descriptor, conf.retrieve)   # appearance: FAISS over VLAD
     views = store.load_views(scene_id, [fid for fid, _ in retrieved])
     timings = {"backbone": 1e3 * (t1 - t0), "retrieval": 1e3 * (time.perf_counter() - t1)}
-    p = Prepared(rgb, intrinsics, pyr, scene_id, retrieved, views, timings, t0, keypoints=keypoints)
+    p = Prepared(rgb, intrinsics, pyr, scene_id, retrieved, views, timings, t0, keypoints=keypoints, store=store)
     if conf.covisible:
         t2 = time.perf_counter()
         _retrieve_covisible(p, store, conf)
@@ -270,7 +276,8 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     if dense is not None and conf.pose_map and pnp.ok:
         t5 = time.perf_counter()
         dense.network_coords = dense.coords_world
-        dense.coords_world, dense.posed = posed_map.rematch(dense.coords_world, p.pyr.feats[-1], p.views,
+        dense.coords_world, dense.posed = posed_map.rematch(dense.coords_world, p.pyr.feats[-1],
+                                                            _map_views(p, conf, dense, pnp.pose_c2w),
                                                             pnp.pose_c2w, p.pyr.intrinsics, conf.pose_map_score,
                                                             conf.pose_map_keep_px)
         timings["pose_map"] = 1e3 * (time.perf_counter() - t5)
@@ -279,6 +286,32 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     extra["inliers_px"], extra["inliers_xyz"] = pix[pnp.inliers], pts[pnp.inliers]   # backbone pixels (viewer)
     return LocalizeResult(pnp.ok, pnp.pose_c2w, n_in, n_in / max(len(pix), 1), p.retrieved, timings,
                           pnp.reason, dense, p.scene_id, method, extra)
+
+
+def _map_views(p: Prepared, conf: MethodConfig, dense: DenseResult, pose: np.ndarray) -> list:
+    """The frames the map is matched again from: the retrieved ones and ``conf.pose_map_frames`` more,
+    chosen to cover what the query sees from ``pose``: the cells' points where the pose accepts them,
+    elsewhere the cells' rays at their median depth (where the map is wrong its point says nothing of
+    where the right one is)."""
+    if conf.pose_map_frames <= 0 or p.store is None:
+        return p.views
+    h, w = dense.coords_world.shape[:2]
+    k = p.pyr.intrinsics
+    errs = reprojection_errors(pose, cell_centres(h, w).reshape(-1, 2), dense.coords_world.reshape(-1, 3), k)
+    accepted = np.isfinite(errs) & (errs <= conf.pose_map_keep_px)
+    if not accepted.any():
+        return p.views
+    cam = transform(dense.coords_world.reshape(-1, 3)[accepted].astype(np.float64), invert_pose(pose))
+    uv = cell_centres(h, w).reshape(-1, 2)[~accepted]
+    rays = np.stack([(uv[:, 0] - k.cx) / k.fx, (uv[:, 1] - k.cy) / k.fy, np.ones(len(uv))], axis=-1)
+    guess = transform(rays * np.median(cam[:, 2]), pose)
+    points = np.concatenate([dense.coords_world.reshape(-1, 3)[accepted], guess])
+    ids, poses, ks = p.store.cameras(p.scene_id)
+    have = {v.frame_id for v in p.views}
+    hits = retrieval.covisible(ids, poses, ks, points, pose[:3, 3], len(have) + conf.pose_map_frames,
+                               conf.covisible_soft, cover=True)
+    more = [fid for fid, _ in hits if fid not in have][:conf.pose_map_frames]
+    return p.views + (p.store.load_views(p.scene_id, more) if more else [])
 
 
 def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseResult, use: np.ndarray,

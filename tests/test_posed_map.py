@@ -80,3 +80,32 @@ def test_a_real_frame_gets_its_own_geometry_back_from_its_neighbours(icl_views, 
     assert posed[known].mean() > 0.9
     assert np.mean(err[known & posed] < 0.10) > 0.95
     assert np.median(err[known & posed]) < 0.02
+
+
+def test_a_query_map_gets_better_from_the_pose_and_from_more_frames(api, icl):
+    """ICL query 45 through the real pipeline and store, matched to its last retrieved frame alone, which
+    sees part of its view: the map matched again from the pose has more cells within 10 cm than the
+    dense stage's (89 -> 91 %), and far more with frames chosen to cover the view (99 %); the pose is
+    the same in all three (the map's frames are not the pose's)."""
+    from dataclasses import replace
+
+    from pipeline.camera import Intrinsics, pose_errors
+    from pipeline.frames import decode_image
+    from pipeline.localize import estimate, method_config, prepare
+
+    rt = api.app.state.runtime
+    conf = method_config("dsm", rt.models)
+    assert conf.pose_map and conf.pose_map_frames == 5
+    k = Intrinsics(**icl.K)
+    p = prepare(decode_image(icl.image(45)), k, rt.store, api.icl_scene, rt.models, conf)
+    p.views, p.retrieved = p.views[-1:], p.retrieved[-1:]   # one frame: it sees part of the query's view
+    truth = coordinate_pyramid(icl.depth_m(45), k, icl.pose(45))[-1]
+    known = np.isfinite(truth[..., 0])
+    share = {}
+    for name, c in (("none", replace(conf, pose_map=False)), ("retrieved", replace(conf, pose_map_frames=0)),
+                    ("more", conf)):
+        r = estimate(p, c, rt.models, "dsm")
+        share[name] = np.mean(np.linalg.norm(r.dense.coords_world - truth, axis=-1)[known] < 0.10)
+        share[name + " pose"] = pose_errors(r.pose_c2w, icl.pose(45))
+    assert share["none"] < share["retrieved"] < share["more"] - 0.03, share
+    assert share["none pose"] == share["retrieved pose"] == share["more pose"]
