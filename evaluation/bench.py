@@ -306,7 +306,9 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
         error = None
     except DsmlocError as e:  # a user-facing refusal (e.g. damaged scene): a failed query, not a crash
         res, error = None, f"{type(e).__name__}: {e}"
-    latency = time.perf_counter() - t0
+    # the pose's latency, what a request without return_coordinates waits: the map matched again from
+    # the pose (scored below) runs after the pose is known, and its time is the `pose_map` stage
+    latency = time.perf_counter() - t0 - 1e-3 * (res.timings_ms.get("pose_map", 0.0) if res is not None else 0.0)
     pose = res.pose_c2w if res is not None and res.localized else None
     t_m, r_deg = pose_errors(pose, true_pose)
     known = np.isfinite(true_xyz).all(axis=-1)

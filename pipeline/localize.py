@@ -246,8 +246,10 @@ def _retrieve_covisible(p: Prepared, store: SceneStore, conf: MethodConfig) -> N
 
 
 def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
-             temporal: Temporal | None = None) -> LocalizeResult:
-    """Correspondences (dense or sparse) -> PnP, for a prepared query."""
+             temporal: Temporal | None = None, coordinate_map: bool = True) -> LocalizeResult:
+    """Correspondences (dense or sparse) -> PnP, for a prepared query. ``coordinate_map=False``: the
+    caller wants the pose alone, so the map is left as the dense stage made it (the pose does not
+    depend on matching it again: ``conf.pose_map``)."""
     timings = dict(p.timings)
     t2 = time.perf_counter()
     if conf.matcher == "sparse":
@@ -273,7 +275,7 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
         pnp.pose_c2w, extra["refine_noise_px"], extra["refine_matches"] = _refined_pose(p, conf, models, dense, use,
                                                                                         pix, pts, pnp)
         timings["refine"] = 1e3 * (time.perf_counter() - t4)
-    if dense is not None and conf.pose_map and pnp.ok:
+    if dense is not None and conf.pose_map and coordinate_map and pnp.ok:
         t5 = time.perf_counter()
         dense.network_coords = dense.coords_world
         dense.coords_world, dense.posed = posed_map.rematch(dense.coords_world, p.pyr.feats[-1],
@@ -357,16 +359,18 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
 
 
 def localize(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
-             method: str = "dsm", conf: MethodConfig | None = None) -> LocalizeResult:
+             method: str = "dsm", conf: MethodConfig | None = None, coordinate_map: bool = True) -> LocalizeResult:
     """Localize one RGB image (any size; intrinsics of that image) in ``scene_id``, or, when
-    ``scene_id`` is None, in whichever scene retrieval finds best."""
+    ``scene_id`` is None, in whichever scene retrieval finds best; ``coordinate_map``: see :func:`estimate`."""
     conf = conf or method_config(method, models)
-    return estimate(prepare(rgb, intrinsics, store, scene_id, models, conf), conf, models, method)
+    return estimate(prepare(rgb, intrinsics, store, scene_id, models, conf), conf, models, method,
+                    coordinate_map=coordinate_map)
 
 
 def localize_video(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str, models: Models,
                    sequences: Sequences, sequence_id: str, timestamp: float | None = None,
-                   method: str = "dsm", conf: MethodConfig | None = None, policy: str = "fallback") -> LocalizeResult:
+                   method: str = "dsm", conf: MethodConfig | None = None, policy: str = "fallback",
+                   coordinate_map: bool = True) -> LocalizeResult:
     """One frame of a video stream: DSM's temporal fusion with the sequence's previous frame.
 
     ``policy="both"`` computes the single-frame and the fused estimate and keeps the one with more
@@ -380,13 +384,13 @@ def localize_video(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, s
     prev = sequences.previous(sequence_id, scene_id, timestamp)
     p = prepare(rgb, intrinsics, store, scene_id, models, conf)
     if prev is None:
-        result = estimate(p, conf, models, method)
+        result = estimate(p, conf, models, method, coordinate_map=coordinate_map)
         result.extra["temporal"] = "none"
     else:
-        result = estimate(p, conf, models, method, prev.temporal())
+        result = estimate(p, conf, models, method, prev.temporal(), coordinate_map)
         result.extra["temporal"] = "fused"
         if policy == "both" or not result.localized or result.confidence < 0.8 * prev.inlier_ratio:
-            single = estimate(p, conf, models, method)
+            single = estimate(p, conf, models, method, coordinate_map=coordinate_map)
             if single.inliers > result.inliers:
                 single.extra["temporal"] = "single"
                 result = single

@@ -31,6 +31,18 @@ def _project(pts: np.ndarray, w2c: np.ndarray, k: Intrinsics) -> tuple[np.ndarra
         return k.fx * cam[:, 0] / front + k.cx, k.fy * cam[:, 1] / front + k.cy, z
 
 
+def _gather(views: list[SceneView], level: int, sizes: np.ndarray, at: np.ndarray, c: int) -> np.ndarray:
+    """(len(at), C) float32 features of the stacked views' cells ``at`` (row ``sizes[n] + i`` is cell i
+    of view n), read from each view's (memory-mapped, float16) array: only the cells asked for."""
+    out = np.empty((len(at), c), np.float32)
+    n = np.searchsorted(sizes, at, side="right") - 1
+    for i, v in enumerate(views):
+        rows = np.flatnonzero(n == i)
+        if len(rows):
+            out[rows] = np.asarray(v.feats[level]).reshape(-1, c)[at[rows] - sizes[i]]
+    return out
+
+
 def rematch(coords_world: np.ndarray, query_feats: np.ndarray, views: list[SceneView], pose_c2w: np.ndarray,
             intrinsics: Intrinsics, score: str = "corr", keep_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """(h, w, 3) world coordinates at the finest level and (h, w) bool: the cells that got a point
@@ -51,7 +63,7 @@ def rematch(coords_world: np.ndarray, query_feats: np.ndarray, views: list[Scene
         with np.errstate(invalid="ignore"):
             free = ~(np.hypot(eu - gx, ev - gy) * (intrinsics.fx / k.fx) <= keep_px)
     pts = np.concatenate([np.asarray(v.xyz[level]).reshape(-1, 3) for v in views])
-    feats = np.concatenate([np.asarray(v.feats[level]).reshape(-1, c) for v in views])
+    sizes = np.cumsum([0] + [v.xyz[level].shape[0] * v.xyz[level].shape[1] for v in views])
     u, v, z = _project(pts, w2c, k)
     iu, iv = np.rint(u), np.rint(v)
     got = np.zeros(h * w, bool)
@@ -71,7 +83,7 @@ def rematch(coords_world: np.ndarray, query_feats: np.ndarray, views: list[Scene
         if score == "nearest":
             rank = z[at]
         else:
-            rank = -np.einsum("ij,ij->i", query_feats.reshape(-1, c)[cell], feats[at].astype(np.float32))
+            rank = -np.einsum("ij,ij->i", query_feats.reshape(-1, c)[cell], _gather(views, level, sizes, at, c))
         order = np.lexsort((rank, cell))
         first = np.ones(len(order), bool)
         first[1:] = cell[order[1:]] != cell[order[:-1]]

@@ -113,6 +113,7 @@ def test_localize_response_shape(top1_results, api):
     scores = [f["score"] for f in retrieved]
     assert scores == sorted(scores, reverse=True) and all(-1 <= s <= 1.0001 for s in scores)
     assert {"backbone", "retrieval", "pnp", "total"} <= set(r["timings_ms"])
+    assert "pose_map" not in r["timings_ms"]            # the map is matched again from the pose only on request
 
     p = r["pose"]
     c2w, w2c = np.array(p["camera_to_world"]), np.array(p["world_to_camera"])
@@ -139,6 +140,7 @@ def test_localize_coordinates_match_truth(top1_results, icl):
     swapped axes or misregistered cells is off by decimetres and fails both."""
     q = ICL_QUERIES[0]
     m = top1_results[q]["coordinates"]
+    assert "pose_map" in top1_results[q]["timings_ms"]   # asked for: matched again from the pose
     assert m["encoding"] == "base64-float16-le" and m["shape"] == [60, 80, 3]
     xyz = f16(m["coordinates"], (60, 80, 3))
     conf = f16(m["confidence"], (60, 80))

@@ -27,7 +27,8 @@ MAX_MATCHES = 2000
 _IMAGE = File(description="the query photo, PNG or JPEG")
 _INTRINSICS = Form(description='JSON {"fx","fy","cx","cy"} of the photo, pixels, and optionally "distortion": '
                                  'OpenCV [k1, k2, p1, p2], [k1, k2, p1, p2, k3] or the 8-term rational form')
-_RETURN = Form(False, description="also return the dense scene-coordinate map and its confidence")
+_RETURN = Form(False, description="also return the dense scene-coordinate map and its confidence (the map is "
+                               "matched again from the pose for this, a few ms more; the pose is the same)")
 _MATCHES = Form(False, description="also return the PnP inliers: query pixels and their scene points (at most "
                                   f"{MAX_MATCHES}, evenly spaced)")
 _METHOD = Form("dsm", description="dsm (learned heads, default), top1 (best-correlated candidate, no heads) "
@@ -97,10 +98,10 @@ def localize_request(rt: Runtime, scene_id, image, intrinsics, method, return_co
         rgb = decode_image(image.file.read(), "image", rt.settings.max_image_pixels)
         k.check_plausible(rgb.shape[1], rgb.shape[0])
         if sequence_id is None:
-            result = localize(rgb, k, rt.store, scene_id, rt.models, method)
+            result = localize(rgb, k, rt.store, scene_id, rt.models, method, coordinate_map=return_coordinates)
         else:
             result = localize_video(rgb, k, rt.store, scene_id, rt.models, rt.sequences, sequence_id, timestamp,
-                                    method)
+                                    method, coordinate_map=return_coordinates)
     rt.metrics.observe_localize(method, result.localized, result.reason, result.timings_ms)
     return response(result, return_coordinates, (rgb.shape[1], rgb.shape[0]) if return_matches else None, k)
 
