@@ -74,8 +74,10 @@ class DenseMap(BaseModel):
 
     encoding: Literal["base64-float16-le"] = "base64-float16-le"
     shape: list[int]
-    coordinates: str = Field(description="world x, y, z in metres per cell")
-    confidence: str = Field(description="(rows, cols) in [0, 1], same encoding")
+    coordinates: str = Field(description="world x, y, z in metres per cell, matched again from the final pose "
+                                         "where the pose rejects the dense stage's estimate")
+    confidence: str = Field(description="(rows, cols) in [0, 1], same encoding: Net_conf's, of the dense "
+                                        "stage's estimate")
 
 
 class Matches(BaseModel):
