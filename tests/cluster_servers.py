@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO, free_port
+from conftest import REPO, free_port, free_ports
 
 PG_BIN = Path(os.environ.get("DSMLOC_TEST_PG_BIN", "/usr/lib/postgresql/15/bin"))
 ACCESS_KEY, SECRET_KEY = "dsmloc-test", "dsmloc-test-secret"
@@ -93,8 +93,9 @@ class Seaweed:
         (self.dir / "s3.json").write_text(json.dumps({"identities": [{
             "name": "dsmloc", "credentials": [{"accessKey": ACCESS_KEY, "secretKey": SECRET_KEY}],
             "actions": ["Admin", "Read", "Write", "List", "Tagging"]}]}))
-        self.ports = {k: free_port() for k in ("master", "volume", "filer", "s3", "master.grpc", "volume.grpc",
-                                                "filer.grpc", "s3.grpc", "s3.iceberg", "s3.lance")}
+        names = ("master", "volume", "filer", "s3", "master.grpc", "volume.grpc", "filer.grpc", "s3.grpc",
+                 "s3.iceberg", "s3.lance")
+        self.ports = dict(zip(names, free_ports(len(names))))     # distinct: see conftest.free_ports
         self.proc = None
         self.start()
 

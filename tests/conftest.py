@@ -288,9 +288,21 @@ def tum_scene(api, tmp_path_factory, shared_data):
 # A real server in a subprocess (uvicorn on loopback), for kill -9 and the outside tools
 # ------------------------------------------------------------------------------------------------
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_ports(1)[0]
+
+
+def free_ports(n: int) -> list[int]:
+    """``n`` distinct loopback ports free now. All are held open until the last is drawn: drawn one at a
+    time, the kernel may hand the same port out twice (a CI run's SeaweedFS got its filer and its
+    volume gRPC on one port, and its filer failed to bind)."""
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
 
 
 @dataclass
