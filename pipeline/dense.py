@@ -34,7 +34,6 @@ class DenseResult:
     volumes: list[CostVolume] = field(default_factory=list)
     timings_ms: dict = field(default_factory=dict)
     network_coords: np.ndarray | None = None   # the map before it was matched again from the pose
-    posed: np.ndarray | None = None            # (h, w) bool: the cells whose point the pose chose
 
 
 def _top1_confidence(vol: CostVolume) -> np.ndarray:

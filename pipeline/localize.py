@@ -278,10 +278,9 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     if dense is not None and conf.pose_map and coordinate_map and pnp.ok:
         t5 = time.perf_counter()
         dense.network_coords = dense.coords_world
-        dense.coords_world, dense.posed = posed_map.rematch(dense.coords_world, p.pyr.feats[-1],
-                                                            _map_views(p, conf, dense, pnp.pose_c2w),
-                                                            pnp.pose_c2w, p.pyr.intrinsics, conf.pose_map_score,
-                                                            conf.pose_map_keep_px)
+        dense.coords_world, _ = posed_map.rematch(dense.coords_world, p.pyr.feats[-1],
+                                                  _map_views(p, conf, dense, pnp.pose_c2w), pnp.pose_c2w,
+                                                  p.pyr.intrinsics, conf.pose_map_score, conf.pose_map_keep_px)
         timings["pose_map"] = 1e3 * (time.perf_counter() - t5)
     timings["total"] = 1e3 * (time.perf_counter() - p.t0)
     n_in = int(pnp.inliers.sum())
@@ -299,8 +298,7 @@ def _map_views(p: Prepared, conf: MethodConfig, dense: DenseResult, pose: np.nda
         return p.views
     h, w = dense.coords_world.shape[:2]
     k = p.pyr.intrinsics
-    errs = reprojection_errors(pose, cell_centres(h, w).reshape(-1, 2), dense.coords_world.reshape(-1, 3), k)
-    accepted = np.isfinite(errs) & (errs <= conf.pose_map_keep_px)
+    accepted = posed_map.accepted(dense.coords_world, pose, k, conf.pose_map_keep_px).reshape(-1)
     if not accepted.any():
         return p.views
     cam = transform(dense.coords_world.reshape(-1, 3)[accepted].astype(np.float64), invert_pose(pose))

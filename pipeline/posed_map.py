@@ -20,6 +20,7 @@ import numpy as np
 
 from .camera import Intrinsics, invert_pose, transform
 from .correlation import SceneView, level_intrinsics
+from .features import STRIDES
 
 
 def _project(pts: np.ndarray, w2c: np.ndarray, k: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -29,6 +30,18 @@ def _project(pts: np.ndarray, w2c: np.ndarray, k: Intrinsics) -> tuple[np.ndarra
     with np.errstate(invalid="ignore", divide="ignore"):
         front = np.where(z > 1e-3, z, np.nan)
         return k.fx * cam[:, 0] / front + k.cx, k.fy * cam[:, 1] / front + k.cy, z
+
+
+def accepted(coords_world: np.ndarray, pose_c2w: np.ndarray, intrinsics: Intrinsics, keep_px: float) -> np.ndarray:
+    """(h, w) bool: the cells of a finest-level map (h, w, 3) whose point the pose reprojects within
+    ``keep_px`` pixels (at the backbone resolution, whose ``intrinsics`` these are) of the cell's
+    centre; NaN points are never accepted."""
+    h, w = coords_world.shape[:2]
+    k = level_intrinsics(intrinsics, len(STRIDES) - 1)
+    eu, ev, _ = _project(coords_world.reshape(-1, 3), invert_pose(pose_c2w), k)
+    gy, gx = np.divmod(np.arange(h * w), w)
+    with np.errstate(invalid="ignore"):
+        return (np.hypot(eu - gx, ev - gy) * (intrinsics.fx / k.fx) <= keep_px).reshape(h, w)
 
 
 def _gather(views: list[SceneView], level: int, sizes: np.ndarray, at: np.ndarray, c: int) -> np.ndarray:
@@ -56,12 +69,8 @@ def rematch(coords_world: np.ndarray, query_feats: np.ndarray, views: list[Scene
     k = level_intrinsics(intrinsics, level)
     w2c = invert_pose(pose_c2w)
     out = coords_world.reshape(-1, 3).copy()
-    free = np.ones(h * w, bool)
-    if keep_px > 0:   # cells whose own estimate the pose already accepts keep it
-        eu, ev, _ = _project(out, w2c, k)
-        gy, gx = np.divmod(np.arange(h * w), w)
-        with np.errstate(invalid="ignore"):
-            free = ~(np.hypot(eu - gx, ev - gy) * (intrinsics.fx / k.fx) <= keep_px)
+    # cells whose own estimate the pose already accepts keep it
+    free = ~accepted(coords_world, pose_c2w, intrinsics, keep_px).reshape(-1) if keep_px > 0 else np.ones(h * w, bool)
     pts = np.concatenate([np.asarray(v.xyz[level]).reshape(-1, 3) for v in views])
     sizes = np.cumsum([0] + [v.xyz[level].shape[0] * v.xyz[level].shape[1] for v in views])
     u, v, z = _project(pts, w2c, k)
