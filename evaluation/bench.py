@@ -45,7 +45,7 @@ import numpy as np
 from pipeline.camera import Intrinsics, pose_errors, quaternion_wxyz
 from pipeline.errors import DsmlocError, InputError
 from pipeline.frames import decode_image, make_frame
-from pipeline.localize import METHODS, localize, localize_video, method_config, parse_method
+from pipeline.localize import MAP_STAGES, METHODS, localize, localize_video, method_config, parse_method
 from pipeline.sequences import Sequences
 from pipeline.models import Models, load_models
 from pipeline.register import register_frames, retriangulate
@@ -306,9 +306,10 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
         error = None
     except DsmlocError as e:  # a user-facing refusal (e.g. damaged scene): a failed query, not a crash
         res, error = None, f"{type(e).__name__}: {e}"
-    # the pose's latency, what a request without return_coordinates waits: the map matched again from
-    # the pose (scored below) runs after the pose is known, and its time is the `pose_map` stage
-    latency = time.perf_counter() - t0 - 1e-3 * (res.timings_ms.get("pose_map", 0.0) if res is not None else 0.0)
+    # the pose's latency, what a request without return_coordinates waits: the coordinate map (scored
+    # below) is finished after the pose is known, in the MAP_STAGES
+    after = sum(res.timings_ms.get(s, 0.0) for s in MAP_STAGES) if res is not None else 0.0
+    latency = time.perf_counter() - t0 - 1e-3 * after
     pose = res.pose_c2w if res is not None and res.localized else None
     t_m, r_deg = pose_errors(pose, true_pose)
     known = np.isfinite(true_xyz).all(axis=-1)

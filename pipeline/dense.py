@@ -28,12 +28,23 @@ class DenseConfig:
 
 @dataclass
 class DenseResult:
-    coords_world: np.ndarray            # (h, w, 3) finest level, world metres
+    coords_world: np.ndarray            # (h, w, 3) world metres, at the last level run (the finest unless stopped early)
     confidence: np.ndarray              # (h, w) in [0, 1]
     support: np.ndarray                 # (h, w) bool: the cell had at least one real candidate
     volumes: list[CostVolume] = field(default_factory=list)
     timings_ms: dict = field(default_factory=dict)
     network_coords: np.ndarray | None = None   # the map before it was matched again from the pose
+    estimate_ref: np.ndarray | None = None     # the last level's estimate, reference frame: where to go on from
+    pyramid_levels: int = 0                    # levels of the query's pyramid (of which ``levels`` were run)
+
+    @property
+    def finest(self) -> bool:
+        """Whether this is the finest level's map, with Net_conf's confidence (for ``dsm``)."""
+        return self.levels == self.pyramid_levels
+
+    @property
+    def levels(self) -> int:
+        return len(self.volumes)
 
 
 def _top1_confidence(vol: CostVolume) -> np.ndarray:
@@ -43,22 +54,28 @@ def _top1_confidence(vol: CostVolume) -> np.ndarray:
 
 
 def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Heads | None,
-            temporal: Temporal | None = None, levels: int | None = None) -> DenseResult:
+            temporal: Temporal | None = None, levels: int | None = None,
+            start: DenseResult | None = None) -> DenseResult:
     """Finest-level scene coordinates of every query cell, from the retrieved ``views`` (and, for a
     video frame, fused with the previous frame of its sequence). ``levels`` stops after that many
     levels, coarse first: a cheap first estimate, scored by the top-1 margin instead of Net_conf
-    (which is trained at the finest level only)."""
+    (which is trained at the finest level only). ``start``, such an estimate of the same query and
+    views, is gone on from rather than computed again (the same result as one call, to the bit)."""
     levels = len(pyr.feats) if levels is None else levels
+    first = 0 if start is None else start.levels
     # the views' features stay float16 (memory-mapped) here: each level's are converted to float32
     # once, as they are stacked (correlation.scene_level), far cheaper than converting gathered windows
     if temporal is not None:   # a video frame: the scene features, blended with the previous frame's
         views = [replace(v, feats=[temporal_fusion(np.asarray(f, np.float32), x, temporal, lv)
-                                   for lv, (f, x) in enumerate(zip(v.feats[:levels], v.xyz))]) for v in views]
+                                   if first <= lv < levels else f
+                                   for lv, (f, x) in enumerate(zip(v.feats, v.xyz))]) for v in views]
     world_to_ref = invert_pose(views[0].pose)
     t_corr = t_head = 0.0
-    est = None
-    vols = []
+    est = None if start is None else start.estimate_ref
+    vols = [] if start is None else list(start.volumes)
     for level, query in enumerate(pyr.feats[:levels]):
+        if level < first:
+            continue
         t0 = time.perf_counter()
         if level == 0:
             vol = coarse_volume(query, views, world_to_ref, conf.top_k, conf.sort)
@@ -87,4 +104,5 @@ def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Head
     support = vol.valid[..., 0]
     coords_world = transform(est, invert_pose(world_to_ref))
     return DenseResult(coords_world, confidence.astype(np.float32), support, vols,
-                       {"correlation": 1e3 * t_corr, "heads": 1e3 * t_head})
+                       {"correlation": 1e3 * t_corr, "heads": 1e3 * t_head}, estimate_ref=est,
+                       pyramid_levels=len(pyr.feats))

@@ -19,7 +19,7 @@ from .camera import Intrinsics, invert_pose, transform
 from .correlation import Temporal
 from .dense import DenseConfig, DenseResult, regress
 from .errors import ConflictError
-from .features import INPUT_HW
+from .features import INPUT_HW, STRIDES
 from .models import Models
 from .pnp import refine_pose, reprojection_errors, solve_pnp
 from .sequences import SequenceState, Sequences
@@ -71,6 +71,13 @@ class MethodConfig:
     # 131) leave it to both sets together.
     keypoints_alone_from: int = 0
     guided_last_radius_px: float = 4.0
+    # Where the keypoints may stand alone, the dense stage first stops after this many levels (coarse
+    # first; 0 = never): its pose has only to put the scene's keypoints within guided_radius_px of the
+    # query's. When that finds keypoints_alone_from of them, they make the pose and the finer levels run
+    # only for a requested coordinate map, after the pose; otherwise the finer levels run and the pose
+    # is made as without. Why: where the keypoints decide (every kitchen-revisit-sfm query), the finest
+    # level's correlation, heads and PnP (a median 80 ms of a 210 ms query) only guided the matching
+    early_levels: int = 0
     # ... and those keypoints get their own RANSAC first, so that the final pose does not depend on
     # which first estimate found them: refined from the dense pose alone, `dsm` and `top1` ended
     # 1.5 cm apart on the same 670 keypoints (kitchen queries 632-640, 716-728)
@@ -79,6 +86,10 @@ class MethodConfig:
     # Net_coords' smoother map has smaller residuals (kitchen 2.3-3.0 px against top-1's 3.1-3.6), which
     # tightened dsm's keypoint RANSAC below top1's; ICL revisit dsm 52 -> 60 % within (1 cm, 1°)
     keypoints_own_noise: bool = True
+    # ... and, from the second of these rounds on, are matched again (guided_radius_px) from the pose of
+    # the round before, their threshold scaled to their residuals there, and get a RANSAC again: the
+    # keypoints' pose then depends less on which first pose found them
+    keypoints_rounds: int = 1
     # The coordinate map matched again from the final pose (pipeline/posed_map.py): each cell's point
     # chosen among the retrieved frames' points that the pose puts in the cell, by correlation
     # ("corr") or nearest the camera ("nearest", an ablation)
@@ -102,8 +113,9 @@ METHODS: dict[str, MethodConfig] = {
     # room with an unregistered depth camera (dsm median 0.16 -> 0.11 cm); unchanged on TUM, where
     # no query has that many; ICL median 0.33 -> 0.23 cm (docs/benchmarks.md, tuning sets)
     "dsm": MethodConfig(DenseConfig(learned=True), min_confidence=0.3, guided=True, keypoints_alone_from=200,
-                        keypoints_ransac=True),
-    "top1": MethodConfig(DenseConfig(learned=False), guided=True, keypoints_alone_from=200, keypoints_ransac=True),
+                        keypoints_ransac=True, keypoints_rounds=2, early_levels=2),
+    "top1": MethodConfig(DenseConfig(learned=False), guided=True, keypoints_alone_from=200, keypoints_ransac=True,
+                         keypoints_rounds=2, early_levels=2),
     "sparse": MethodConfig(DenseConfig(learned=False), matcher="sparse", pnp_threshold_px=8.0),
 }
 
@@ -257,24 +269,30 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
         pix, pts = sparse_correspondences(p.query_keypoints(), p.views)
         timings["matching"] = 1e3 * (time.perf_counter() - t2)
     else:
-        dense = regress(p.pyr, p.views, conf.dense, models.heads, temporal)
-        timings.update(dense.timings_ms)
-        h, w = dense.coords_world.shape[:2]
-        use = dense.support & np.isfinite(dense.coords_world[..., 0]) & (dense.confidence >= conf.min_confidence)
-        if conf.keep_best < 1.0 and use.any():
-            cut = np.quantile(dense.confidence[use], 1.0 - conf.keep_best)
-            use &= dense.confidence >= cut
-        pix, pts = cell_centres(h, w)[use], dense.coords_world[use]
-    t3 = time.perf_counter()
-    pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver,
-                    min_inliers=conf.min_inliers if dense is None else max(conf.min_inliers, conf.min_cell_inliers))
-    timings["pnp"] = 1e3 * (time.perf_counter() - t3)
+        dense = _regress(p, conf, models, temporal, timings, levels=_early_levels(conf, temporal) or None)
+        if not dense.finest and not _keypoints_may_stand_alone(p, conf):     # (the SIFT thread's end waited for
+            dense = _regress(p, conf, models, temporal, timings, start=dense)  # here, after the coarse levels)
+        pix, pts, use, pnp, guided = _cells_pose(p, conf, dense, timings)
+        if not dense.finest and not (pnp.ok and len(guided[0]) >= conf.keypoints_alone_from):
+            dense = _regress(p, conf, models, temporal, timings, start=dense)
+            pix, pts, use, pnp, guided = _cells_pose(p, conf, dense, timings)
+    if dense is None:
+        t3 = time.perf_counter()
+        pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver,
+                        min_inliers=conf.min_inliers)
+        timings["pnp"] = 1e3 * (time.perf_counter() - t3)
     extra = dict(p.extra)
+    if dense is not None:
+        extra["pose_levels"] = dense.levels     # of the dense stage, when the pose was made from it
     if dense is not None and conf.refine and pnp.ok:
         t4 = time.perf_counter()
         pnp.pose_c2w, extra["refine_noise_px"], extra["refine_matches"] = _refined_pose(p, conf, models, dense, use,
-                                                                                        pix, pts, pnp)
-        timings["refine"] = 1e3 * (time.perf_counter() - t4)
+                                                                                        pix, pts, pnp, guided)
+        timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
+    if dense is not None and coordinate_map and not dense.finest:   # the finer levels, for the map alone
+        t5 = time.perf_counter()
+        dense = regress(p.pyr, p.views, conf.dense, models.heads, temporal, start=dense)
+        timings["map_levels"] = 1e3 * (time.perf_counter() - t5)
     if dense is not None and conf.pose_map and coordinate_map and pnp.ok:
         t5 = time.perf_counter()
         dense.network_coords = dense.coords_world
@@ -287,6 +305,59 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     extra["inliers_px"], extra["inliers_xyz"] = pix[pnp.inliers], pts[pnp.inliers]   # backbone pixels (viewer)
     return LocalizeResult(pnp.ok, pnp.pose_c2w, n_in, n_in / max(len(pix), 1), p.retrieved, timings,
                           pnp.reason, dense, p.scene_id, method, extra)
+
+
+MAP_STAGES = ("map_levels", "pose_map")
+"""The stages that run after the pose, only for a requested coordinate map: a pose alone does not wait for them."""
+
+
+def _early_levels(conf: MethodConfig, temporal: Temporal | None) -> int:
+    """The levels the dense stage first stops at (``conf.early_levels``), or 0 to run them all at once:
+    where the keypoints may not stand alone, and for a video frame, whose sequence keeps the finest
+    level's confidence (the next frame's alpha)."""
+    if not (conf.early_levels and conf.guided and conf.keypoints_alone_from and conf.refine) or temporal is not None:
+        return 0
+    return conf.early_levels
+
+
+def _keypoints_may_stand_alone(p: Prepared, conf: MethodConfig) -> bool:
+    """Whether the query's keypoints could match ``keypoints_alone_from`` times, even each in every frame."""
+    return len(p.query_keypoints().xy) * len(p.views) >= conf.keypoints_alone_from
+
+
+def _regress(p: Prepared, conf: MethodConfig, models: Models, temporal: Temporal | None, timings: dict,
+             levels: int | None = None, start: DenseResult | None = None) -> DenseResult:
+    """:func:`pipeline.dense.regress`, its stage times added to ``timings`` (a query that went on from a
+    first stop counts both parts)."""
+    dense = regress(p.pyr, p.views, conf.dense, models.heads, temporal, levels, start)
+    for stage, ms in dense.timings_ms.items():
+        timings[stage] = timings.get(stage, 0.0) + ms
+    return dense
+
+
+def _cells_pose(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: dict):
+    """PnP + RANSAC on the dense stage's cells, and the keypoints matched near that pose:
+    ``(pix, pts, use, pnp, guided)``."""
+    h, w = dense.coords_world.shape[:2]
+    use = dense.support & np.isfinite(dense.coords_world[..., 0])
+    if dense.finest:     # Net_conf's confidence, which min_confidence and keep_best are thresholds of
+        use &= dense.confidence >= conf.min_confidence
+        if conf.keep_best < 1.0 and use.any():
+            use &= dense.confidence >= np.quantile(dense.confidence[use], 1.0 - conf.keep_best)
+    pix, pts = cell_centres(h, w)[use], dense.coords_world[use]
+    t3 = time.perf_counter()
+    # min_cell_inliers is for the finest level's cells; a coarser level has 4x fewer at each step up
+    min_cells = conf.min_cell_inliers * (h * w) // (INPUT_HW[0] * INPUT_HW[1] // STRIDES[-1] ** 2)
+    pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver,
+                    min_inliers=max(conf.min_inliers, min_cells))
+    timings["pnp"] = timings.get("pnp", 0.0) + 1e3 * (time.perf_counter() - t3)
+    guided = (np.zeros((0, 2)), np.zeros((0, 3)))
+    if conf.guided and conf.refine and pnp.ok:
+        t4 = time.perf_counter()
+        guided = sparse.matches_by_projection(p.query_keypoints(), p.views, pnp.pose_c2w, p.pyr.intrinsics,
+                                              conf.guided_radius_px)
+        timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
+    return pix, pts, use, pnp, guided
 
 
 def _map_views(p: Prepared, conf: MethodConfig, dense: DenseResult, pose: np.ndarray) -> list:
@@ -315,7 +386,7 @@ def _map_views(p: Prepared, conf: MethodConfig, dense: DenseResult, pose: np.nda
 
 
 def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseResult, use: np.ndarray,
-                  pix: np.ndarray, pts: np.ndarray, pnp) -> tuple[np.ndarray, float, dict]:
+                  pix: np.ndarray, pts: np.ndarray, pnp, guided: tuple) -> tuple[np.ndarray, float, dict]:
     """The map's RANSAC pose refined on the keypoints matched near where that pose puts them and, unless
     there are enough of those to stand alone (``conf.keypoints_alone_from``), on every retrieved
     frame's sub-cell correspondences of (up to ``conf.refine_cells``) inlier cells; with a loss
@@ -326,8 +397,6 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
     the benchmark records per query."""
     k = p.pyr.intrinsics
     empty = (np.zeros((0, 2)), np.zeros((0, 3)))
-    guided = (sparse.matches_by_projection(p.query_keypoints(), p.views, pnp.pose_c2w, k, conf.guided_radius_px)
-              if conf.guided else empty)
     alone = bool(conf.guided and conf.keypoints_alone_from and len(guided[0]) >= conf.keypoints_alone_from)
     counts = {"guided": len(guided[0]), "keypoints_alone": alone}
     cells = empty
@@ -344,6 +413,13 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
     threshold = float(np.clip(conf.refine_residual_scale * noise, conf.refine_min_px, conf.pnp_threshold_px))
     own = (solve_pnp(guided[0], guided[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers)
            if alone and conf.keypoints_ransac else None)
+    for _ in range(conf.keypoints_rounds - 1 if own is not None else 0):   # matched again from their own pose
+        if not own.ok:
+            break
+        again = sparse.matches_by_projection(p.query_keypoints(), p.views, own.pose_c2w, k, conf.guided_radius_px)
+        noise = np.median(reprojection_errors(own.pose_c2w, again[0], again[1], k))
+        threshold = float(np.clip(conf.refine_residual_scale * noise, conf.refine_min_px, conf.pnp_threshold_px))
+        own = solve_pnp(again[0], again[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers)
     if own is not None and own.ok:
         pose = own.pose_c2w
     else:

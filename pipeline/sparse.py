@@ -114,21 +114,25 @@ def mutual_matches(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def pairs_within(a: np.ndarray, b: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """Index pairs (i, j) with ``|a[i] - b[j]| < radius`` (2D points), found through a grid of
-    ``radius``-sized cells: only the 3x3 cells around each point are compared, so the cost grows with
-    the pairs found instead of with ``len(a) * len(b)`` (the full matrix was most of the refinement)."""
-    if len(a) == 0 or len(b) == 0:
+    """Index pairs (i, j) with ``|a[i] - b[j]| < radius`` (2D points; NaN rows never pair), found
+    through a grid of ``radius``-sized cells: only the 3x3 cells around each point of the smaller set
+    are looked up among the other's, so the cost grows with the pairs found instead of with
+    ``len(a) * len(b)`` (the full matrix was most of the refinement)."""
+    ok_a, ok_b = np.isfinite(a).all(axis=1), np.isfinite(b).all(axis=1)
+    if not ok_a.any() or not ok_b.any():
         return np.zeros(0, int), np.zeros(0, int)
-    ok = np.isfinite(a).all(axis=1)
-    ga = np.floor(a[ok] / radius).astype(np.int64)
-    gb = np.floor(b / radius).astype(np.int64)
-    lo_x = min(ga[:, 0].min(initial=0), gb[:, 0].min()) - 1
-    lo_y = min(ga[:, 1].min(initial=0), gb[:, 1].min()) - 1
-    width = max(ga[:, 0].max(initial=0), gb[:, 0].max()) - lo_x + 2
+    if ok_b.sum() < ok_a.sum():      # one binary search per cell around each point: from the fewer
+        j, i = pairs_within(b, a, radius)
+        return i, j
+    rows, cols = np.flatnonzero(ok_a), np.flatnonzero(ok_b)
+    ga = np.floor(a[rows] / radius).astype(np.int64)
+    gb = np.floor(b[cols] / radius).astype(np.int64)
+    lo_x = min(ga[:, 0].min(), gb[:, 0].min()) - 1
+    lo_y = min(ga[:, 1].min(), gb[:, 1].min()) - 1
+    width = max(ga[:, 0].max(), gb[:, 0].max()) - lo_x + 2
     kb = (gb[:, 1] - lo_y) * width + (gb[:, 0] - lo_x)
     order = np.argsort(kb, kind="stable")
     sorted_kb = kb[order]
-    rows = np.flatnonzero(ok)
     ka = (ga[:, 1] - lo_y) * width + (ga[:, 0] - lo_x)
     offsets = (np.arange(-1, 2)[:, None] * width + np.arange(-1, 2)[None, :]).reshape(-1, 1)
     keys = (ka[None, :] + offsets).reshape(-1)          # the 3x3 cells around every point, in one search
@@ -138,26 +142,29 @@ def pairs_within(a: np.ndarray, b: np.ndarray, radius: float) -> tuple[np.ndarra
         return np.zeros(0, int), np.zeros(0, int)
     ia = np.repeat(np.tile(rows, len(offsets)), n)
     start = np.repeat(lo - np.cumsum(n) + n, n)          # each run's first position, repeated
-    ib = order[start + np.arange(n.sum())]
+    ib = cols[order[start + np.arange(n.sum())]]
     d = a[ia] - b[ib]
     near = np.einsum("ij,ij->i", d, d) < radius ** 2
     return ia[near], ib[near]
 
 
 def disc_matches(q_xy: np.ndarray, q_desc: np.ndarray, s_uv: np.ndarray, s_desc: np.ndarray, radius_px: float,
-                 ratio: float) -> tuple[np.ndarray, np.ndarray]:
+                 ratio: float, s_group: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs (query keypoint, scene keypoint) that are each other's best RootSIFT match among the
     keypoints within ``radius_px`` of each other (``s_uv``: where the scene keypoints are predicted
     in the query; NaN = not predicted), the query keypoint's best clearly better than its second best
-    (``ratio`` on the distances; a keypoint with a single candidate passes)."""
+    (``ratio`` on the distances; a keypoint with a single candidate passes). ``s_group`` (one small
+    int per scene keypoint, e.g. its frame) makes each group a separate scene: a query keypoint gets
+    a best match in each, ordered by group, then query keypoint."""
     qi, si = pairs_within(s_uv, q_xy, radius_px)[::-1]
     if len(qi) == 0:
         return qi, si
     diff = np.subtract(q_desc[qi], s_desc[si], dtype=np.float32)
     d = np.sqrt(np.einsum("ij,ij->i", diff, diff))     # 7x the speed of (diff ** 2).sum(axis=1), same values
-    order = np.lexsort((d, qi))                     # by query keypoint, then distance
-    qi, si, d = qi[order], si[order], d[order]
-    first = np.r_[True, qi[1:] != qi[:-1]]
+    key = qi if s_group is None else s_group[si].astype(np.int64) * len(q_xy) + qi
+    order = np.lexsort((d, key))                    # by (group and) query keypoint, then distance
+    qi, si, d, key = qi[order], si[order], d[order], key[order]
+    first = np.r_[True, key[1:] != key[:-1]]
     starts = np.flatnonzero(first)
     second = np.full(len(starts), np.inf)
     has_second = np.r_[starts[1:], len(qi)] - starts > 1
@@ -176,21 +183,20 @@ def matches_by_projection(kp: Keypoints, views, pose_c2w: np.ndarray, k: Intrins
     """Query keypoints matched to each retrieved frame's keypoints *near where a first pose puts them*:
     every scene keypoint's world point is projected into the query with ``pose_c2w``, and a pair is
     kept when the two are each other's best RootSIFT match among the keypoints within ``radius_px`` of
-    that projection, and the query keypoint's best is clearly better than its second best (``ratio``).
+    that projection (in that frame), and the query keypoint's best is clearly better than its second
+    best (``ratio``). All frames are matched in one pass (``disc_matches``'s groups).
 
     Why: matching the whole image (:func:`mutual_matches`) loses every keypoint whose descriptor has
     a twin elsewhere (tiles, cupboard doors); with the dense pose the candidates are a handful of
     keypoints in a small disc, so the same descriptors give more and cleaner correspondences, each at
     SIFT's sub-pixel position. Returns (pixels (m, 2), world points (m, 3)) over all views."""
-    w2c = invert_pose(pose_c2w)
-    pix, pts = [np.zeros((0, 2))], [np.zeros((0, 3))]
-    for v in views:
-        if v.kp_xyz is None or len(v.kp_xyz) == 0 or len(kp.xy) == 0:
-            continue
-        xyz = np.asarray(v.kp_xyz, np.float64)
-        u, vv, front = project_elementwise(xyz, w2c, k)
-        uv = np.where(front[:, None], np.stack([u, vv], axis=1), np.nan)
-        qi, si = disc_matches(kp.xy, kp.desc, uv, np.asarray(v.kp_desc), radius_px, ratio)
-        pix.append(kp.xy[qi].astype(np.float64))
-        pts.append(xyz[si])
-    return np.concatenate(pix), np.concatenate(pts)
+    views = [v for v in views if v.kp_xyz is not None and len(v.kp_xyz)]
+    if not views or len(kp.xy) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 3))
+    xyz = np.concatenate([np.asarray(v.kp_xyz, np.float64) for v in views])
+    desc = np.concatenate([np.asarray(v.kp_desc) for v in views])
+    group = np.repeat(np.arange(len(views), dtype=np.int64), [len(v.kp_xyz) for v in views])
+    u, vv, front = project_elementwise(xyz, invert_pose(pose_c2w), k)
+    uv = np.where(front[:, None], np.stack([u, vv], axis=1), np.nan)
+    qi, si = disc_matches(kp.xy, kp.desc, uv, desc, radius_px, ratio, group)
+    return kp.xy[qi].astype(np.float64), xyz[si]

@@ -93,8 +93,11 @@ class LocalizeResponse(BaseModel):
     scene_id: str
     method: str
     pose: Pose | None = Field(None, description="absent when localized is false")
-    inliers: int
-    confidence: float = Field(description="share of PnP inliers among the cells used")
+    inliers: int = Field(description="PnP inliers: for method sparse, keypoint matches; for the dense methods, "
+                                     "cells of the dense stage that agree with its pose, at the level that pose "
+                                     "came from: 1/16 (1 200 cells) where the keypoints matched near it were "
+                                     "enough to make the final pose alone, else 1/8 (4 800 cells)")
+    confidence: float = Field(description="share of PnP inliers among the cells (keypoint matches) used")
     retrieved_frames: list[RetrievedFrame]
     retrieval: Literal["covisible", "appearance"] = Field(
         description="how retrieved_frames were chosen: 'covisible' = the frames that see a first, coarse "

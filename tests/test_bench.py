@@ -19,6 +19,8 @@ def test_ablation_variants_say_what_they_change():
     assert describe("dsm+retrieve=3", "dsm") == "3 retrieved frames"
     assert describe("dsm+refine=false", "dsm").startswith("PnP on the coordinate map only")
     assert "not matched again from the pose" in describe("dsm+pose_map=false", "dsm")
+    assert "dsm+early_levels=0" in variants("dsm")
+    assert describe("dsm+early_levels=0", "dsm").startswith("the pose always from the finest level")
     assert describe("dsm+retrieve=5", "dsm") == "same configuration as the baseline"
 
 

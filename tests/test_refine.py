@@ -141,7 +141,7 @@ def test_keypoints_standing_alone_set_the_loss_threshold_from_their_own_residual
     from pipeline.pnp import reprojection_errors
 
     rt = api.app.state.runtime
-    conf = method_config("dsm", rt.models)
+    conf = replace(method_config("dsm", rt.models), early_levels=0, keypoints_rounds=1)   # one round, from the finest map
     p = prepare(decode_image(icl.image(45)), Intrinsics(**icl.K), rt.store, api.icl_scene, rt.models, conf)
     k = p.pyr.intrinsics
     own = estimate(p, conf, rt.models, "dsm")

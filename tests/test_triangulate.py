@@ -18,10 +18,13 @@ def test_pairs_within_finds_exactly_the_close_pairs():
     a = rng.uniform(0, 100, (300, 2))
     b = rng.uniform(-5, 105, (400, 2))
     a[::17] = np.nan                        # unpredicted points take part in no pair
-    ia, ib = sparse.pairs_within(a, b, 6.0)
+    b[::23] = np.nan
     d = np.linalg.norm(a[:, None] - b[None], axis=-1)
     want = set(zip(*np.nonzero(d < 6.0)))
-    assert set(zip(ia.tolist(), ib.tolist())) == want and len(ia) == len(want) > 100
+    for small, large in ((a, b), (a[:150], b), (a, b[:100])):   # searched from either side, the same pairs
+        ia, ib = sparse.pairs_within(small, large, 6.0)
+        sub = {(i, j) for i, j in want if i < len(small) and j < len(large)}
+        assert set(zip(ia.tolist(), ib.tolist())) == sub and len(ia) == len(sub) > 50
 
 
 def test_disc_matches_agree_with_a_search_over_every_pair():

@@ -1,0 +1,83 @@
+"""The dense stage's first stop (``MethodConfig.early_levels``): where the keypoints matched near a
+coarse pose are enough to make the pose alone, the finer levels run only for a requested coordinate
+map. On the real ICL scene and the real ONNX models."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from pipeline.camera import Intrinsics, pose_errors
+from pipeline.dense import regress
+from pipeline.frames import decode_image
+from pipeline.localize import _early_levels, _keypoints_may_stand_alone, estimate, method_config, prepare
+
+
+@pytest.fixture(scope="module")
+def query(api, icl):
+    """ICL frame 45 prepared for ``dsm`` against the session's ICL scene: (runtime, conf, prepared)."""
+    rt = api.app.state.runtime
+    conf = method_config("dsm", rt.models)
+    return rt, conf, prepare(decode_image(icl.image(45)), Intrinsics(**icl.K), rt.store, api.icl_scene, rt.models, conf)
+
+
+def test_going_on_from_a_stop_is_the_single_call(query):
+    rt, conf, p = query
+    first = regress(p.pyr, p.views, conf.dense, rt.models.heads, levels=2)
+    on = regress(p.pyr, p.views, conf.dense, rt.models.heads, start=first)
+    once = regress(p.pyr, p.views, conf.dense, rt.models.heads)
+    assert not first.finest and first.coords_world.shape[:2] == (30, 40)
+    assert on.finest and on.levels == once.levels == 3
+    np.testing.assert_array_equal(on.coords_world, once.coords_world)
+    np.testing.assert_array_equal(on.confidence, once.confidence)      # Net_conf, at the finest level only
+
+
+def test_keypoints_from_the_coarse_pose_make_the_pose_and_the_map_comes_after_it(query, icl):
+    rt, conf, p = query
+    pose_only = estimate(p, conf, rt.models, "dsm", coordinate_map=False)
+    with_map = estimate(p, conf, rt.models, "dsm", coordinate_map=True)
+    full = estimate(p, replace(conf, early_levels=0), rt.models, "dsm", coordinate_map=False)
+    assert pose_only.extra["refine_matches"]["keypoints_alone"]
+    assert not pose_only.dense.finest and "map_levels" not in pose_only.timings_ms
+    assert with_map.dense.finest and with_map.timings_ms["map_levels"] > 0
+    assert with_map.dense.coords_world.shape[:2] == (60, 80)
+    np.testing.assert_array_equal(pose_only.pose_c2w, with_map.pose_c2w)   # asking for the map moves no pose
+    for r in (pose_only, full):
+        t, deg = pose_errors(r.pose_c2w, icl.pose(45))
+        assert t < 0.02 and deg < 1.0, (t, deg)
+    t, deg = pose_errors(pose_only.pose_c2w, full.pose_c2w)
+    assert t < 0.005 and deg < 0.2, (t, deg)       # the same keypoints, found from a coarser first pose
+
+
+def test_a_stop_whose_keypoints_fall_short_goes_on_to_the_full_path(query):
+    rt, conf, p = query
+    stop = estimate(p, conf, rt.models, "dsm", coordinate_map=False)
+    short = replace(conf, keypoints_alone_from=stop.extra["refine_matches"]["guided"] + 1)
+    on = estimate(p, short, rt.models, "dsm", coordinate_map=False)
+    direct = estimate(p, replace(short, early_levels=0), rt.models, "dsm", coordinate_map=False)
+    assert on.dense.finest
+    np.testing.assert_array_equal(on.pose_c2w, direct.pose_c2w)
+    assert on.inliers == direct.inliers
+    # a query that could not match that many even in every frame goes on before any PnP at the stop
+    never = replace(conf, keypoints_alone_from=len(p.query_keypoints().xy) * len(p.views) + 1)
+    assert _keypoints_may_stand_alone(p, conf) and not _keypoints_may_stand_alone(p, never)
+    np.testing.assert_array_equal(estimate(p, never, rt.models, "dsm", coordinate_map=False).pose_c2w,
+                                  estimate(p, replace(never, early_levels=0), rt.models, "dsm").pose_c2w)
+    assert _early_levels(conf, None) == 2 and _early_levels(conf, object()) == 0    # nor does a video frame
+    assert stop.extra["pose_levels"] == 2 and on.extra["pose_levels"] == direct.extra["pose_levels"] == 3
+
+
+def test_a_second_round_of_keypoints_makes_the_pose_independent_of_the_first_pose(api, icl):
+    """The keypoints matched again from their own RANSAC pose (``keypoints_rounds=2``) give the same
+    pose from the coarse stop as from the finest level; one round leaves them apart."""
+    rt = api.app.state.runtime
+    apart = {1: [], 2: []}
+    for q in (45, 99, 141):
+        conf = method_config("dsm", rt.models)
+        p = prepare(decode_image(icl.image(q)), Intrinsics(**icl.K), rt.store, api.icl_scene, rt.models, conf)
+        for rounds in (1, 2):
+            c = replace(conf, keypoints_rounds=rounds)
+            stop = estimate(p, c, rt.models, "dsm", coordinate_map=False)
+            full = estimate(p, replace(c, early_levels=0), rt.models, "dsm", coordinate_map=False)
+            assert stop.extra["pose_levels"] == 2 and full.extra["pose_levels"] == 3
+            apart[rounds].append(pose_errors(stop.pose_c2w, full.pose_c2w)[0])
+    assert max(apart[2]) < 1e-6 < max(apart[1]), apart     # metres: to the micrometre, against 0.6 mm
