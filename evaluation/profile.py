@@ -26,7 +26,7 @@ from .metrics import format_cell
 
 BASELINE = "sparse"
 QUERY = "query"         # the row of the pose's localize call (wall time, as the benchmark's latency: without the
-                        # `pose_map` stage, which only a request for the coordinate map waits for)
+                        # pipeline.localize.MAP_STAGES, which only a request for the coordinate map waits for)
 
 
 def peak_rss_mb() -> float:

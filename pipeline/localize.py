@@ -260,27 +260,20 @@ def _retrieve_covisible(p: Prepared, store: SceneStore, conf: MethodConfig) -> N
 def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
              temporal: Temporal | None = None, coordinate_map: bool = True) -> LocalizeResult:
     """Correspondences (dense or sparse) -> PnP, for a prepared query. ``coordinate_map=False``: the
-    caller wants the pose alone, so the map is left as the dense stage made it (the pose does not
-    depend on matching it again: ``conf.pose_map``)."""
+    caller wants the pose alone, so the dense stage stays where the pose was made (``conf.early_levels``)
+    and its map is not matched again from the pose (``conf.pose_map``); neither changes the pose."""
     timings = dict(p.timings)
-    t2 = time.perf_counter()
     if conf.matcher == "sparse":
-        dense = None
+        t2 = time.perf_counter()
+        dense = use = guided = None
         pix, pts = sparse_correspondences(p.query_keypoints(), p.views)
         timings["matching"] = 1e3 * (time.perf_counter() - t2)
-    else:
-        dense = _regress(p, conf, models, temporal, timings, levels=_early_levels(conf, temporal) or None)
-        if not dense.finest and not _keypoints_may_stand_alone(p, conf):     # (the SIFT thread's end waited for
-            dense = _regress(p, conf, models, temporal, timings, start=dense)  # here, after the coarse levels)
-        pix, pts, use, pnp, guided = _cells_pose(p, conf, dense, timings)
-        if not dense.finest and not (pnp.ok and len(guided[0]) >= conf.keypoints_alone_from):
-            dense = _regress(p, conf, models, temporal, timings, start=dense)
-            pix, pts, use, pnp, guided = _cells_pose(p, conf, dense, timings)
-    if dense is None:
         t3 = time.perf_counter()
         pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver,
                         min_inliers=conf.min_inliers)
         timings["pnp"] = 1e3 * (time.perf_counter() - t3)
+    else:
+        dense, pix, pts, use, pnp, guided = _dense_pose(p, conf, models, temporal, timings)
     extra = dict(p.extra)
     if dense is not None:
         extra["pose_levels"] = dense.levels     # of the dense stage, when the pose was made from it
@@ -309,6 +302,21 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
 
 MAP_STAGES = ("map_levels", "pose_map")
 """The stages that run after the pose, only for a requested coordinate map: a pose alone does not wait for them."""
+
+
+def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Temporal | None, timings: dict):
+    """The dense stage and the PnP on its cells: ``(dense, pix, pts, use, pnp, guided)``. It first stops
+    at ``_early_levels``; it goes on to the finest level where the keypoints cannot stand alone (too few
+    to reach ``keypoints_alone_from``, or too few matched near the stop's pose), and the PnP is then the
+    finest map's."""
+    dense = _regress(p, conf, models, temporal, timings, levels=_early_levels(conf, temporal) or None)
+    if not dense.finest and not _keypoints_may_stand_alone(p, conf):  # (the SIFT thread's end is waited
+        dense = _regress(p, conf, models, temporal, timings, start=dense)  # for here, after the coarse levels)
+    pix, pts, use, pnp, guided = _cells_pose(p, conf, dense, timings)
+    if not dense.finest and not (pnp.ok and len(guided[0]) >= conf.keypoints_alone_from):
+        dense = _regress(p, conf, models, temporal, timings, start=dense)
+        pix, pts, use, pnp, guided = _cells_pose(p, conf, dense, timings)
+    return dense, pix, pts, use, pnp, guided
 
 
 def _early_levels(conf: MethodConfig, temporal: Temporal | None) -> int:

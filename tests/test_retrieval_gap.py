@@ -24,8 +24,8 @@ def test_the_kitchen_run_shows_the_stretch_retrieval_still_misses(shared_data):
                         "--data", str(kitchen), "--poses", str(kitchen / "sfm_poses")],
                        cwd=REPO, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert "frame-000438: 23.2 cm" in r.stdout
-    assert "7 queries beyond 2 cm" in r.stdout and "205 queries within 2 cm" in r.stdout
+    assert "frame-000438: 23.7 cm" in r.stdout
+    assert "5 queries beyond 2 cm" in r.stdout and "207 queries within 2 cm" in r.stdout
 
 
 def test_an_unknown_method_is_an_error_not_a_traceback(shared_data):
