@@ -78,6 +78,10 @@ class MethodConfig:
     # is made as without. Why: where the keypoints decide (every kitchen-revisit-sfm query), the finest
     # level's correlation, heads and PnP (a median 80 ms of a 210 ms query) only guided the matching
     early_levels: int = 0
+    # ... and the PnP at that stop runs on at most this many of its cells, spread over the image
+    # (refine.spread; 0 = all): measured, not kept (400: PnP 12.7 -> 4.0 ms, but top1 lost an ICL
+    # revisit query within (1 cm, 1°); docs/benchmarks.md)
+    stop_cells: int = 0
     # ... and those keypoints get their own RANSAC first, so that the final pose does not depend on
     # which first estimate found them: refined from the dense pose alone, `dsm` and `top1` ended
     # 1.5 cm apart on the same 670 keypoints (kitchen queries 632-640, 716-728)
@@ -352,10 +356,14 @@ def _cells_pose(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: di
         use &= dense.confidence >= conf.min_confidence
         if conf.keep_best < 1.0 and use.any():
             use &= dense.confidence >= np.quantile(dense.confidence[use], 1.0 - conf.keep_best)
+    n_cells = h * w
+    if not dense.finest and conf.stop_cells:
+        use = refine.spread(use, conf.stop_cells)
+        n_cells = min(n_cells, conf.stop_cells)
     pix, pts = cell_centres(h, w)[use], dense.coords_world[use]
     t3 = time.perf_counter()
-    # min_cell_inliers is for the finest level's cells; a coarser level has 4x fewer at each step up
-    min_cells = conf.min_cell_inliers * (h * w) // (INPUT_HW[0] * INPUT_HW[1] // STRIDES[-1] ** 2)
+    # min_cell_inliers is for the finest level's 4 800 cells; fewer cells, proportionally fewer
+    min_cells = conf.min_cell_inliers * n_cells // (INPUT_HW[0] * INPUT_HW[1] // STRIDES[-1] ** 2)
     pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver,
                     min_inliers=max(conf.min_inliers, min_cells))
     timings["pnp"] = timings.get("pnp", 0.0) + 1e3 * (time.perf_counter() - t3)

@@ -64,6 +64,8 @@ def test_a_stop_whose_keypoints_fall_short_goes_on_to_the_full_path(query):
                                   estimate(p, replace(never, early_levels=0), rt.models, "dsm").pose_c2w)
     assert _early_levels(conf, None) == 2 and _early_levels(conf, object()) == 0    # nor does a video frame
     assert stop.extra["pose_levels"] == 2 and on.extra["pose_levels"] == direct.extra["pose_levels"] == 3
+    few = estimate(p, replace(conf, stop_cells=300), rt.models, "dsm", coordinate_map=False)   # the ablation
+    assert few.extra["pose_levels"] == 2 and 25 <= few.inliers <= 300 < stop.inliers
 
 
 def test_a_second_round_of_keypoints_makes_the_pose_independent_of_the_first_pose(api, icl):
