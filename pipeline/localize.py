@@ -314,13 +314,14 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
     to reach ``keypoints_alone_from``, or too few matched near the stop's pose), and the PnP is then the
     finest map's."""
     dense = _regress(p, conf, models, temporal, timings, levels=_early_levels(conf, temporal) or None)
-    if not dense.finest and not _keypoints_may_stand_alone(p, conf):  # (the SIFT thread's end is waited
-        dense = _regress(p, conf, models, temporal, timings, start=dense)  # for here, after the coarse levels)
-    pix, pts, use, pnp, guided = _cells_pose(p, conf, dense, timings)
-    if not dense.finest and not (pnp.ok and len(guided[0]) >= conf.keypoints_alone_from):
+    if not dense.finest and _keypoints_may_stand_alone(p, conf):  # (the SIFT thread's end is waited for
+        stop = _cells_pose(p, conf, dense, timings)                  # here, after the coarse levels)
+        pnp, guided = stop[3], stop[4]
+        if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
+            return (dense, *stop)
+    if not dense.finest:
         dense = _regress(p, conf, models, temporal, timings, start=dense)
-        pix, pts, use, pnp, guided = _cells_pose(p, conf, dense, timings)
-    return dense, pix, pts, use, pnp, guided
+    return (dense, *_cells_pose(p, conf, dense, timings))
 
 
 def _early_levels(conf: MethodConfig, temporal: Temporal | None) -> int:
@@ -425,16 +426,14 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
                                        conf.refine_window)
         counts["dense"] = len(cells[0])
     scored = guided if alone and conf.keypoints_own_noise else (pix[pnp.inliers], pts[pnp.inliers])
-    noise = np.median(reprojection_errors(pnp.pose_c2w, scored[0], scored[1], k))
-    threshold = float(np.clip(conf.refine_residual_scale * noise, conf.refine_min_px, conf.pnp_threshold_px))
+    noise, threshold = _loss_threshold(conf, pnp.pose_c2w, scored, k)
     own = (solve_pnp(guided[0], guided[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers)
            if alone and conf.keypoints_ransac else None)
     for _ in range(conf.keypoints_rounds - 1 if own is not None else 0):   # matched again from their own pose
         if not own.ok:
             break
         again = sparse.matches_by_projection(p.query_keypoints(), p.views, own.pose_c2w, k, conf.guided_radius_px)
-        noise = np.median(reprojection_errors(own.pose_c2w, again[0], again[1], k))
-        threshold = float(np.clip(conf.refine_residual_scale * noise, conf.refine_min_px, conf.pnp_threshold_px))
+        noise, threshold = _loss_threshold(conf, own.pose_c2w, again, k)
         own = solve_pnp(again[0], again[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers)
     if own is not None and own.ok:
         pose = own.pose_c2w
@@ -445,7 +444,15 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
         again = sparse.matches_by_projection(p.query_keypoints(), p.views, pose, k, conf.guided_last_radius_px)
         pose = refine_pose(pose, again[0], again[1], k, threshold, conf.refine_loss)
         counts["guided_last"] = len(again[0])
-    return pose, float(noise), counts
+    return pose, noise, counts
+
+
+def _loss_threshold(conf: MethodConfig, pose: np.ndarray, corr: tuple, k: Intrinsics) -> tuple[float, float]:
+    """The median reprojection error (px) of the correspondences ``corr`` (pixels, world points) at
+    ``pose``, and the refinement's threshold: ``refine_residual_scale`` times it, between
+    ``refine_min_px`` and ``pnp_threshold_px`` (the data's own noise, not a fixed figure)."""
+    noise = float(np.median(reprojection_errors(pose, corr[0], corr[1], k)))
+    return noise, float(np.clip(conf.refine_residual_scale * noise, conf.refine_min_px, conf.pnp_threshold_px))
 
 
 def localize(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,

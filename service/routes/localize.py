@@ -27,8 +27,9 @@ MAX_MATCHES = 2000
 _IMAGE = File(description="the query photo, PNG or JPEG")
 _INTRINSICS = Form(description='JSON {"fx","fy","cx","cy"} of the photo, pixels, and optionally "distortion": '
                                  'OpenCV [k1, k2, p1, p2], [k1, k2, p1, p2, k3] or the 8-term rational form')
-_RETURN = Form(False, description="also return the dense scene-coordinate map and its confidence (the map is "
-                               "matched again from the pose for this, a few ms more; the pose is the same)")
+_RETURN = Form(False, description="also return the dense scene-coordinate map and its confidence (its finest "
+                               "level and its matching again from the pose run for this after the pose: about "
+                               "80 ms more on a 2-core CPU; the pose is the same)")
 _MATCHES = Form(False, description="also return the PnP inliers: query pixels and their scene points (at most "
                                   f"{MAX_MATCHES}, evenly spaced)")
 _METHOD = Form("dsm", description="dsm (learned heads, default), top1 (best-correlated candidate, no heads) "
