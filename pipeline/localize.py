@@ -313,7 +313,7 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
     at ``_early_levels``; it goes on to the finest level where the keypoints cannot stand alone (too few
     to reach ``keypoints_alone_from``, or too few matched near the stop's pose), and the PnP is then the
     finest map's."""
-    dense = _regress(p, conf, models, temporal, timings, levels=_early_levels(conf, temporal) or None)
+    dense = _regress(p, conf, models, temporal, timings, levels=_early_levels(conf) or None)
     if not dense.finest and _keypoints_may_stand_alone(p, conf):  # (the SIFT thread's end is waited for
         stop = _cells_pose(p, conf, dense, timings)                  # here, after the coarse levels)
         pnp, guided = stop[3], stop[4]
@@ -324,11 +324,10 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
     return (dense, *_cells_pose(p, conf, dense, timings))
 
 
-def _early_levels(conf: MethodConfig, temporal: Temporal | None) -> int:
-    """The levels the dense stage first stops at (``conf.early_levels``), or 0 to run them all at once:
-    where the keypoints may not stand alone, and for a video frame, whose sequence keeps the finest
-    level's confidence (the next frame's alpha)."""
-    if not (conf.early_levels and conf.guided and conf.keypoints_alone_from and conf.refine) or temporal is not None:
+def _early_levels(conf: MethodConfig) -> int:
+    """The levels the dense stage first stops at (``conf.early_levels``), or 0 to run them all at once
+    where the keypoints may not stand alone (``localize_video`` sets 0: see there)."""
+    if not (conf.early_levels and conf.guided and conf.keypoints_alone_from and conf.refine):
         return 0
     return conf.early_levels
 
@@ -478,6 +477,10 @@ def localize_video(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, s
     conf = conf or method_config(method, models)
     if conf.matcher != "dense":
         raise ConflictError(f"method {method!r} has no temporal fusion; use a dense method for sequences")
+    # no first stop for any estimate of a sequence, fused or single: the sequence keeps the finest level's
+    # Net_conf (the next frame's alpha), and the two estimates are compared by their cells' inliers, which
+    # must be of the same level
+    conf = replace(conf, early_levels=0)
     prev = sequences.previous(sequence_id, scene_id, timestamp)
     p = prepare(rgb, intrinsics, store, scene_id, models, conf)
     if prev is None:

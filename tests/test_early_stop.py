@@ -62,7 +62,7 @@ def test_a_stop_whose_keypoints_fall_short_goes_on_to_the_full_path(query):
     assert _keypoints_may_stand_alone(p, conf) and not _keypoints_may_stand_alone(p, never)
     np.testing.assert_array_equal(estimate(p, never, rt.models, "dsm", coordinate_map=False).pose_c2w,
                                   estimate(p, replace(never, early_levels=0), rt.models, "dsm").pose_c2w)
-    assert _early_levels(conf, None) == 2 and _early_levels(conf, object()) == 0    # nor does a video frame
+    assert _early_levels(conf) == 2 and _early_levels(replace(conf, guided=False)) == 0
     assert stop.extra["pose_levels"] == 2 and on.extra["pose_levels"] == direct.extra["pose_levels"] == 3
     few = estimate(p, replace(conf, stop_cells=300), rt.models, "dsm", coordinate_map=False)   # the ablation
     assert few.extra["pose_levels"] == 2 and 25 <= few.inliers <= 300 < stop.inliers
@@ -83,3 +83,19 @@ def test_a_second_round_of_keypoints_makes_the_pose_independent_of_the_first_pos
             assert stop.extra["pose_levels"] == 2 and full.extra["pose_levels"] == 3
             apart[rounds].append(pose_errors(stop.pose_c2w, full.pose_c2w)[0])
     assert max(apart[2]) < 1e-6 < max(apart[1]), apart     # metres: to the micrometre, against 0.6 mm
+
+
+def test_no_frame_of_a_sequence_stops(query, api, icl):
+    """Every estimate of a video frame, the first one and the single-frame one beside the fused one
+    too, runs the finest level: the sequence keeps its Net_conf, and the fused and single estimates
+    are compared by inlier cells of the same level."""
+    from pipeline.localize import localize_video
+    from pipeline.sequences import Sequences
+
+    rt, conf, _ = query
+    seqs = Sequences()
+    for i in (45, 46):
+        r = localize_video(decode_image(icl.image(i)), Intrinsics(**icl.K), rt.store, api.icl_scene, rt.models,
+                           seqs, "s", float(i), policy="both", coordinate_map=False)
+        assert r.localized and r.extra["pose_levels"] == 3, r.extra
+        assert r.dense.finest
