@@ -48,9 +48,11 @@ class Metadata(Protocol):
 
     # frames waiting for the map's two-sided triangulation (service.refiner), shared by every process
     def queue_refinement(self, scene_id: str, frame_id: int, now: float) -> None: ...
-    def claim_refinement(self, owner: str, quiet_before: float, now: float, lease_s: float) -> tuple | None:
+    def claim_refinement(self, owner: str, quiet_before: float, now: float, lease_s: float,
+                         scene_id: str | None = None) -> tuple | None:
         """The scene whose newest queued frame is the oldest, if that is before ``quiet_before``: its
-        frames no live owner holds, leased to ``owner`` until ``now + lease_s``, as (scene id, ids)."""
+        frames no live owner holds, leased to ``owner`` until ``now + lease_s``, as (scene id, ids).
+        ``scene_id``: that scene only."""
 
     def renew_refinement(self, owner: str, frame_ids: list[int], until: float) -> int: ...   # rows still ours
     def finish_refinement(self, owner: str, frame_ids: list[int]) -> None: ...

@@ -177,14 +177,15 @@ class SqliteMetadata:
             db.execute("INSERT OR IGNORE INTO refinements (frame_id, scene_id, queued_at) VALUES (?, ?, ?)",
                        (int(frame_id), scene_id, now))
 
-    def claim_refinement(self, owner, quiet_before, now, lease_s):
+    def claim_refinement(self, owner, quiet_before, now, lease_s, scene_id=None):
+        only, args = ("WHERE scene_id = ?", (scene_id,)) if scene_id is not None else ("", ())
         with self._db() as db:   # every worker asks every second: most often a read finds nothing
-            if db.execute("SELECT 1 FROM refinements LIMIT 1").fetchone() is None:
+            if db.execute(f"SELECT 1 FROM refinements {only} LIMIT 1", args).fetchone() is None:
                 return None
         with self._tx() as db:   # IMMEDIATE: one claimer at a time on this host
-            r = db.execute("SELECT scene_id, MAX(queued_at) AS last FROM refinements GROUP BY scene_id "
+            r = db.execute(f"SELECT scene_id, MAX(queued_at) AS last FROM refinements {only} GROUP BY scene_id "
                            "HAVING MAX(queued_at) <= ? AND SUM(owner IS NULL OR lease_until < ?) > 0 "
-                           "ORDER BY last LIMIT 1", (quiet_before, now)).fetchone()
+                           "ORDER BY last LIMIT 1", (*args, quiet_before, now)).fetchone()
             if r is None:
                 return None
             free = "scene_id = ? AND (owner IS NULL OR lease_until < ?)"

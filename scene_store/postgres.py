@@ -254,14 +254,15 @@ class PostgresMetadata:
             cur.execute("INSERT INTO refinements (frame_id, scene_id, queued_at) VALUES (%s, %s, %s) "
                         "ON CONFLICT DO NOTHING", (int(frame_id), scene_id, now))
 
-    def claim_refinement(self, owner, quiet_before, now, lease_s):
+    def claim_refinement(self, owner, quiet_before, now, lease_s, scene_id=None):
         free = "(owner IS NULL OR lease_until < %s)"
+        only, args = ("WHERE scene_id = %s", (scene_id,)) if scene_id is not None else ("", ())
         with self._tx() as cur:
             # rows, not tables, are what replicas race for: the chosen scene's free rows are locked
             # and those another replica locked first are skipped (it claims them)
-            r = cur.execute("SELECT scene_id, MAX(queued_at) AS last FROM refinements GROUP BY scene_id "
+            r = cur.execute(f"SELECT scene_id, MAX(queued_at) AS last FROM refinements {only} GROUP BY scene_id "
                             f"HAVING MAX(queued_at) <= %s AND bool_or{free} ORDER BY last LIMIT 1",
-                            (quiet_before, now)).fetchone()
+                            (*args, quiet_before, now)).fetchone()
             if r is None:
                 return None
             ids = [row["frame_id"] for row in cur.execute(

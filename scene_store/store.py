@@ -495,10 +495,14 @@ class SceneStore:
     def queue_refinement(self, scene_id: str, frame_id: int) -> None:
         self.meta.queue_refinement(scene_id, frame_id, time.time())
 
-    def claim_refinement(self, owner: str, quiet_s: float, lease_s: float) -> tuple[str, list[int]] | None:
+    def claim_refinement(self, owner: str, quiet_s: float, lease_s: float,
+                         scene_id: str | None = None) -> tuple[str, list[int]] | None:
         """The frames of the scene that has had no new one for ``quiet_s`` the longest, leased to
-        ``owner`` for ``lease_s``; None when no scene is due."""
+        ``owner`` for ``lease_s``; None when no scene is due. ``scene_id``: that scene's free frames,
+        however lately they came (a query has asked for the scene: its uploads are taken as done)."""
         now = time.time()
+        if scene_id is not None:
+            return self.meta.claim_refinement(owner, now, now, lease_s, scene_id)
         return self.meta.claim_refinement(owner, now - quiet_s, now, lease_s)
 
     def renew_refinement(self, owner: str, frame_ids: list[int], lease_s: float) -> bool:

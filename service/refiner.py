@@ -8,6 +8,14 @@ frame is queued in the store's metadata, and once a scene has had no new frame f
 seconds a background thread refines its queued frames. Queries meanwhile see each frame's old or
 new points, both valid; ``GET /v1/scenes/{id}`` says ``refining`` until the queue has none of it.
 
+A query does not wait for the quiet: it is taken to say that the uploads are done, and the frames
+it retrieved are refined first (:meth:`MapRefiner.asked`). A client that starts localizing the moment
+its last upload ends (``../shared/tools/api_client.py`` does) would otherwise run its first queries on
+the map as registration left it for the 2 s quiet and the 7-11 s the kitchen's 200 frames take, and
+those queries were the ones that lost precision over HTTP (docs/benchmarks.md). Frames refined before
+more uploads come do not see the later frames, as after any pause longer than the quiet; the preference
+is this process's, so in a cluster the replica that holds a scene's lease refines in its own order.
+
 The queue is the store's (SQLite on one host, PostgreSQL in the cluster), not the process's: every
 worker and replica reports the same ``refining``, whichever took the uploads; each claims a scene's
 frames under a lease it renews while it works, so two never refine the same frames; and frames whose
@@ -40,6 +48,8 @@ class MapRefiner:
         self.on_done = on_done                    # (scene_id, frames, seconds) -> None, for metrics
         self.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self._cv = threading.Condition()
+        self._asked: dict[str, list[int]] = {}   # scene -> frames queries used since the loop last looked
+        self._poked = False                      # asked since the loop last claimed
         self._stop = False
         self._thread = threading.Thread(target=self._loop, name="map-refiner", daemon=True)
         self._thread.start()
@@ -48,6 +58,13 @@ class MapRefiner:
         """A frame was registered: refine it (with the scene's others) once the scene is quiet."""
         self.store.queue_refinement(scene_id, frame_id)
         with self._cv:
+            self._cv.notify_all()
+
+    def asked(self, scene_id: str, frame_ids) -> None:
+        """A query ran on these frames of the scene: if it has frames queued, refine them now, these first."""
+        with self._cv:
+            self._asked.setdefault(scene_id, []).extend(int(f) for f in frame_ids)
+            self._poked = True
             self._cv.notify_all()
 
     def refining(self) -> set[str]:
@@ -65,16 +82,42 @@ class MapRefiner:
 
     def _loop(self) -> None:
         while not self._stop:
+            with self._cv:
+                self._poked = False
             try:
-                job = self.store.claim_refinement(self.owner, self.quiet_s, LEASE_S)
+                job = self.store.claim_refinement(self.owner, self.quiet_s, LEASE_S) or self._claim_asked()
             except StoreUnavailable:
                 job = None
             if job is None:
                 with self._cv:
-                    if not self._stop:
+                    if not self._stop and not self._poked:
                         self._cv.wait(max(self.quiet_s / 2, 0.05))
                 continue
             self._refine(*job)
+
+    def _claim_asked(self) -> tuple[str, list[int]] | None:
+        """The queued frames of a scene queries have asked for, however lately they were uploaded.
+        A scene with none queued (or all held by another process) is forgotten until asked again."""
+        with self._cv:
+            scenes = list(self._asked)
+        for scene_id in scenes:
+            job = self.store.claim_refinement(self.owner, self.quiet_s, LEASE_S, scene_id=scene_id)
+            if job is not None:
+                return job
+            with self._cv:
+                self._asked.pop(scene_id, None)
+        return None
+
+    def _order(self, scene_id: str, frames: list[int]):
+        """The claimed frames one at a time, those queries have asked for since the last one first."""
+        pending, wanted = dict.fromkeys(frames), []
+        while pending:
+            with self._cv:
+                asked = self._asked.pop(scene_id, [])
+            wanted = [f for f in dict.fromkeys([*wanted, *asked]) if f in pending]   # in the order asked
+            fid = wanted.pop(0) if wanted else next(iter(pending))
+            del pending[fid]
+            yield fid
 
     def _refine(self, scene_id: str, frames: list[int]) -> None:
         t0 = renewed = time.monotonic()
@@ -88,7 +131,7 @@ class MapRefiner:
             return self._stop or lost
 
         try:
-            retriangulate(self.store, scene_id, frames, stop=stop)
+            retriangulate(self.store, scene_id, self._order(scene_id, frames), stop=stop)
             if lost:                              # deleted meanwhile, or taken over: not ours to count
                 log.info("refinement of scene %s given up: its frames are no longer queued here", scene_id)
                 return

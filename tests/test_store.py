@@ -178,7 +178,8 @@ def test_opened_frames_are_kept_only_while_their_files_stay_the_same(tmp_path):
 
 def check_refinement_queue(store, other):
     """What both backends' queues must do, ``store`` and ``other`` being two processes on the same
-    state (service/refiner.py relies on it): a scene is due once quiet; two processes never hold the
+    state (service/refiner.py relies on it): a scene is due once quiet, or at once when it is named
+    (a query asked for it); two processes never hold the
     same frames; frames given back, or whose lease ran out, are claimed again; finished ones leave
     the queue, and so does a deleted frame."""
     rng = np.random.default_rng(8)
@@ -188,6 +189,10 @@ def check_refinement_queue(store, other):
         store.queue_refinement(scene.id, f)
     assert scene.id in other.refining_scenes()
     assert store.claim_refinement("a", quiet_s=60, lease_s=60) is None          # uploaded just now
+    nothing_queued = store.create_scene("nothing queued")
+    assert store.claim_refinement("a", 60, 60, scene_id=nothing_queued.id) is None
+    assert store.claim_refinement("a", 60, 60, scene_id=scene.id) == (scene.id, ids[:2])  # a query asked
+    store.release_refinement("a", ids[:2])
     assert store.claim_refinement("a", 0, 60) == (scene.id, ids[:2])
     assert other.claim_refinement("b", 0, 60) is None                           # a holds them
     store.queue_refinement(scene.id, ids[2])                                    # one more upload

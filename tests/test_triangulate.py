@@ -216,6 +216,31 @@ def test_frames_uploaded_one_by_one_are_refined_once_the_scene_is_quiet(tmp_path
         assert metric_sample(client.get("/metrics").text, "dsmloc_map_refined_frames_total") == len(ids)
 
 
+def test_a_query_starts_the_refinement_with_the_frames_it_used(tmp_path, demo_room):
+    """A client that localizes right after its last upload does not wait for the quiet: the query is
+    taken to end the uploads, and the frames it retrieved are triangulated again before the others."""
+    from conftest import Api, make_client, png_bytes
+
+    client, app = make_client(tmp_path, refine_after_s=3600.0)       # the quiet alone would never come
+    with client:
+        api = Api(client, tmp_path, app)
+        sid = api.create_scene("uploaded")
+        ids = upload(api, sid, demo_room, range(0, 24, 2))
+        store = app.state.runtime.store
+        written, replace = [], store.replace_keypoints
+        store.replace_keypoints = lambda s, f, xyz: (written.append(f), replace(s, f, xyz))[1]
+        k = dict(zip(("fx", "fy", "cx", "cy"), demo_room.intrinsics))
+        r = api.localize(sid, png_bytes(demo_room.frames[21].rgb), k, method="top1")
+        assert r.status_code == 200, r.text
+        used = [f["frame_id"] for f in r.json()["retrieved_frames"]]
+        assert sorted(used) != ids[:len(used)]            # (ids order alone would not pass what follows)
+        api.settle(sid, timeout_s=60)
+        assert sorted(written) == sorted(set(written)) and set(written) <= set(ids)
+        first = [f for f in written if f in used]
+        assert first and written[:len(first)] == first    # the query's frames first, then the rest
+        assert len(written) > len(first)
+
+
 def test_frames_left_unrefined_by_one_process_are_refined_by_another(tmp_path, demo_room):
     """The refinement queue is the store's: a second worker on the same data says ``refining`` for
     frames the first one took, and refines them, here while the first one (which would wait an hour

@@ -103,6 +103,8 @@ def localize_request(rt: Runtime, scene_id, image, intrinsics, method, return_co
         else:
             result = localize_video(rgb, k, rt.store, scene_id, rt.models, rt.sequences, sequence_id, timestamp,
                                     method, coordinate_map=return_coordinates)
+    if result.scene_id is not None:      # a map still being refined: these frames first (service.refiner)
+        rt.refiner.asked(result.scene_id, [fid for fid, _ in result.retrieved])
     rt.metrics.observe_localize(method, result.localized, result.reason, result.timings_ms)
     return response(result, return_coordinates, (rgb.shape[1], rgb.shape[0]) if return_matches else None, k)
 
