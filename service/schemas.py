@@ -17,8 +17,9 @@ class Scene(BaseModel):
     created_at: float = Field(description="Unix time, seconds")
     damaged: str | None = Field(None, description="why the scene cannot serve, when its files are damaged")
     refining: bool = Field(False, description="frames uploaded one by one are being triangulated against "
-                                              "their neighbours on both sides (seconds after the last upload); "
-                                              "queries meanwhile are answered, a little less precisely")
+                                              "their neighbours on both sides (from the first query, or 2 s "
+                                              "after the last upload; the frames queries use first); queries "
+                                              "meanwhile are answered, a little less precisely")
 
 
 class Frame(BaseModel):
