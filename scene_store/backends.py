@@ -47,7 +47,9 @@ class Metadata(Protocol):
     def cameras(self, scene_id: str) -> tuple[int, list]: ...                         # one snapshot
 
     # frames waiting for the map's two-sided triangulation (service.refiner), shared by every process
-    def queue_refinement(self, scene_id: str, frame_id: int, now: float) -> None: ...
+    def queue_refinement(self, scene_id: str, frame_ids: list[int], now: float) -> None:
+        """Queue the frames; one already queued is queued again, and taken back from a process
+        refining it (that one's finish leaves it queued: it changed while being refined)."""
     def claim_refinement(self, owner: str, quiet_before: float, now: float, lease_s: float,
                          scene_id: str | None = None) -> tuple | None:
         """The scene whose newest queued frame is the oldest, if that is before ``quiet_before``: its

@@ -172,10 +172,12 @@ class SqliteMetadata:
 
     # -- jobs -------------------------------------------------------------------------------
     # -- map refinement queue (service.refiner) ------------------------------------------------
-    def queue_refinement(self, scene_id, frame_id, now):
-        with self._tx() as db:
-            db.execute("INSERT OR IGNORE INTO refinements (frame_id, scene_id, queued_at) VALUES (?, ?, ?)",
-                       (int(frame_id), scene_id, now))
+    def queue_refinement(self, scene_id, frame_ids, now):
+        with self._tx() as db:   # (frames deleted meanwhile are left out by the SELECT)
+            db.executemany("INSERT INTO refinements (frame_id, scene_id, queued_at) SELECT id, scene_id, ? "
+                           "FROM frames WHERE id = ? AND scene_id = ? ON CONFLICT (frame_id) DO UPDATE SET "
+                           "queued_at = excluded.queued_at, owner = NULL, lease_until = NULL",
+                           [(now, int(f), scene_id) for f in frame_ids])
 
     def claim_refinement(self, owner, quiet_before, now, lease_s, scene_id=None):
         only, args = ("WHERE scene_id = ?", (scene_id,)) if scene_id is not None else ("", ())

@@ -249,10 +249,12 @@ class PostgresMetadata:
             cur.execute("UPDATE jobs SET owner=NULL, lease_until=NULL WHERE id=%s AND owner=%s", (job_id, owner))
 
     # -- map refinement queue (service.refiner) ------------------------------------------------
-    def queue_refinement(self, scene_id, frame_id, now):
-        with self._tx() as cur:
-            cur.execute("INSERT INTO refinements (frame_id, scene_id, queued_at) VALUES (%s, %s, %s) "
-                        "ON CONFLICT DO NOTHING", (int(frame_id), scene_id, now))
+    def queue_refinement(self, scene_id, frame_ids, now):
+        with self._tx() as cur:   # (frames deleted meanwhile are left out by the SELECT)
+            cur.execute("INSERT INTO refinements (frame_id, scene_id, queued_at) SELECT id, scene_id, %s "
+                        "FROM frames WHERE id = ANY(%s) AND scene_id = %s ON CONFLICT (frame_id) DO UPDATE SET "
+                        "queued_at = excluded.queued_at, owner = NULL, lease_until = NULL",
+                        (now, [int(f) for f in frame_ids], scene_id))
 
     def claim_refinement(self, owner, quiet_before, now, lease_s, scene_id=None):
         free = "(owner IS NULL OR lease_until < %s)"

@@ -492,8 +492,9 @@ class SceneStore:
     # Frames uploaded one by one wait in the metadata for the map's two-sided triangulation
     # (service/refiner.py): every process sees which scenes are being refined, and a frame whose
     # process stopped before refining it is refined by the next one, once its lease has run out.
-    def queue_refinement(self, scene_id: str, frame_id: int) -> None:
-        self.meta.queue_refinement(scene_id, frame_id, time.time())
+    def queue_refinement(self, scene_id: str, frame_ids: list[int]) -> None:
+        """Queue the frames for refinement; those already queued, or being refined, are queued again."""
+        self.meta.queue_refinement(scene_id, frame_ids, time.time())
 
     def claim_refinement(self, owner: str, quiet_s: float, lease_s: float,
                          scene_id: str | None = None) -> tuple[str, list[int]] | None:

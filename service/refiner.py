@@ -12,9 +12,11 @@ A query does not wait for the quiet: it is taken to say that the uploads are don
 it retrieved are refined first (:meth:`MapRefiner.asked`). A client that starts localizing the moment
 its last upload ends (``../shared/tools/api_client.py`` does) would otherwise run its first queries on
 the map as registration left it for the 2 s quiet and the 7-11 s the kitchen's 200 frames take, and
-those queries were the ones that lost precision over HTTP (docs/benchmarks.md). Frames refined before
-more uploads come do not see the later frames, as after any pause longer than the quiet; the preference
-is this process's, so in a cluster the replica that holds a scene's lease refines in its own order.
+those queries were the ones that lost precision over HTTP (docs/benchmarks.md). Uploads may go on
+after a query all the same (a robot mapping while others localize): each new frame queues the frames
+it neighbours again, even one being refined at that moment, so every frame is refined against all the
+frames around it in the end, however uploads and queries interleave. The preference is this
+process's; in a cluster the replica that holds a scene's lease refines in its own order.
 
 The queue is the store's (SQLite on one host, PostgreSQL in the cluster), not the process's: every
 worker and replica reports the same ``refining``, whichever took the uploads; each claims a scene's
@@ -31,6 +33,9 @@ import threading
 import time
 import uuid
 
+import numpy as np
+
+from pipeline import triangulate
 from pipeline.errors import DsmlocError
 from pipeline.register import retriangulate
 from scene_store.backends import StoreUnavailable
@@ -55,8 +60,12 @@ class MapRefiner:
         self._thread.start()
 
     def touch(self, scene_id: str, frame_id: int) -> None:
-        """A frame was registered: refine it (with the scene's others) once the scene is quiet."""
-        self.store.queue_refinement(scene_id, frame_id)
+        """A frame was registered: refine it, and the frames it neighbours (they have a new view),
+        with the scene's others once the scene is quiet."""
+        ids, poses, _ = self.store.cameras(scene_id)
+        at = np.flatnonzero(np.asarray(ids) == frame_id)
+        near = triangulate.neighbours(poses[at[0]], ids, poses) if len(at) else []
+        self.store.queue_refinement(scene_id, [frame_id, *near])
         with self._cv:
             self._cv.notify_all()
 

@@ -179,14 +179,13 @@ def test_opened_frames_are_kept_only_while_their_files_stay_the_same(tmp_path):
 def check_refinement_queue(store, other):
     """What both backends' queues must do, ``store`` and ``other`` being two processes on the same
     state (service/refiner.py relies on it): a scene is due once quiet, or at once when it is named
-    (a query asked for it); two processes never hold the
-    same frames; frames given back, or whose lease ran out, are claimed again; finished ones leave
-    the queue, and so does a deleted frame."""
+    (a query asked for it); two processes never hold the same frames; frames given back, or whose
+    lease ran out, are claimed again; finished ones leave the queue, unless queued again while being
+    refined; and so does a deleted frame."""
     rng = np.random.default_rng(8)
     scene = store.create_scene("queue")
     ids = [store.add_frame(scene.id, record(rng, f"f{i}")) for i in range(3)]
-    for f in ids[:2]:
-        store.queue_refinement(scene.id, f)
+    store.queue_refinement(scene.id, ids[:2])
     assert scene.id in other.refining_scenes()
     assert store.claim_refinement("a", quiet_s=60, lease_s=60) is None          # uploaded just now
     nothing_queued = store.create_scene("nothing queued")
@@ -195,7 +194,7 @@ def check_refinement_queue(store, other):
     store.release_refinement("a", ids[:2])
     assert store.claim_refinement("a", 0, 60) == (scene.id, ids[:2])
     assert other.claim_refinement("b", 0, 60) is None                           # a holds them
-    store.queue_refinement(scene.id, ids[2])                                    # one more upload
+    store.queue_refinement(scene.id, [ids[2]])                                  # one more upload
     assert other.claim_refinement("b", 0, 60) == (scene.id, [ids[2]])           # the free one only
     other.release_refinement("b", [ids[2]])                                     # b stops: given back
     assert store.claim_refinement("c", 0, -1) == (scene.id, [ids[2]])           # (a lease already out)
@@ -205,7 +204,11 @@ def check_refinement_queue(store, other):
     assert scene.id in store.refining_scenes()
     store.delete_frame(scene.id, ids[2])
     assert scene.id not in other.refining_scenes()
-    store.queue_refinement(scene.id, ids[0])
+    store.queue_refinement(scene.id, [ids[0]])
+    assert store.claim_refinement("a", 0, 60) == (scene.id, [ids[0]])
+    other.queue_refinement(scene.id, [ids[0], 10 ** 9])    # a neighbour uploaded: refined again (a
+    store.finish_refinement("a", [ids[0]])                 # frame that is not there is left out)
+    assert store.claim_refinement("b", 0, 60) == (scene.id, [ids[0]])
     store.delete_scene(scene.id)
     assert scene.id not in other.refining_scenes()
 

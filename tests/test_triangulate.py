@@ -241,6 +241,32 @@ def test_a_query_starts_the_refinement_with_the_frames_it_used(tmp_path, demo_ro
         assert len(written) > len(first)
 
 
+def test_a_frame_uploaded_after_the_refinement_has_its_neighbours_refined_again(tmp_path, demo_room):
+    """Uploads after a query has started the refinement (a robot mapping while others localize): the
+    frames a new one neighbours are queued again, so they are refined with it as well."""
+    from conftest import Api, make_client, png_bytes
+
+    client, app = make_client(tmp_path, refine_after_s=3600.0)
+    k = dict(zip(("fx", "fy", "cx", "cy"), demo_room.intrinsics))
+    with client:
+        api = Api(client, tmp_path, app)
+        sid = api.create_scene("mapping")
+        first = upload(api, sid, demo_room, range(0, 12, 2))
+        assert api.localize(sid, png_bytes(demo_room.frames[5].rgb), k, method="top1").status_code == 200
+        api.settle(sid, timeout_s=60)
+        store = app.state.runtime.store
+        written, replace = [], store.replace_keypoints
+        store.replace_keypoints = lambda s, f, xyz: (written.append(f), replace(s, f, xyz))[1]
+        (later,) = upload(api, sid, demo_room, [11])
+        assert api.scene(sid)["refining"] is True
+        assert api.localize(sid, png_bytes(demo_room.frames[9].rgb), k, method="top1").status_code == 200
+        api.settle(sid, timeout_s=60)
+        ids, poses, _ = store.cameras(sid)
+        near = triangulate.neighbours(poses[list(ids).index(later)], ids, poses)
+        assert near and set(written) <= {later, *near} <= {later, *first}
+        assert set(written) & set(first)                  # earlier frames, refined again with the new one
+
+
 def test_frames_left_unrefined_by_one_process_are_refined_by_another(tmp_path, demo_room):
     """The refinement queue is the store's: a second worker on the same data says ``refining`` for
     frames the first one took, and refines them, here while the first one (which would wait an hour
@@ -260,9 +286,11 @@ def test_frames_left_unrefined_by_one_process_are_refined_by_another(tmp_path, d
             assert a.scene(sid)["refining"] is False                  # the first worker sees it too
             assert metric_sample(second.get("/metrics").text, "dsmloc_map_refined_frames_total") == len(ids)
             assert metric_sample(first.get("/metrics").text, "dsmloc_map_refined_frames_total", 0) == 0
-        upload(a, sid, demo_room, [16])
+        (new,) = upload(a, sid, demo_room, [16])
         assert a.scene(sid)["refining"] is True
     again, again_app = make_client(tmp_path, refine_after_s=0.2)      # the first worker has stopped
     with again:
         Api(again, tmp_path, again_app).settle(sid, timeout_s=60)
-        assert metric_sample(again.get("/metrics").text, "dsmloc_map_refined_frames_total") == 1
+        cams, poses, _ = again_app.state.runtime.store.cameras(sid)   # the new frame and those it neighbours
+        near = triangulate.neighbours(poses[list(cams).index(new)], cams, poses)
+        assert metric_sample(again.get("/metrics").text, "dsmloc_map_refined_frames_total") == 1 + len(near)
