@@ -1,5 +1,7 @@
 """The speed profile of a benchmark run: p50 / p90 of every pipeline stage and of the whole query, per
-method, each method's ratio to ``sparse``, the registration rate and the process's peak RSS.
+method, each method's ratio to ``sparse``, the query's CPU time (all threads) and how many cores it kept
+busy, the registration rate and the process's peak RSS. The CPU row is a query's floor: on two cores
+no overlap can make it faster than half of it.
 
 The stage times are the ``timings_ms`` each :class:`pipeline.localize.LocalizeResult` records (so the
 profile names whatever stages the pipeline has, in the order it runs them); the query time is the
@@ -27,6 +29,8 @@ from .metrics import format_cell
 BASELINE = "sparse"
 QUERY = "query"         # the row of the pose's localize call (wall time, as the benchmark's latency: without the
                         # pipeline.localize.MAP_STAGES, which only a request for the coordinate map waits for)
+CPU = "query CPU"       # the process's CPU time, every thread's, until the pose: with two cores, half of it is
+                        # the query's floor, whatever overlaps
 
 
 def peak_rss_mb() -> float:
@@ -44,8 +48,15 @@ def stage_percentiles(records: Sequence[dict]) -> dict[str, dict]:
             if stage != "total" and ms is not None:
                 samples.setdefault(stage, []).append(float(ms))
     samples[QUERY] = [float(r["latency_ms"]) for r in records if r.get("latency_ms") is not None]
+    samples[CPU] = [float(r["cpu_ms"]) for r in records if r.get("cpu_ms") is not None]   # (older results: none)
     return {s: {"p50": float(np.percentile(v, 50)), "p90": float(np.percentile(v, 90)), "n": len(v)}
             for s, v in samples.items() if v}
+
+
+def cores_busy(records: Sequence[dict]) -> float | None:
+    """The median over queries of CPU time / wall time until the pose: how many cores a query keeps busy."""
+    r = [q["cpu_ms"] / q["latency_ms"] for q in records if q.get("cpu_ms") is not None and q.get("latency_ms")]
+    return float(np.median(r)) if r else None
 
 
 def profile(result: dict) -> dict:
@@ -53,9 +64,9 @@ def profile(result: dict) -> dict:
     {method: {"p50", "p90"}} (of the query row; absent without a sparse run), "registration_frames_per_s",
     "peak_rss_mb"}``."""
     methods = [m for m in result["config"]["methods"] if "skipped" not in result["summary"].get(m, {})]
-    stages = {m: stage_percentiles([q["methods"][m] for q in result["queries"] if m in q["methods"]])
-              for m in methods}
-    out = {"methods": stages, "ratio_to_sparse": {},
+    records = {m: [q["methods"][m] for q in result["queries"] if m in q["methods"]] for m in methods}
+    stages = {m: stage_percentiles(records[m]) for m in methods}
+    out = {"methods": stages, "ratio_to_sparse": {}, "cores_busy": {m: cores_busy(records[m]) for m in methods},
            "registration_frames_per_s": (result.get("registration") or {}).get("frames_per_s"),
            "peak_rss_mb": result.get("peak_rss_mb")}
     base = stages.get(BASELINE, {}).get(QUERY)
@@ -74,14 +85,19 @@ def format_profile(result: dict) -> str:
     methods = list(prof["methods"])
     stages: list[str] = []      # the method with the most stages sets the order; others' extras follow
     for m in sorted(methods, key=lambda m: -len(prof["methods"][m])):
-        stages += [s for s in prof["methods"][m] if s != QUERY and s not in stages]
+        stages += [s for s in prof["methods"][m] if s not in (QUERY, CPU) and s not in stages]
     stages.append(QUERY)
+    if any(CPU in prof["methods"][m] for m in methods):
+        stages.append(CPU)
     header = ["stage (ms)", *[f"{m} {p}" for m in methods for p in ("p50", "p90")]]
     body = [[s, *[format_cell(prof["methods"][m].get(s, {}).get(p), ".1f") for m in methods for p in ("p50", "p90")]]
             for s in stages]
     if prof["ratio_to_sparse"]:
         body.append([f"query / {BASELINE}", *[format_cell(prof["ratio_to_sparse"].get(m, {}).get(p), ".2f")
                                               for m in methods for p in ("p50", "p90")]])
+    if any(v is not None for v in prof["cores_busy"].values()):
+        body.append(["cores busy (CPU / query)", *[format_cell(prof["cores_busy"][m] if p == "p50" else None, ".2f")
+                                                    for m in methods for p in ("p50", "p90")]])
     widths = [max(len(row[i]) for row in [header, *body]) for i in range(len(header))]
 
     def line(cells):

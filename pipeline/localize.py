@@ -196,6 +196,7 @@ class Prepared:
     t0: float
     extra: dict = field(default_factory=dict)
     keypoints: Future | None = None         # the query's SIFT keypoints, extracted beside the backbone
+    cpu0: float = 0.0                       # time.process_time() when the query began
     store: SceneStore | None = None         # where more of the scene's frames can be opened
 
     def query_keypoints(self) -> sparse.Keypoints:
@@ -208,7 +209,7 @@ def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id
     """Backbone and retrieval. With ``conf.covisible`` the appearance-retrieved frames only serve a
     first, coarse estimate, and the frames matched in the end are the ones that see its points. A lens's
     distortion is undone first, as it was for the scene's frames (:mod:`pipeline.lens`)."""
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     rgb, intrinsics = lens.undistort(rgb, intrinsics), intrinsics.pinhole()
     keypoints = (sparse.in_background(sparse.extract, rgb, intrinsics)   # beside the backbone
                  if conf.matcher == "sparse" or conf.guided else None)
@@ -220,7 +221,8 @@ def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id
         retrieved = store.search(scene_id, pyr.descriptor, conf.retrieve)   # appearance: FAISS over VLAD
     views = store.load_views(scene_id, [fid for fid, _ in retrieved])
     timings = {"backbone": 1e3 * (t1 - t0), "retrieval": 1e3 * (time.perf_counter() - t1)}
-    p = Prepared(rgb, intrinsics, pyr, scene_id, retrieved, views, timings, t0, keypoints=keypoints, store=store)
+    p = Prepared(rgb, intrinsics, pyr, scene_id, retrieved, views, timings, t0, keypoints=keypoints, store=store,
+                 cpu0=cpu0)
     if conf.covisible:
         t2 = time.perf_counter()
         _retrieve_covisible(p, store, conf)
@@ -286,6 +288,9 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
         pnp.pose_c2w, extra["refine_noise_px"], extra["refine_matches"] = _refined_pose(p, conf, models, dense, use,
                                                                                         pix, pts, pnp, guided)
         timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
+    # the process's CPU (every thread's) until the pose: with one query at a time, as in the benchmark,
+    # the query's own, and half of it the floor of its latency on two cores
+    extra["pose_cpu_ms"] = 1e3 * (time.process_time() - p.cpu0)
     if dense is not None and coordinate_map and not dense.finest:   # the finer levels, for the map alone
         t5 = time.perf_counter()
         dense = regress(p.pyr, p.views, conf.dense, models.heads, temporal, start=dense)

@@ -17,6 +17,7 @@ def _result():
                               "pnp": 3.0, "total": 49.0}}
         if i < 4:   # a stage only some queries report
             dsm["timings_ms"]["refine"] = 4.0 * (i + 1)
+        dsm["cpu_ms"] = 1.5 * dsm["latency_ms"] + (10.0 if i == 9 else 0.0)   # (sparse: an older result, no CPU)
         queries.append({"name": f"q{i}", "methods": {"sparse": sparse, "dsm": dsm}})
     return {"config": {"methods": ["sparse", "dsm", "top1"]},
             "summary": {"sparse": {}, "dsm": {}, "top1": {"skipped": "no heads"}},
@@ -27,7 +28,9 @@ def test_profile_percentiles_ratios_and_rows():
     prof = profile(_result())
     assert list(prof["methods"]) == ["sparse", "dsm"]          # the skipped method has no row
     dsm = prof["methods"]["dsm"]
-    assert list(dsm) == ["backbone", "retrieval", "correlation", "heads", "pnp", "refine", "query"]
+    assert list(dsm) == ["backbone", "retrieval", "correlation", "heads", "pnp", "refine", "query", "query CPU"]
+    assert dsm["query CPU"]["p50"] == pytest.approx(1.5 * 72.5) and "query CPU" not in prof["methods"]["sparse"]
+    assert prof["cores_busy"]["dsm"] == pytest.approx(1.5) and prof["cores_busy"]["sparse"] is None
     assert dsm["correlation"]["p50"] == pytest.approx(np.percentile(10 + 2 * np.arange(10), 50))
     assert dsm["correlation"]["p90"] == pytest.approx(np.percentile(10 + 2 * np.arange(10), 90))
     assert dsm["refine"]["n"] == 4 and dsm["refine"]["p50"] == pytest.approx(10.0)
@@ -43,10 +46,11 @@ def test_profile_table_lists_every_stage_of_every_method_once(tmp_path, capsys):
     assert lines[0].split("|")[1:-1][1:] == [" sparse p50 ", " sparse p90 ", " dsm p50 ", " dsm p90 "]
     stages = [ln.split("|")[1].strip() for ln in lines[2:] if ln.startswith("|")]
     assert stages == ["backbone", "retrieval", "correlation", "heads", "pnp", "refine", "matching", "query",
-                      "query / sparse"]
+                      "query CPU", "query / sparse", "cores busy (CPU / query)"]
     row = {ln.split("|")[1].strip(): [c.strip() for c in ln.split("|")[2:-1]] for ln in lines[2:] if ln.startswith("|")}
     assert row["matching"] == ["60.0", "60.0", "-", "-"]       # a stage the method lacks prints '-'
     assert row["query / sparse"][2] == "0.50"
+    assert row["cores busy (CPU / query)"] == ["-", "-", "1.50", "-"]
     assert "registration: 12.50 frames/s; peak RSS: 812 MiB" in text
     path = tmp_path / "run.json"
     path.write_text(json.dumps(_result()))
