@@ -332,6 +332,7 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
     acc["before"].append(before)
     rec = {"localized": pose is not None, "t_m": t_m, "r_deg": r_deg, "latency_ms": 1e3 * latency,
            "cpu_ms": res.extra.get("pose_cpu_ms") if res is not None else None,   # all threads, to the pose
+           "thread_cpu_ms": res.extra.get("pose_thread_cpu_ms") if res is not None else None,   # the caller's
            "reason": error or (res.reason if res is not None else ""),
            "inliers": res.inliers if res is not None else 0,
            "retrieved": [int(fid) for fid, _ in res.retrieved] if res is not None else [],

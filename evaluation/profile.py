@@ -1,7 +1,8 @@
 """The speed profile of a benchmark run: p50 / p90 of every pipeline stage and of the whole query, per
-method, each method's ratio to ``sparse``, the query's CPU time (all threads) and how many cores it kept
-busy, the registration rate and the process's peak RSS. The CPU row is a query's floor: on two cores
-no overlap can make it faster than half of it.
+method, each method's ratio to ``sparse``, the query's CPU time (all threads, and the calling thread's
+alone) and how many cores it kept busy, the registration rate and the process's peak RSS. The CPU rows
+are a query's floors: on two cores no overlap makes it faster than half the CPU, nor than its calling
+thread's sequential share.
 
 The stage times are the ``timings_ms`` each :class:`pipeline.localize.LocalizeResult` records (so the
 profile names whatever stages the pipeline has, in the order it runs them); the query time is the
@@ -31,6 +32,7 @@ QUERY = "query"         # the row of the pose's localize call (wall time, as the
                         # pipeline.localize.MAP_STAGES, which only a request for the coordinate map waits for)
 CPU = "query CPU"       # the process's CPU time, every thread's, until the pose: with two cores, half of it is
                         # the query's floor, whatever overlaps
+THREAD_CPU = "query CPU, calling thread"   # the part of it no other core can take: a floor of its own
 
 
 def peak_rss_mb() -> float:
@@ -49,6 +51,7 @@ def stage_percentiles(records: Sequence[dict]) -> dict[str, dict]:
                 samples.setdefault(stage, []).append(float(ms))
     samples[QUERY] = [float(r["latency_ms"]) for r in records if r.get("latency_ms") is not None]
     samples[CPU] = [float(r["cpu_ms"]) for r in records if r.get("cpu_ms") is not None]   # (older results: none)
+    samples[THREAD_CPU] = [float(r["thread_cpu_ms"]) for r in records if r.get("thread_cpu_ms") is not None]
     return {s: {"p50": float(np.percentile(v, 50)), "p90": float(np.percentile(v, 90)), "n": len(v)}
             for s, v in samples.items() if v}
 
@@ -85,10 +88,9 @@ def format_profile(result: dict) -> str:
     methods = list(prof["methods"])
     stages: list[str] = []      # the method with the most stages sets the order; others' extras follow
     for m in sorted(methods, key=lambda m: -len(prof["methods"][m])):
-        stages += [s for s in prof["methods"][m] if s not in (QUERY, CPU) and s not in stages]
+        stages += [s for s in prof["methods"][m] if s not in (QUERY, CPU, THREAD_CPU) and s not in stages]
     stages.append(QUERY)
-    if any(CPU in prof["methods"][m] for m in methods):
-        stages.append(CPU)
+    stages += [s for s in (CPU, THREAD_CPU) if any(s in prof["methods"][m] for m in methods)]
     header = ["stage (ms)", *[f"{m} {p}" for m in methods for p in ("p50", "p90")]]
     body = [[s, *[format_cell(prof["methods"][m].get(s, {}).get(p), ".1f") for m in methods for p in ("p50", "p90")]]
             for s in stages]

@@ -197,6 +197,7 @@ class Prepared:
     extra: dict = field(default_factory=dict)
     keypoints: Future | None = None         # the query's SIFT keypoints, extracted beside the backbone
     cpu0: float = 0.0                       # time.process_time() when the query began
+    thread_cpu0: float = 0.0                # time.thread_time() then, of the calling thread
     store: SceneStore | None = None         # where more of the scene's frames can be opened
 
     def query_keypoints(self) -> sparse.Keypoints:
@@ -209,7 +210,7 @@ def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id
     """Backbone and retrieval. With ``conf.covisible`` the appearance-retrieved frames only serve a
     first, coarse estimate, and the frames matched in the end are the ones that see its points. A lens's
     distortion is undone first, as it was for the scene's frames (:mod:`pipeline.lens`)."""
-    t0, cpu0 = time.perf_counter(), time.process_time()
+    t0, cpu0, thread_cpu0 = time.perf_counter(), time.process_time(), time.thread_time()
     rgb, intrinsics = lens.undistort(rgb, intrinsics), intrinsics.pinhole()
     keypoints = (sparse.in_background(sparse.extract, rgb, intrinsics)   # beside the backbone
                  if conf.matcher == "sparse" or conf.guided else None)
@@ -222,7 +223,7 @@ def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id
     views = store.load_views(scene_id, [fid for fid, _ in retrieved])
     timings = {"backbone": 1e3 * (t1 - t0), "retrieval": 1e3 * (time.perf_counter() - t1)}
     p = Prepared(rgb, intrinsics, pyr, scene_id, retrieved, views, timings, t0, keypoints=keypoints, store=store,
-                 cpu0=cpu0)
+                 cpu0=cpu0, thread_cpu0=thread_cpu0)
     if conf.covisible:
         t2 = time.perf_counter()
         _retrieve_covisible(p, store, conf)
@@ -289,8 +290,10 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
                                                                                         pix, pts, pnp, guided)
         timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
     # the process's CPU (every thread's) until the pose: with one query at a time, as in the benchmark,
-    # the query's own, and half of it the floor of its latency on two cores
+    # the query's own, and half of it the floor of its latency on two cores; and the calling thread's,
+    # the sequential part no second core can take
     extra["pose_cpu_ms"] = 1e3 * (time.process_time() - p.cpu0)
+    extra["pose_thread_cpu_ms"] = 1e3 * (time.thread_time() - p.thread_cpu0)
     if dense is not None and coordinate_map and not dense.finest:   # the finer levels, for the map alone
         t5 = time.perf_counter()
         dense = regress(p.pyr, p.views, conf.dense, models.heads, temporal, start=dense)

@@ -18,6 +18,7 @@ def _result():
         if i < 4:   # a stage only some queries report
             dsm["timings_ms"]["refine"] = 4.0 * (i + 1)
         dsm["cpu_ms"] = 1.5 * dsm["latency_ms"] + (10.0 if i == 9 else 0.0)   # (sparse: an older result, no CPU)
+        dsm["thread_cpu_ms"] = 0.8 * dsm["latency_ms"]
         queries.append({"name": f"q{i}", "methods": {"sparse": sparse, "dsm": dsm}})
     return {"config": {"methods": ["sparse", "dsm", "top1"]},
             "summary": {"sparse": {}, "dsm": {}, "top1": {"skipped": "no heads"}},
@@ -28,7 +29,9 @@ def test_profile_percentiles_ratios_and_rows():
     prof = profile(_result())
     assert list(prof["methods"]) == ["sparse", "dsm"]          # the skipped method has no row
     dsm = prof["methods"]["dsm"]
-    assert list(dsm) == ["backbone", "retrieval", "correlation", "heads", "pnp", "refine", "query", "query CPU"]
+    assert list(dsm) == ["backbone", "retrieval", "correlation", "heads", "pnp", "refine", "query", "query CPU",
+                         "query CPU, calling thread"]
+    assert dsm["query CPU, calling thread"]["p90"] == pytest.approx(0.8 * np.percentile(50 + 5 * np.arange(10), 90))
     assert dsm["query CPU"]["p50"] == pytest.approx(1.5 * 72.5) and "query CPU" not in prof["methods"]["sparse"]
     assert prof["cores_busy"]["dsm"] == pytest.approx(1.5) and prof["cores_busy"]["sparse"] is None
     assert dsm["correlation"]["p50"] == pytest.approx(np.percentile(10 + 2 * np.arange(10), 50))
@@ -46,7 +49,7 @@ def test_profile_table_lists_every_stage_of_every_method_once(tmp_path, capsys):
     assert lines[0].split("|")[1:-1][1:] == [" sparse p50 ", " sparse p90 ", " dsm p50 ", " dsm p90 "]
     stages = [ln.split("|")[1].strip() for ln in lines[2:] if ln.startswith("|")]
     assert stages == ["backbone", "retrieval", "correlation", "heads", "pnp", "refine", "matching", "query",
-                      "query CPU", "query / sparse", "cores busy (CPU / query)"]
+                      "query CPU", "query CPU, calling thread", "query / sparse", "cores busy (CPU / query)"]
     row = {ln.split("|")[1].strip(): [c.strip() for c in ln.split("|")[2:-1]] for ln in lines[2:] if ln.startswith("|")}
     assert row["matching"] == ["60.0", "60.0", "-", "-"]       # a stage the method lacks prints '-'
     assert row["query / sparse"][2] == "0.50"
