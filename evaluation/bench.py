@@ -48,7 +48,7 @@ from pipeline.frames import decode_image, make_frame
 from pipeline.localize import MAP_STAGES, METHODS, localize, localize_video, method_config, parse_method
 from pipeline.sequences import Sequences
 from pipeline.models import Models, load_models
-from pipeline.register import register_frames, retriangulate
+from pipeline.register import IMPORT_WORKERS, register_frames, retriangulate
 from pipeline.scene_coords import coordinate_pyramid
 from scene_store.layouts import read_layout
 from scene_store.store import SceneStore
@@ -273,7 +273,7 @@ def _register(store: SceneStore, scene_id: str, layout, names: list[str], index:
             say(f"registered {i + 1}/{len(names)} map frames ({(i + 1) / (time.perf_counter() - t0):.2f} frames/s)")
     t_frames, cpu_frames = time.perf_counter() - t0, time.process_time() - cpu0
     if triangulated:            # as an import ends: every frame against its neighbours on both sides
-        retriangulate(store, scene_id, ids)
+        retriangulate(store, scene_id, ids, workers=IMPORT_WORKERS)
     t_again = time.perf_counter() - t0 - t_frames
     total, cpu = t_frames + t_again, time.process_time() - cpu0   # all threads' CPU: how busy the cores were
     mean = lambda key: float(np.mean([s[key] for s in steps]))

@@ -1,7 +1,9 @@
 """Registration: validated RGB-D frames -> what the store keeps (computed once, never per query)."""
 from __future__ import annotations
 
+import os
 import time
+from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import closing
@@ -57,34 +59,51 @@ def _against_neighbours(frame, ids, poses, load) -> tuple[np.ndarray, int]:
                                    load(near))
 
 
-def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None) -> int:
+IMPORT_WORKERS = max(1, min(4, os.cpu_count() or 1))
+"""Threads for an import's final triangulation: its frames are independent (see :func:`retriangulate`)."""
+
+
+def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None, workers: int = 1) -> int:
     """The given frames' keypoints triangulated again, now against the registered frames on both sides
     of them: registration could only use the frames before each one, which leaves the first frames
     of a walk mostly depth-lifted (kitchen map frames 0-49: 7 % triangulated against 44 % overall).
     Run when an import has registered all its frames. Each frame's points are replaced whole
     (``SceneStore.replace_keypoints``), so a query meanwhile, or a crash, sees old or new points,
-    both valid. Neighbours only lend their pixels and descriptors, so the order does not matter.
-    ``stop()`` true ends the pass between two frames (a server shutting down). Returns how many
-    keypoints are triangulated now."""
+    both valid. Neighbours only lend their pixels and descriptors, so neither the order nor the
+    ``workers`` threads the frames are spread over change a point (numpy and the store's files
+    release the GIL; the writes take the store's writer lock one at a time). ``frame_ids`` is read
+    lazily, at most ``workers`` frames ahead. ``stop()`` true ends the pass between two frames (a
+    server shutting down). Returns how many keypoints are triangulated now."""
     ids, poses, _ = store.cameras(scene_id)
     known = {int(i) for i in ids}
 
     def load(fids):                     # the store keeps the frames it opened lately
         return store.load_views(scene_id, fids, keypoints_only=True)
 
-    total = 0
-    for fid in frame_ids:
-        if stop is not None and stop():
-            break
-        if int(fid) not in known:       # deleted since it was registered
-            continue
-        view = load([int(fid)])[0]
+    def placed(fid: int):
+        view = load([fid])[0]
         if view.kp_xyz is None or view.kp_uv is None or not len(view.kp_xyz):
-            continue
-        xyz, n = _against_neighbours(view, ids, poses, load)
+            return fid, None, 0
+        return (fid, *_against_neighbours(view, ids, poses, load))
+
+    def write(job) -> int:
+        fid, xyz, n = job.result()
         if n:
-            store.replace_keypoints(scene_id, int(fid), xyz)
-        total += n
+            store.replace_keypoints(scene_id, fid, xyz)
+        return n
+
+    total, ahead = 0, deque()
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="retriangulate") as pool:
+        for fid in frame_ids:
+            if stop is not None and stop():
+                break
+            if int(fid) not in known:       # deleted since it was registered
+                continue
+            ahead.append(pool.submit(placed, int(fid)))
+            if len(ahead) >= workers:
+                total += write(ahead.popleft())
+        while ahead:
+            total += write(ahead.popleft())
     return total
 
 
@@ -194,7 +213,7 @@ def import_layout(store: SceneStore, backbone: Backbone, job: JobInfo, layout: S
             job.done += 1
             store.update_job(job)
     try:
-        retriangulate(store, job.scene_id, job.frame_ids)
+        retriangulate(store, job.scene_id, job.frame_ids, workers=IMPORT_WORKERS)
     except NotFoundError:
         job.status = "failed"
         job.errors.append({"frame": None, "error": "scene was deleted during the import"})

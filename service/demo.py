@@ -10,7 +10,7 @@ import numpy as np
 
 from pipeline.camera import Intrinsics
 from pipeline.frames import RGBDFrame
-from pipeline.register import register_frames, retriangulate
+from pipeline.register import IMPORT_WORKERS, register_frames, retriangulate
 from scene_store.store import SceneStore
 
 DEMO_SEED = 7
@@ -49,7 +49,7 @@ def _register_demo(store: SceneStore, backbone, marker) -> str:
         if isinstance(fid, Exception):      # a generated frame is always valid: a bug, not bad input
             raise fid
         ids.append(fid)
-    retriangulate(store, info.id, ids)      # as an import ends (pipeline.register.retriangulate)
+    retriangulate(store, info.id, ids, workers=IMPORT_WORKERS)   # as an import ends (pipeline.register.retriangulate)
     marker.write_text(info.id)
     log.info("registered demo scene %s (%d frames)", info.id, len(scene.frames[::2]))
     return info.id

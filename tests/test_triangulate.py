@@ -177,6 +177,30 @@ def test_an_import_triangulates_its_first_frames_against_the_later_ones(tmp_path
     assert _triangulated_share(alone.load_views(sid2, [fid])[0]) == 0.0
 
 
+def test_the_final_triangulation_on_threads_places_every_point_as_on_one(tmp_path, demo_room, models):
+    """An import spreads its last step over threads (register.IMPORT_WORKERS): the frames are
+    independent, so the map is the same to the bit, whatever the threads' order."""
+    import shutil
+
+    from pipeline.register import register_frames, retriangulate
+
+    store = SceneStore(tmp_path / "one")
+    sid = store.create_scene("walk").id
+    k = Intrinsics(*demo_room.intrinsics)
+    makers = [lambda f=f: RGBDFrame(f.rgb, f.depth_m, f.pose, k) for f in demo_room.frames[0:20:2]]
+    ids = [fid for fid, _ in register_frames(store, models.backbone, sid, makers)]
+    shutil.copytree(tmp_path / "one", tmp_path / "three")
+    other = SceneStore(tmp_path / "three")
+    before = [v.kp_xyz.copy() for v in store.load_views(sid, ids, keypoints_only=True)]
+    n_one = retriangulate(store, sid, ids)
+    n_three = retriangulate(other, sid, ids[::-1], workers=3)
+    one = store.load_views(sid, ids, keypoints_only=True)
+    three = other.load_views(sid, ids, keypoints_only=True)
+    assert n_one == n_three > 0
+    assert all(np.array_equal(a.kp_xyz, b.kp_xyz) for a, b in zip(one, three))
+    assert not all(np.array_equal(a, b.kp_xyz) for a, b in zip(before, one))   # (the pass did move points)
+
+
 def upload(api, sid: str, room, frames) -> list[int]:
     """The room's ``frames`` POSTed one by one, as a client without an archive does; their ids."""
     import cv2
