@@ -184,7 +184,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
         store = SceneStore(Path(store_dir) if store_dir is not None else Path(tmp))
         scene = store.create_scene(f"bench {data_dir.name}")
         registration = _register(store, scene.id, layout, map_names, index, image_k, depth_intrinsics, scale,
-                                 models, say, truth, map_points == "triangulated")
+                                 models, say, truth, map_points)
         per_query = []
         acc = {m: {"errors": [], "lat": [], "coord": [], "reach": [], "confident": [], "before": [], "maps": {}} for m in runnable}
         true_maps = {}
@@ -254,7 +254,7 @@ def read_poses(folder: Path, names: list[str]) -> dict[str, np.ndarray]:
 
 def _register(store: SceneStore, scene_id: str, layout, names: list[str], index: dict, image_k: Intrinsics,
               depth_k: Intrinsics | None, scale: float, models: Models, say, poses: dict | None = None,
-              triangulated: bool = True) -> dict:
+              map_points: str = "triangulated") -> dict:
     """The service's import path (``register_frames``: the next frame read and its features computed
     while this one is triangulated and stored), timed per step and end to end; ``poses`` replaces
     the layout's poses by name. Reading the files is outside the timing, as an import's archive is
@@ -264,7 +264,8 @@ def _register(store: SceneStore, scene_id: str, layout, names: list[str], index:
                                                   depth_k, scale, name=name) for lf, name in zip(raw, names)]
     steps, ids = [], []
     t0, cpu0 = time.perf_counter(), time.process_time()
-    for i, (fid, ms) in enumerate(register_frames(store, models.backbone, scene_id, makers, triangulated)):
+    one_sided = map_points == "triangulated"     # each frame against the ones before it, as it is stored
+    for i, (fid, ms) in enumerate(register_frames(store, models.backbone, scene_id, makers, one_sided)):
         if isinstance(fid, Exception):
             raise fid
         ids.append(fid)
@@ -272,7 +273,7 @@ def _register(store: SceneStore, scene_id: str, layout, names: list[str], index:
         if (i + 1) % 25 == 0 or i + 1 == len(names):
             say(f"registered {i + 1}/{len(names)} map frames ({(i + 1) / (time.perf_counter() - t0):.2f} frames/s)")
     t_frames, cpu_frames = time.perf_counter() - t0, time.process_time() - cpu0
-    if triangulated:            # as an import ends: every frame against its neighbours on both sides
+    if map_points != "depth":   # as an import ends: every frame against its neighbours on both sides
         retriangulate(store, scene_id, ids, workers=IMPORT_WORKERS)
     t_again = time.perf_counter() - t0 - t_frames
     total, cpu = t_frames + t_again, time.process_time() - cpu0   # all threads' CPU: how busy the cores were
@@ -400,9 +401,10 @@ def build_parser(prog: str = "python -m evaluation.bench", description: str | No
                         "kitchen-revisit-sfm)")
     p.add_argument("--limit-queries", type=int, metavar="N", help="use only the first N queries (after --every)")
     p.add_argument("--every", type=int, default=1, metavar="K", help="use every K-th query (default: all)")
-    p.add_argument("--map-points", choices=("triangulated", "depth"), default="triangulated",
+    p.add_argument("--map-points", choices=("triangulated", "two-sided", "depth"), default="triangulated",
                    help="the map's keypoints triangulated across its frames (the service's registration, "
-                        "default) or all lifted from depth (the ablation)")
+                        "default), only by the import's last step against both sides (two-sided), or all "
+                        "lifted from depth (the ablation)")
     p.add_argument("--store-dir", type=Path, help="register into this store instead of a temporary one")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: %(default)s)")
     p.add_argument("--artifacts", type=Path, help="models folder (default: model_export/artifacts), e.g. an "
