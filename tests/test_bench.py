@@ -58,6 +58,9 @@ def test_bench_scores_every_method_side_by_side(tmp_path):
     assert result["summary"]["sparse"].get("confident_cells_pct") is None
     recs = [q["methods"]["dsm"] for q in result["queries"]]
     assert all(rec["retrieval"] in ("covisible", "appearance") and len(rec["retrieved"]) == 5 for rec in recs)
+    for rec in recs:    # the CPU to the pose: the calling thread's is part of every thread's, which no more
+        assert 0 < rec["thread_cpu_ms"] <= rec["cpu_ms"] + 1.0          # than the cores can give in the time
+        assert rec["cpu_ms"] <= (os.cpu_count() or 1) * rec["latency_ms"] * 1.05 + 5.0
     for q, rec in zip(result["queries"], recs):     # the record holds the estimate: it can be scored again
         est = np.eye(4)
         est[:3, :3], est[:3, 3] = rotation_from_quaternion_wxyz(rec["rotation_wxyz"]), rec["position"]
