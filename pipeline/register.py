@@ -63,7 +63,8 @@ IMPORT_WORKERS = max(1, min(4, os.cpu_count() or 1))
 """Threads for an import's final triangulation: its frames are independent (see :func:`retriangulate`)."""
 
 
-def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None, workers: int = 1) -> int:
+def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None, workers: int = 1,
+                  written=None) -> int:
     """The given frames' keypoints triangulated again, now against the registered frames on both sides
     of them: registration could only use the frames before each one, which leaves the first frames
     of a walk mostly depth-lifted (kitchen map frames 0-49: 7 % triangulated against 44 % overall).
@@ -73,7 +74,8 @@ def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None, worker
     ``workers`` threads the frames are spread over change a point (numpy and the store's files
     release the GIL; the writes take the store's writer lock one at a time). ``frame_ids`` is read
     lazily, at most ``workers`` frames ahead. ``stop()`` true ends the pass between two frames (a
-    server shutting down). Returns how many keypoints are triangulated now."""
+    server shutting down); ``written(frame_id)`` is called after each frame's points are replaced.
+    Returns how many keypoints are triangulated now."""
     ids, poses, _ = store.cameras(scene_id)
     known = {int(i) for i in ids}
 
@@ -90,6 +92,8 @@ def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None, worker
         fid, xyz, n = job.result()
         if n:
             store.replace_keypoints(scene_id, fid, xyz)
+            if written is not None:
+                written(fid)
         return n
 
     total, ahead = 0, deque()

@@ -15,8 +15,10 @@ the map as registration left it for the 2 s quiet and the 7-11 s the kitchen's 2
 those queries were the ones that lost precision over HTTP (docs/benchmarks.md). Uploads may go on
 after a query all the same (a robot mapping while others localize): each new frame queues the frames
 it neighbours again, even one being refined at that moment, so every frame is refined against all the
-frames around it in the end, however uploads and queries interleave. The preference is this
-process's; in a cluster the replica that holds a scene's lease refines in its own order.
+frames around it in the end, however uploads and queries interleave (a frame re-queued while one
+process refined it, and refined by another meanwhile, is queued once more when the first one's
+older result lands). The preference is this process's; in a cluster the replica that holds a
+scene's lease refines in its own order.
 
 The queue is the store's (SQLite on one host, PostgreSQL in the cluster), not the process's: every
 worker and replica reports the same ``refining``, whichever took the uploads; each claims a scene's
@@ -128,6 +130,13 @@ class MapRefiner:
             del pending[fid]
             yield fid
 
+    def _written(self, scene_id: str, frame_id: int) -> None:
+        """A frame's new points are stored. If it was queued again while this process worked on it (a
+        neighbour was uploaded), another process may have refined it with that neighbour and finished
+        before this older result landed: queue it again, so that the last word has every neighbour."""
+        if not self.store.renew_refinement(self.owner, [frame_id], LEASE_S):
+            self.store.queue_refinement(scene_id, [frame_id])
+
     def _refine(self, scene_id: str, frames: list[int]) -> None:
         t0 = renewed = time.monotonic()
         lost = False
@@ -140,7 +149,8 @@ class MapRefiner:
             return self._stop or lost
 
         try:
-            retriangulate(self.store, scene_id, self._order(scene_id, frames), stop=stop)
+            retriangulate(self.store, scene_id, self._order(scene_id, frames), stop=stop,
+                          written=lambda fid: self._written(scene_id, fid))
             if lost:                              # deleted meanwhile, or taken over: not ours to count
                 log.info("refinement of scene %s given up: its frames are no longer queued here", scene_id)
                 return

@@ -291,6 +291,29 @@ def test_a_frame_uploaded_after_the_refinement_has_its_neighbours_refined_again(
         assert set(written) & set(first)                  # earlier frames, refined again with the new one
 
 
+def test_a_frame_refined_elsewhere_meanwhile_is_queued_again_when_the_older_result_lands(tmp_path):
+    """Two processes on one store, uploads still coming: a frame re-queued while process a refines
+    it is claimed, refined with the new neighbour and finished by process b; a's older points then
+    land, and the frame is queued once more so that the last refinement has every neighbour."""
+    from service.refiner import MapRefiner
+    from test_store import record
+
+    a, b = SceneStore(tmp_path), SceneStore(tmp_path)
+    sid = a.create_scene("two processes").id
+    f, g = (a.add_frame(sid, record(np.random.default_rng(i), f"f{i}")) for i in range(2))
+    refiner = MapRefiner(a, quiet_s=3600.0)
+    refiner.shutdown()                                 # its loop stopped: the steps below are ours
+    a.queue_refinement(sid, [f, g])
+    assert a.claim_refinement(refiner.owner, 0, 60) == (sid, [f, g])
+    b.queue_refinement(sid, [f])                       # a neighbour of f uploaded through b
+    assert b.claim_refinement("b", 0, 60) == (sid, [f])
+    b.finish_refinement("b", [f])
+    refiner._written(sid, g)                           # g: still a's, nothing to do
+    assert b.claim_refinement("b", 0, 60) is None
+    refiner._written(sid, f)                           # f: a's result is older than b's
+    assert b.claim_refinement("b", 0, 60) == (sid, [f])
+
+
 def test_frames_left_unrefined_by_one_process_are_refined_by_another(tmp_path, demo_room):
     """The refinement queue is the store's: a second worker on the same data says ``refining`` for
     frames the first one took, and refines them, here while the first one (which would wait an hour
