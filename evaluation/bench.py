@@ -256,7 +256,8 @@ def _register(store: SceneStore, scene_id: str, layout, names: list[str], index:
               depth_k: Intrinsics | None, scale: float, models: Models, say, poses: dict | None = None,
               map_points: str = "triangulated") -> dict:
     """The service's import path (``register_frames``: the next frame read and its features computed
-    while this one is triangulated and stored), timed per step and end to end; ``poses`` replaces
+    while this one is triangulated and stored, then the two-sided pass; ``map_points`` as the
+    ``--map-points`` option), timed per step and end to end; ``poses`` replaces
     the layout's poses by name. Reading the files is outside the timing, as an import's archive is
     on disk before it starts."""
     raw = [layout.frames[index[name]] for name in names]
