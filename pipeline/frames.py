@@ -243,24 +243,24 @@ def reproject_depth(depth_m: np.ndarray, depth_k: Intrinsics, image_k: Intrinsic
     out = np.zeros((H, W), np.float32)
     src = np.asarray(depth_m, dtype=np.float32)
     valid = np.isfinite(src) & (src > 0)
-    v, u = np.nonzero(valid)
-    if u.size == 0:
+    if not valid.any():
         return out
-    z = src[v, u]
+    h, w = src.shape
     # Normalised ray coordinates x/z, y/z in the depth camera, then the nearest pixel of the image
-    # camera (floor(x + 0.5): halves round up, unlike np.rint's round-half-to-even).
-    ui = np.floor((u - depth_k.cx) * (image_k.fx / depth_k.fx) + image_k.cx + 0.5).astype(np.int64)
-    vi = np.floor((v - depth_k.cy) * (image_k.fy / depth_k.fy) + image_k.cy + 0.5).astype(np.int64)
-    inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-    idx, z = vi[inside] * W + ui[inside], z[inside]
-    # z-buffer in one sort: key = (pixel index, depth). Positive float32 bit patterns order like the
-    # values, so the first key of each pixel after sorting carries that pixel's nearest depth.
-    key = np.sort((idx << 32) | z.view(np.uint32).astype(np.int64))
-    pix = key >> 32
-    first = np.empty(key.size, bool)
-    first[0] = True
-    np.not_equal(pix[1:], pix[:-1], out=first[1:])
-    out.reshape(-1)[pix[first]] = (key[first] & 0xFFFFFFFF).astype(np.uint32).view(np.float32)
+    # camera (floor(x + 0.5): halves round up, unlike np.rint's round-half-to-even). A column's
+    # target column depends on the column alone, and grows with it (a row's likewise), so the pixels
+    # landing on one image pixel form a block of consecutive rows and columns, and the z-buffer is a
+    # minimum over runs: along the columns, then along the rows (a sort of every pixel cost 20 ms).
+    ui = np.floor((np.arange(w) - depth_k.cx) * (image_k.fx / depth_k.fx) + image_k.cx + 0.5).astype(np.int64)
+    vi = np.floor((np.arange(h) - depth_k.cy) * (image_k.fy / depth_k.fy) + image_k.cy + 0.5).astype(np.int64)
+    cols, rows = np.flatnonzero((ui >= 0) & (ui < W)), np.flatnonzero((vi >= 0) & (vi < H))
+    if cols.size and rows.size:
+        z = np.where(valid, src, np.float32(np.inf))[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
+        ui, vi = ui[cols[0]:cols[-1] + 1], vi[rows[0]:rows[-1] + 1]
+        col_runs = np.flatnonzero(np.r_[True, ui[1:] != ui[:-1]])
+        row_runs = np.flatnonzero(np.r_[True, vi[1:] != vi[:-1]])
+        z = np.minimum.reduceat(np.minimum.reduceat(z, col_runs, axis=1), row_runs, axis=0)
+        out[np.ix_(vi[row_runs], ui[col_runs])] = np.where(np.isfinite(z), z, 0)
     if image_k.fx > depth_k.fx or image_k.fy > depth_k.fy:
         _fill_from_nearest_source(out, src, valid, depth_k, image_k)
     return out

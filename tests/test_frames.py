@@ -246,6 +246,33 @@ def test_reproject_zbuffer_nearest_wins_and_holes_stay_zero():
     assert not reproject_depth(nan, Intrinsics(1, 1, 1, 1), Intrinsics(1, 1, 1, 1), (3, 3)).any()
 
 
+def _zbuffer(d, depth_k, image_k, hw):
+    """Every valid depth pixel splatted to its nearest image pixel, the nearest kept (np.minimum.at)."""
+    v, u = np.nonzero(np.isfinite(d) & (d > 0))
+    ui = np.floor((u - depth_k.cx) * (image_k.fx / depth_k.fx) + image_k.cx + 0.5).astype(int)
+    vi = np.floor((v - depth_k.cy) * (image_k.fy / depth_k.fy) + image_k.cy + 0.5).astype(int)
+    inside = (ui >= 0) & (ui < hw[1]) & (vi >= 0) & (vi < hw[0])
+    out = np.full(hw, np.inf, np.float32)
+    np.minimum.at(out, (vi[inside], ui[inside]), d[v[inside], u[inside]])
+    return np.where(np.isfinite(out), out, 0)
+
+
+def test_reproject_to_a_coarser_grid_is_the_zbuffer_of_every_pixel():
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        h, w = rng.integers(5, 50, 2)
+        d = rng.uniform(0.3, 5.0, (h, w)).astype(np.float32)
+        d[rng.random(d.shape) < 0.3] = 0
+        d[rng.random(d.shape) < 0.05] = np.nan
+        depth_k = Intrinsics(*rng.uniform(20, 80, 2), w / 2 + rng.uniform(-3, 3), h / 2 + rng.uniform(-3, 3))
+        s = rng.uniform(0.3, 1.0, 2)
+        H, W = int(h * rng.uniform(0.5, 1.2)) + 1, int(w * rng.uniform(0.5, 1.2)) + 1
+        image_k = Intrinsics(depth_k.fx * s[0], depth_k.fy * s[1], W / 2 + rng.uniform(-4, 4), H / 2 + rng.uniform(-4, 4))
+        assert np.array_equal(reproject_depth(d, depth_k, image_k, (H, W)), _zbuffer(d, depth_k, image_k, (H, W)))
+    # depth that lands wholly outside the image leaves it empty
+    assert not reproject_depth(d, depth_k, Intrinsics(50, 50, 1e4, 1e4), (H, W)).any()
+
+
 def test_reproject_kitchen_preserves_3d_points(kitchen):
     """Kitchen depth camera (585) -> RGB camera (525): every reprojected pixel is an original 3D point.
 

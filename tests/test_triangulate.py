@@ -27,6 +27,19 @@ def test_pairs_within_finds_exactly_the_close_pairs():
         assert set(zip(ia.tolist(), ib.tolist())) == sub and len(ia) == len(sub) > 50
 
 
+def test_pairs_within_reads_a_table_or_searches_and_finds_the_same_pairs(monkeypatch):
+    rng = np.random.default_rng(2)
+    a = rng.uniform(0, 640, (500, 2))
+    b = np.concatenate([a[:200] + rng.normal(0, 4, (200, 2)), rng.uniform(0, 640, (300, 2))])
+    table = sparse.pairs_within(a, b, 8.0)
+    monkeypatch.setattr(sparse, "DENSE_GRID_CELLS", 0)          # every lookup a binary search
+    searched = sparse.pairs_within(a, b, 8.0)
+    assert all(np.array_equal(x, y) for x, y in zip(table, searched)) and len(table[0]) > 150
+    far = np.concatenate([b, [[1e7, -1e7]]])                     # one wild prediction: 10^12 cells
+    monkeypatch.undo()
+    assert all(np.array_equal(x, y) for x, y in zip(sparse.pairs_within(a, far, 8.0), table))
+
+
 def test_disc_matches_agree_with_a_search_over_every_pair():
     rng = np.random.default_rng(1)
     q_xy, s_uv = rng.uniform(0, 60, (80, 2)), rng.uniform(0, 60, (90, 2))
