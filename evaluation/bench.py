@@ -345,6 +345,7 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
            "true_position": np.asarray(true_pose)[:3, 3].tolist(),
            "temporal": res.extra.get("temporal") if res is not None else None,
            "retrieval": res.extra.get("retrieval", "appearance") if res is not None else None,
+           "whole_image_check": res.extra.get("whole_image_check") if res is not None else None,
            # the median reprojection error at the map's pose that set the refinement's threshold (of the
            # map's RANSAC inliers, or of the keypoints where they stand alone)
            "refine_noise_px": res.extra.get("refine_noise_px") if res is not None else None,

@@ -82,6 +82,15 @@ class MethodConfig:
     # (refine.spread; 0 = all): measured, not kept (400: PnP 12.7 -> 4.0 ms, but top1 lost an ICL
     # revisit query within (1 cm, 1°); docs/benchmarks.md)
     stop_cells: int = 0
+    # ... and where that PnP keeps fewer inliers than this (of the stop's 1 200 cells; 0 = never), its
+    # pose is checked against the keypoints matched over the whole image, as `sparse` matches them, and
+    # may give way to theirs (_whole_image_check). Why: keypoints matched in discs around a pose tens of
+    # centimetres off still find hundreds of lone candidates and settle near it (ICL far split, a
+    # tuning set: `dsm` 23-103 cm off on 12 of 24 queries, whose stop kept 35-156 cells; the others
+    # kept 74-312). Where the first pose is right the check costs a whole-image matching and
+    # changes nothing: the tuning sets' queries keep 137 or more (one query; the rest 260+), the
+    # kitchen's `dsm` 152 or more but frame 438 (docs/benchmarks.md, "A first pose far off")
+    whole_image_check_below: int = 0
     # ... and those keypoints get their own RANSAC first, so that the final pose does not depend on
     # which first estimate found them: refined from the dense pose alone, `dsm` and `top1` ended
     # 1.5 cm apart on the same 670 keypoints (kitchen queries 632-640, 716-728)
@@ -117,9 +126,9 @@ METHODS: dict[str, MethodConfig] = {
     # room with an unregistered depth camera (dsm median 0.16 -> 0.11 cm); unchanged on TUM, where
     # no query has that many; ICL median 0.33 -> 0.23 cm (docs/benchmarks.md, tuning sets)
     "dsm": MethodConfig(DenseConfig(learned=True), min_confidence=0.3, guided=True, keypoints_alone_from=200,
-                        keypoints_ransac=True, keypoints_rounds=2, early_levels=2),
+                        keypoints_ransac=True, keypoints_rounds=2, early_levels=2, whole_image_check_below=150),
     "top1": MethodConfig(DenseConfig(learned=False), guided=True, keypoints_alone_from=200, keypoints_ransac=True,
-                         keypoints_rounds=2, early_levels=2),
+                         keypoints_rounds=2, early_levels=2, whole_image_check_below=150),
     "sparse": MethodConfig(DenseConfig(learned=False), matcher="sparse", pnp_threshold_px=8.0),
 }
 
@@ -269,7 +278,7 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     """Correspondences (dense or sparse) -> PnP, for a prepared query. ``coordinate_map=False``: the
     caller wants the pose alone, so the dense stage stays where the pose was made (``conf.early_levels``)
     and its map is not matched again from the pose (``conf.pose_map``); neither changes the pose."""
-    timings = dict(p.timings)
+    timings, extra = dict(p.timings), dict(p.extra)
     if conf.matcher == "sparse":
         t2 = time.perf_counter()
         dense = use = guided = None
@@ -280,8 +289,7 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
                         min_inliers=conf.min_inliers)
         timings["pnp"] = 1e3 * (time.perf_counter() - t3)
     else:
-        dense, pix, pts, use, pnp, guided = _dense_pose(p, conf, models, temporal, timings)
-    extra = dict(p.extra)
+        dense, pix, pts, use, pnp, guided = _dense_pose(p, conf, models, temporal, timings, extra)
     if dense is not None:
         extra["pose_levels"] = dense.levels     # of the dense stage, when the pose was made from it
     if dense is not None and conf.refine and pnp.ok:
@@ -316,7 +324,8 @@ MAP_STAGES = ("map_levels", "pose_map")
 """The stages that run after the pose, only for a requested coordinate map: a pose alone does not wait for them."""
 
 
-def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Temporal | None, timings: dict):
+def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Temporal | None, timings: dict,
+                extra: dict):
     """The dense stage and the PnP on its cells: ``(dense, pix, pts, use, pnp, guided)``. It first stops
     at ``_early_levels``; it goes on to the finest level where the keypoints cannot stand alone (too few
     to reach ``keypoints_alone_from``, or too few matched near the stop's pose), and the PnP is then the
@@ -325,6 +334,9 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
     if not dense.finest and _keypoints_may_stand_alone(p, conf):  # (the SIFT thread's end is waited for
         stop = _cells_pose(p, conf, dense, timings)                  # here, after the coarse levels)
         pnp, guided = stop[3], stop[4]
+        if pnp.ok and int(pnp.inliers.sum()) < conf.whole_image_check_below:
+            guided = _whole_image_check(p, conf, pnp, guided, timings, extra)
+            stop = (*stop[:4], guided)
         if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
             return (dense, *stop)
     if not dense.finest:
@@ -382,6 +394,33 @@ def _cells_pose(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: di
                                               conf.guided_radius_px)
         timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
     return pix, pts, use, pnp, guided
+
+
+def _whole_image_check(p: Prepared, conf: MethodConfig, pnp, guided: tuple, timings: dict, extra: dict) -> tuple:
+    """The keypoints matched over the whole image and solved as method ``sparse`` solves them. Where the
+    dense ``pnp`` pose puts that pose's inliers further than ``guided_radius_px`` from their keypoints
+    (in the median), so that its discs would miss them, and agrees with fewer of those matches (within
+    sparse's threshold), the whole-image pose replaces it (in place) and the keypoints are matched near
+    it instead. Why the first condition: the whole-image RANSAC pose is the best fit to its own matches,
+    so it has the most support even beside a right dense pose, whose keypoint rounds then need no other
+    start. Returns the guided matches to go on with; ``extra["whole_image_check"]`` says which pose won."""
+    t = time.perf_counter()
+    k, threshold = p.pyr.intrinsics, METHODS["sparse"].pnp_threshold_px
+    views = [v for v in p.views if v.kp_desc is not None]
+    pix, pts = sparse_correspondences(p.query_keypoints(), views) if views else (np.zeros((0, 2)), np.zeros((0, 3)))
+    other = solve_pnp(pix, pts, k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers)
+
+    def support(pose: np.ndarray) -> int:
+        return int((reprojection_errors(pose, pix, pts, k) < threshold).sum())
+
+    extra["whole_image_check"] = "dense"
+    if (other.ok and np.median(reprojection_errors(pnp.pose_c2w, pix[other.inliers], pts[other.inliers], k))
+            > conf.guided_radius_px and support(other.pose_c2w) > support(pnp.pose_c2w)):
+        pnp.pose_c2w = other.pose_c2w
+        guided = sparse.matches_by_projection(p.query_keypoints(), p.views, other.pose_c2w, k, conf.guided_radius_px)
+        extra["whole_image_check"] = "whole image"
+    timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t)
+    return guided
 
 
 def _map_views(p: Prepared, conf: MethodConfig, dense: DenseResult, pose: np.ndarray) -> list:

@@ -1,0 +1,66 @@
+"""The whole-image check of a weak first pose (``MethodConfig.whole_image_check_below``): keypoints
+matched in discs around a pose tens of centimetres off still find hundreds of candidates and settle
+near it, so where the dense stage's stop keeps few inlier cells its pose is checked against the
+keypoints matched over the whole image. On the real ICL scene and the real ONNX models."""
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline import sparse
+from pipeline.camera import Intrinsics, pose_errors
+from pipeline.frames import decode_image
+from pipeline.localize import _whole_image_check, estimate, method_config, prepare
+from pipeline.pnp import PnPResult
+
+
+@pytest.fixture(scope="module")
+def query(api, icl):
+    """ICL frame 99 prepared for ``dsm`` against the session's ICL scene: (runtime, conf, prepared)."""
+    rt = api.app.state.runtime
+    conf = method_config("dsm", rt.models)
+    return rt, conf, prepare(decode_image(icl.image(99)), Intrinsics(**icl.K), rt.store, api.icl_scene, rt.models, conf)
+
+
+def _moved(pose: np.ndarray, metres: float, degrees: float) -> np.ndarray:
+    """``pose`` with its centre moved sideways and turned about the camera's y axis."""
+    out = pose.copy()
+    out[:3, :3] = pose[:3, :3] @ cv2.Rodrigues(np.array([0.0, np.radians(degrees), 0.0]))[0]
+    out[:3, 3] += metres * pose[:3, 0]
+    return out
+
+
+def _checked(p, conf, pose: np.ndarray) -> tuple[np.ndarray, tuple, str]:
+    """The check run on a first pose ``pose``: (the pose to go on from, the keypoints matched near it,
+    which pose won)."""
+    pnp, extra = PnPResult(True, pose.copy(), np.zeros(0, bool)), {}
+    guided = sparse.matches_by_projection(p.query_keypoints(), p.views, pose, p.pyr.intrinsics, conf.guided_radius_px)
+    guided = _whole_image_check(p, conf, pnp, guided, {}, extra)
+    return pnp.pose_c2w, guided, extra["whole_image_check"]
+
+
+def test_a_first_pose_far_off_gives_way_to_the_whole_image_pose(query, icl):
+    rt, conf, p = query
+    truth = icl.pose(99)
+    off = _moved(truth, 0.3, 4.0)
+    near_off = sparse.matches_by_projection(p.query_keypoints(), p.views, off, p.pyr.intrinsics, conf.guided_radius_px)
+    assert len(near_off[0]) >= 100           # discs around a wrong pose still find candidates: the failure
+    pose, guided, won = _checked(p, conf, off)
+    assert won == "whole image"
+    t, deg = pose_errors(pose, truth)
+    assert t < 0.03 and deg < 1.0, (t, deg)
+    assert len(guided[0]) > len(near_off[0])  # and the keypoints are matched near that pose instead
+
+
+def test_a_right_first_pose_is_kept(query, icl):
+    rt, conf, p = query
+    good = estimate(p, conf, rt.models, "dsm", coordinate_map=False)
+    assert good.extra.get("whole_image_check") is None     # frame 99 keeps hundreds of cells: no check
+    pose, _, won = _checked(p, conf, good.pose_c2w)
+    assert won == "dense"
+    np.testing.assert_array_equal(pose, good.pose_c2w)
+    # checked on every query (a threshold above any count), a right pose comes out the same
+    always = estimate(p, replace(conf, whole_image_check_below=10 ** 6), rt.models, "dsm", coordinate_map=False)
+    assert always.extra["whole_image_check"] == "dense"
+    np.testing.assert_array_equal(always.pose_c2w, good.pose_c2w)
