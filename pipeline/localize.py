@@ -418,7 +418,7 @@ def _whole_image_check(p: Prepared, conf: MethodConfig, pnp, guided: tuple, timi
             > conf.guided_radius_px and support(other.pose_c2w) > support(pnp.pose_c2w)):
         pnp.pose_c2w = other.pose_c2w
         guided = sparse.matches_by_projection(p.query_keypoints(), p.views, other.pose_c2w, k, conf.guided_radius_px)
-        extra["whole_image_check"] = "whole image"
+        extra["whole_image_check"] = "whole_image"
     timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t)
     return guided
 

@@ -13,6 +13,7 @@ from pipeline.camera import Intrinsics, pose_errors
 from pipeline.frames import decode_image
 from pipeline.localize import _whole_image_check, estimate, method_config, prepare
 from pipeline.pnp import PnPResult
+from tests.conftest import metric_sample
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +48,7 @@ def test_a_first_pose_far_off_gives_way_to_the_whole_image_pose(query, icl):
     near_off = sparse.matches_by_projection(p.query_keypoints(), p.views, off, p.pyr.intrinsics, conf.guided_radius_px)
     assert len(near_off[0]) >= 100           # discs around a wrong pose still find candidates: the failure
     pose, guided, won = _checked(p, conf, off)
-    assert won == "whole image"
+    assert won == "whole_image"
     t, deg = pose_errors(pose, truth)
     assert t < 0.03 and deg < 1.0, (t, deg)
     assert len(guided[0]) > len(near_off[0])  # and the keypoints are matched near that pose instead
@@ -64,3 +65,21 @@ def test_a_right_first_pose_is_kept(query, icl):
     always = estimate(p, replace(conf, whole_image_check_below=10 ** 6), rt.models, "dsm", coordinate_map=False)
     assert always.extra["whole_image_check"] == "dense"
     np.testing.assert_array_equal(always.pose_c2w, good.pose_c2w)
+
+
+def test_a_query_a_metre_from_the_map_is_localized_over_http_and_counted(fresh, icl):
+    """A scene of ICL frames 0-96 (every 6th) and frame 206, 1 m to the side of them, turned 25°:
+    without the check its stop's pose is 26 cm off and the keypoints stay there."""
+    sid = fresh.icl_scene("icl-first-part", icl, range(0, 97, 6))
+    key = 'dsmloc_first_pose_checks_total{kept="whole_image",method="dsm"}'
+    before = metric_sample(fresh.c.get("/metrics").text, key, default=0.0)
+    r = fresh.localize(sid, icl.image(206), icl.K, method="dsm")
+    assert r.status_code == 200 and r.json()["localized"], r.text
+    t, deg = pose_errors(np.asarray(r.json()["pose"]["camera_to_world"]), icl.pose(206))
+    assert t < 0.05 and deg < 2.0, (t, deg)
+    assert metric_sample(fresh.c.get("/metrics").text, key) == before + 1
+    rt = fresh.app.state.runtime
+    unchecked = replace(method_config("dsm", rt.models), whole_image_check_below=0)
+    off = estimate(prepare(decode_image(icl.image(206)), Intrinsics(**icl.K), rt.store, sid, rt.models, unchecked),
+                   unchecked, rt.models, "dsm", coordinate_map=False)
+    assert pose_errors(off.pose_c2w, icl.pose(206))[0] > 0.15

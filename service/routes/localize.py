@@ -105,7 +105,8 @@ def localize_request(rt: Runtime, scene_id, image, intrinsics, method, return_co
                                     method, coordinate_map=return_coordinates)
     if result.scene_id is not None:      # a map still being refined: these frames first (service.refiner)
         rt.refiner.asked(result.scene_id, [fid for fid, _ in result.retrieved])
-    rt.metrics.observe_localize(method, result.localized, result.reason, result.timings_ms)
+    rt.metrics.observe_localize(method, result.localized, result.reason, result.timings_ms,
+                                result.extra.get("whole_image_check"))
     return response(result, return_coordinates, (rgb.shape[1], rgb.shape[0]) if return_matches else None, k)
 
 
