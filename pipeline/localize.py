@@ -91,6 +91,13 @@ class MethodConfig:
     # changes nothing: the tuning sets' queries keep 137 or more (one query; the rest 260+), the
     # kitchen's `dsm` 152 or more but frame 438 (docs/benchmarks.md, "A first pose far off")
     whole_image_check_below: int = 0
+    # ... and that stop is made from the top-1 candidates; Net_coords runs where the dense stage goes on
+    # (from the coarsest level again) and for the map. Why: where the keypoints stand alone the stop's
+    # pose only places their discs, and on a viewpoint gap of a metre Net_coords' coarse levels
+    # misplaced it where top-1 did not (ICL far split: `dsm` 70.8 % within (5 cm, 5°), `top1` 83.3,
+    # `dsm` with this 83.3); the heads still make the map and the pose where the keypoints are too few
+    # (TUM cabinet (1 cm, 1°): 51.7 % either way, `top1` 44.8)
+    stop_top1: bool = False
     # ... and those keypoints get their own RANSAC first, so that the final pose does not depend on
     # which first estimate found them: refined from the dense pose alone, `dsm` and `top1` ended
     # 1.5 cm apart on the same 670 keypoints (kitchen queries 632-640, 716-728)
@@ -126,7 +133,8 @@ METHODS: dict[str, MethodConfig] = {
     # room with an unregistered depth camera (dsm median 0.16 -> 0.11 cm); unchanged on TUM, where
     # no query has that many; ICL median 0.33 -> 0.23 cm (docs/benchmarks.md, tuning sets)
     "dsm": MethodConfig(DenseConfig(learned=True), min_confidence=0.3, guided=True, keypoints_alone_from=200,
-                        keypoints_ransac=True, keypoints_rounds=2, early_levels=2, whole_image_check_below=150),
+                        keypoints_ransac=True, keypoints_rounds=2, early_levels=2, whole_image_check_below=150,
+                        stop_top1=True),
     "top1": MethodConfig(DenseConfig(learned=False), guided=True, keypoints_alone_from=200, keypoints_ransac=True,
                          keypoints_rounds=2, early_levels=2, whole_image_check_below=150),
     "sparse": MethodConfig(DenseConfig(learned=False), matcher="sparse", pnp_threshold_px=8.0),
@@ -304,7 +312,7 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     extra["pose_thread_cpu_ms"] = 1e3 * (time.thread_time() - p.thread_cpu0)
     if dense is not None and coordinate_map and not dense.finest:   # the finer levels, for the map alone
         t5 = time.perf_counter()
-        dense = regress(p.pyr, p.views, conf.dense, models.heads, temporal, start=dense)
+        dense = regress(p.pyr, p.views, conf.dense, models.heads, temporal, start=_going_on_from(conf, dense))
         timings["map_levels"] = 1e3 * (time.perf_counter() - t5)
     if dense is not None and conf.pose_map and coordinate_map and pnp.ok:
         t5 = time.perf_counter()
@@ -330,7 +338,7 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
     at ``_early_levels``; it goes on to the finest level where the keypoints cannot stand alone (too few
     to reach ``keypoints_alone_from``, or too few matched near the stop's pose), and the PnP is then the
     finest map's."""
-    dense = _regress(p, conf, models, temporal, timings, levels=_early_levels(conf) or None)
+    dense = _regress(p, _stop_config(conf), models, temporal, timings, levels=_early_levels(conf) or None)
     if not dense.finest and _keypoints_may_stand_alone(p, conf):  # (the SIFT thread's end is waited for
         stop = _cells_pose(p, conf, dense, timings)                  # here, after the coarse levels)
         pnp, guided = stop[3], stop[4]
@@ -340,8 +348,22 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
         if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
             return (dense, *stop)
     if not dense.finest:
-        dense = _regress(p, conf, models, temporal, timings, start=dense)
+        dense = _regress(p, conf, models, temporal, timings, start=_going_on_from(conf, dense))
     return (dense, *_cells_pose(p, conf, dense, timings))
+
+
+def _stop_config(conf: MethodConfig) -> MethodConfig:
+    """The configuration the dense stage's first stop is made with (``conf.stop_top1``); without a stop
+    (``_early_levels`` 0: a video frame), ``conf`` itself."""
+    if conf.stop_top1 and conf.dense.learned and _early_levels(conf):
+        return replace(conf, dense=replace(conf.dense, learned=False))
+    return conf
+
+
+def _going_on_from(conf: MethodConfig, stop: DenseResult) -> DenseResult | None:
+    """Where the finer levels go on from: the stop, unless it was made without the heads that the
+    finer levels use (then they start again, and give the map a single call gives)."""
+    return None if _stop_config(conf) is not conf else stop
 
 
 def _early_levels(conf: MethodConfig) -> int:

@@ -70,7 +70,8 @@ def test_a_stop_whose_keypoints_fall_short_goes_on_to_the_full_path(query):
 
 def test_a_second_round_of_keypoints_makes_the_pose_independent_of_the_first_pose(api, icl):
     """The keypoints matched again from their own RANSAC pose (``keypoints_rounds=2``) give the same
-    pose from the coarse stop as from the finest level; one round leaves them apart."""
+    pose from the coarse stop (top-1's, ``stop_top1``) as from the finest level (Net_coords'), to a
+    few hundredths of a millimetre; one round leaves them a millimetre apart."""
     rt = api.app.state.runtime
     apart = {1: [], 2: []}
     for q in (45, 99, 141):
@@ -82,7 +83,7 @@ def test_a_second_round_of_keypoints_makes_the_pose_independent_of_the_first_pos
             full = estimate(p, replace(c, early_levels=0), rt.models, "dsm", coordinate_map=False)
             assert stop.extra["pose_levels"] == 2 and full.extra["pose_levels"] == 3
             apart[rounds].append(pose_errors(stop.pose_c2w, full.pose_c2w)[0])
-    assert max(apart[2]) < 1e-6 < max(apart[1]), apart     # metres: to the micrometre, against 0.6 mm
+    assert max(apart[2]) < 1e-4 and 10 * max(apart[2]) < max(apart[1]), apart   # metres: 35 µm against 1.2 mm
 
 
 def test_no_frame_of_a_sequence_stops(query, api, icl):

@@ -68,18 +68,18 @@ def test_a_right_first_pose_is_kept(query, icl):
 
 
 def test_a_query_a_metre_from_the_map_is_localized_over_http_and_counted(fresh, icl):
-    """A scene of ICL frames 0-96 (every 6th) and frame 206, 1 m to the side of them, turned 25°:
-    without the check its stop's pose is 26 cm off and the keypoints stay there."""
+    """A scene of ICL frames 0-96 (every 6th) and frame 203, 1.0 m from the nearest of them and turned
+    26°: without the check the keypoints settle near the stop's pose, 96 cm off (1.2 cm with it)."""
     sid = fresh.icl_scene("icl-first-part", icl, range(0, 97, 6))
     key = 'dsmloc_first_pose_checks_total{kept="whole_image",method="dsm"}'
     before = metric_sample(fresh.c.get("/metrics").text, key, default=0.0)
-    r = fresh.localize(sid, icl.image(206), icl.K, method="dsm")
+    r = fresh.localize(sid, icl.image(203), icl.K, method="dsm")
     assert r.status_code == 200 and r.json()["localized"], r.text
-    t, deg = pose_errors(np.asarray(r.json()["pose"]["camera_to_world"]), icl.pose(206))
+    t, deg = pose_errors(np.asarray(r.json()["pose"]["camera_to_world"]), icl.pose(203))
     assert t < 0.05 and deg < 2.0, (t, deg)
     assert metric_sample(fresh.c.get("/metrics").text, key) == before + 1
     rt = fresh.app.state.runtime
     unchecked = replace(method_config("dsm", rt.models), whole_image_check_below=0)
-    off = estimate(prepare(decode_image(icl.image(206)), Intrinsics(**icl.K), rt.store, sid, rt.models, unchecked),
+    off = estimate(prepare(decode_image(icl.image(203)), Intrinsics(**icl.K), rt.store, sid, rt.models, unchecked),
                    unchecked, rt.models, "dsm", coordinate_map=False)
-    assert pose_errors(off.pose_c2w, icl.pose(206))[0] > 0.15
+    assert pose_errors(off.pose_c2w, icl.pose(203))[0] > 0.15
