@@ -88,8 +88,8 @@ class MethodConfig:
     # centimetres off still find hundreds of lone candidates and settle near it (ICL far split, a
     # tuning set: `dsm` 23-103 cm off on 12 of 24 queries, whose stop kept 35-156 cells; the others
     # kept 74-312). Where the first pose is right the check costs a whole-image matching and
-    # changes nothing: the tuning sets' queries keep 137 or more (one query; the rest 260+), the
-    # kitchen's `dsm` 152 or more but frame 438 (docs/benchmarks.md, "A first pose far off")
+    # changes nothing: with top-1's stop it ran on 4 queries of the tuning sets and 7 of the kitchen,
+    # and no final pose changed (docs/benchmarks.md, "A first pose far off")
     whole_image_check_below: int = 0
     # ... and that stop is made from the top-1 candidates; Net_coords runs where the dense stage goes on
     # (from the coarsest level again) and for the map. Why: where the keypoints stand alone the stop's
