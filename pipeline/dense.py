@@ -36,6 +36,7 @@ class DenseResult:
     network_coords: np.ndarray | None = None   # the map before it was matched again from the pose
     estimate_ref: np.ndarray | None = None     # the last level's estimate, reference frame: where to go on from
     pyramid_levels: int = 0                    # levels of the query's pyramid (of which ``levels`` were run)
+    config: DenseConfig | None = None          # how its estimates were made
 
     @property
     def finest(self) -> bool:
@@ -60,8 +61,14 @@ def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Head
     video frame, fused with the previous frame of its sequence). ``levels`` stops after that many
     levels, coarse first: a cheap first estimate, scored by the top-1 margin instead of Net_conf
     (which is trained at the finest level only). ``start``, such an estimate of the same query and
-    views, is gone on from rather than computed again (the same result as one call, to the bit)."""
+    views, is gone on from rather than computed again (the same result as one call, to the bit);
+    made with another ``conf`` (``dsm``'s stop from the top-1 candidates), only its coarsest volume is
+    taken, which no estimate shapes, and the levels are run again from there."""
     levels = len(pyr.feats) if levels is None else levels
+    coarse = None
+    if start is not None and start.config != conf:
+        same_volume = start.config is not None and (start.config.top_k, start.config.sort) == (conf.top_k, conf.sort)
+        coarse, start = (start.volumes[0] if same_volume else None), None
     first = 0 if start is None else start.levels
     # the views' features stay float16 (memory-mapped) here: each level's are converted to float32
     # once, as they are stacked (correlation.scene_level), far cheaper than converting gathered windows
@@ -78,7 +85,7 @@ def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Head
             continue
         t0 = time.perf_counter()
         if level == 0:
-            vol = coarse_volume(query, views, world_to_ref, conf.top_k, conf.sort)
+            vol = coarse if coarse is not None else coarse_volume(query, views, world_to_ref, conf.top_k, conf.sort)
             prev_up = None
         else:
             vol = fine_volume(query, views, world_to_ref, level, est, conf.window, conf.top_k, conf.sort)
@@ -105,4 +112,4 @@ def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Head
     coords_world = transform(est, invert_pose(world_to_ref))
     return DenseResult(coords_world, confidence.astype(np.float32), support, vols,
                        {"correlation": 1e3 * t_corr, "heads": 1e3 * t_head}, estimate_ref=est,
-                       pyramid_levels=len(pyr.feats))
+                       pyramid_levels=len(pyr.feats), config=conf)

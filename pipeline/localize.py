@@ -21,7 +21,7 @@ from .dense import DenseConfig, DenseResult, regress
 from .errors import ConflictError
 from .features import INPUT_HW, STRIDES
 from .models import Models
-from .pnp import refine_pose, reprojection_errors, solve_pnp
+from .pnp import PnPResult, refine_pose, reprojection_errors, solve_pnp
 from .sequences import SequenceState, Sequences
 
 
@@ -92,7 +92,7 @@ class MethodConfig:
     # and no final pose changed (docs/benchmarks.md, "A first pose far off")
     whole_image_check_below: int = 0
     # ... and that stop is made from the top-1 candidates; Net_coords runs where the dense stage goes on
-    # (from the coarsest level again) and for the map. Why: where the keypoints stand alone the stop's
+    # (on the stop's coarsest volume, which no estimate shapes) and for the map. Why: where the keypoints stand alone the stop's
     # pose only places their discs, and on a viewpoint gap of a metre Net_coords' coarse levels
     # misplaced it where top-1 did not (ICL far split: `dsm` 70.8 % within (5 cm, 5°), `top1` 83.3,
     # `dsm` with this 83.3); the heads still make the map and the pose where the keypoints are too few
@@ -312,7 +312,7 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     extra["pose_thread_cpu_ms"] = 1e3 * (time.thread_time() - p.thread_cpu0)
     if dense is not None and coordinate_map and not dense.finest:   # the finer levels, for the map alone
         t5 = time.perf_counter()
-        dense = regress(p.pyr, p.views, conf.dense, models.heads, temporal, start=_going_on_from(conf, dense))
+        dense = regress(p.pyr, p.views, conf.dense, models.heads, temporal, start=dense)
         timings["map_levels"] = 1e3 * (time.perf_counter() - t5)
     if dense is not None and conf.pose_map and coordinate_map and pnp.ok:
         t5 = time.perf_counter()
@@ -343,12 +343,12 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
         stop = _cells_pose(p, conf, dense, timings)                  # here, after the coarse levels)
         pnp, guided = stop[3], stop[4]
         if pnp.ok and int(pnp.inliers.sum()) < conf.whole_image_check_below:
-            guided = _whole_image_check(p, conf, pnp, guided, timings, extra)
-            stop = (*stop[:4], guided)
+            pnp, guided = _whole_image_check(p, conf, pnp, guided, timings, extra)
+            stop = (*stop[:3], pnp, guided)
         if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
             return (dense, *stop)
     if not dense.finest:
-        dense = _regress(p, conf, models, temporal, timings, start=_going_on_from(conf, dense))
+        dense = _regress(p, conf, models, temporal, timings, start=dense)
     return (dense, *_cells_pose(p, conf, dense, timings))
 
 
@@ -358,12 +358,6 @@ def _stop_config(conf: MethodConfig) -> MethodConfig:
     if conf.stop_top1 and conf.dense.learned and _early_levels(conf):
         return replace(conf, dense=replace(conf.dense, learned=False))
     return conf
-
-
-def _going_on_from(conf: MethodConfig, stop: DenseResult) -> DenseResult | None:
-    """Where the finer levels go on from: the stop, unless it was made without the heads that the
-    finer levels use (then they start again, and give the map a single call gives)."""
-    return None if _stop_config(conf) is not conf else stop
 
 
 def _early_levels(conf: MethodConfig) -> int:
@@ -418,14 +412,16 @@ def _cells_pose(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: di
     return pix, pts, use, pnp, guided
 
 
-def _whole_image_check(p: Prepared, conf: MethodConfig, pnp, guided: tuple, timings: dict, extra: dict) -> tuple:
+def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, guided: tuple, timings: dict,
+                       extra: dict) -> tuple[PnPResult, tuple]:
     """The keypoints matched over the whole image and solved as method ``sparse`` solves them. Where the
     dense ``pnp`` pose puts that pose's inliers further than ``guided_radius_px`` from their keypoints
     (in the median), so that its discs would miss them, and agrees with fewer of those matches (within
-    sparse's threshold), the whole-image pose replaces it (in place) and the keypoints are matched near
-    it instead. Why the first condition: the whole-image RANSAC pose is the best fit to its own matches,
+    sparse's threshold), the whole-image pose replaces it (the cells' inliers stay those of the dense
+    pose) and the keypoints are matched near it instead. Why the first condition: the whole-image RANSAC pose is the best fit to its own matches,
     so it has the most support even beside a right dense pose, whose keypoint rounds then need no other
-    start. Returns the guided matches to go on with; ``extra["whole_image_check"]`` says which pose won."""
+    start. Returns the first pose and the guided matches to go on with; ``extra["whole_image_check"]``
+    says which pose won."""
     t = time.perf_counter()
     k, threshold = p.pyr.intrinsics, METHODS["sparse"].pnp_threshold_px
     views = [v for v in p.views if v.kp_desc is not None]
@@ -438,11 +434,11 @@ def _whole_image_check(p: Prepared, conf: MethodConfig, pnp, guided: tuple, timi
     extra["whole_image_check"] = "dense"
     if (other.ok and np.median(reprojection_errors(pnp.pose_c2w, pix[other.inliers], pts[other.inliers], k))
             > conf.guided_radius_px and support(other.pose_c2w) > support(pnp.pose_c2w)):
-        pnp.pose_c2w = other.pose_c2w
+        pnp = replace(pnp, pose_c2w=other.pose_c2w)
         guided = sparse.matches_by_projection(p.query_keypoints(), p.views, other.pose_c2w, k, conf.guided_radius_px)
         extra["whole_image_check"] = "whole_image"
     timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t)
-    return guided
+    return pnp, guided
 
 
 def _map_views(p: Prepared, conf: MethodConfig, dense: DenseResult, pose: np.ndarray) -> list:

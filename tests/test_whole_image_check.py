@@ -35,9 +35,9 @@ def _moved(pose: np.ndarray, metres: float, degrees: float) -> np.ndarray:
 def _checked(p, conf, pose: np.ndarray) -> tuple[np.ndarray, tuple, str]:
     """The check run on a first pose ``pose``: (the pose to go on from, the keypoints matched near it,
     which pose won)."""
-    pnp, extra = PnPResult(True, pose.copy(), np.zeros(0, bool)), {}
+    extra = {}
     guided = sparse.matches_by_projection(p.query_keypoints(), p.views, pose, p.pyr.intrinsics, conf.guided_radius_px)
-    guided = _whole_image_check(p, conf, pnp, guided, {}, extra)
+    pnp, guided = _whole_image_check(p, conf, PnPResult(True, pose, np.zeros(0, bool)), guided, {}, extra)
     return pnp.pose_c2w, guided, extra["whole_image_check"]
 
 
