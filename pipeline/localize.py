@@ -83,8 +83,9 @@ class MethodConfig:
     # revisit query within (1 cm, 1°); docs/benchmarks.md)
     stop_cells: int = 0
     # ... and where that PnP keeps fewer inliers than this (of the stop's 1 200 cells; 0 = never), its
-    # pose is checked against the keypoints matched over the whole image, as `sparse` matches them, and
-    # may give way to theirs (_whole_image_check). Why: keypoints matched in discs around a pose tens of
+    # pose is checked against the keypoints matched over the whole image, as `sparse` matches them: where
+    # the two disagree, the keypoints go on from each, and the pose that explains more of those matches
+    # is kept (_whole_image_check, _verified). Why: keypoints matched in discs around a pose tens of
     # centimetres off still find hundreds of lone candidates and settle near it (ICL far split, a
     # tuning set: `dsm` 23-103 cm off on 12 of 24 queries, whose stop kept 35-156 cells; the others
     # kept 74-312). Where the first pose is right the check costs a whole-image matching and
@@ -289,7 +290,7 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     timings, extra = dict(p.timings), dict(p.extra)
     if conf.matcher == "sparse":
         t2 = time.perf_counter()
-        dense = use = guided = None
+        dense = use = guided = rival = None
         pix, pts = sparse_correspondences(p.query_keypoints(), p.views)
         timings["matching"] = 1e3 * (time.perf_counter() - t2)
         t3 = time.perf_counter()
@@ -297,13 +298,15 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
                         min_inliers=conf.min_inliers)
         timings["pnp"] = 1e3 * (time.perf_counter() - t3)
     else:
-        dense, pix, pts, use, pnp, guided = _dense_pose(p, conf, models, temporal, timings, extra)
+        dense, pix, pts, use, pnp, guided, rival = _dense_pose(p, conf, models, temporal, timings, extra)
     if dense is not None:
         extra["pose_levels"] = dense.levels     # of the dense stage, when the pose was made from it
     if dense is not None and conf.refine and pnp.ok:
         t4 = time.perf_counter()
-        pnp.pose_c2w, extra["refine_noise_px"], extra["refine_matches"] = _refined_pose(p, conf, models, dense, use,
-                                                                                        pix, pts, pnp, guided)
+        refined = _refined_pose(p, conf, models, dense, use, pix, pts, pnp, guided)
+        if rival is not None:
+            refined = _verified(p, conf, models, dense, use, pix, pts, pnp, refined, rival, extra)
+        pnp.pose_c2w, extra["refine_noise_px"], extra["refine_matches"] = refined
         timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
     # the process's CPU (every thread's) until the pose: with one query at a time, as in the benchmark,
     # the query's own, and half of it the floor of its latency on two cores; and the calling thread's,
@@ -334,22 +337,23 @@ MAP_STAGES = ("map_levels", "pose_map")
 
 def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Temporal | None, timings: dict,
                 extra: dict):
-    """The dense stage and the PnP on its cells: ``(dense, pix, pts, use, pnp, guided)``. It first stops
-    at ``_early_levels``; it goes on to the finest level where the keypoints cannot stand alone (too few
-    to reach ``keypoints_alone_from``, or too few matched near the stop's pose), and the PnP is then the
-    finest map's."""
+    """The dense stage and the PnP on its cells: ``(dense, pix, pts, use, pnp, guided, rival)``. It first
+    stops at ``_early_levels``; it goes on to the finest level where the keypoints cannot stand alone (too
+    few to reach ``keypoints_alone_from``, or too few matched near the stop's pose), and the PnP is then
+    the finest map's. ``rival``: a second start for the keypoints where the stop's pose was weak
+    (:func:`_whole_image_check`), or None."""
     dense = _regress(p, _stop_config(conf), models, temporal, timings, levels=_early_levels(conf) or None)
     if not dense.finest and _keypoints_may_stand_alone(p, conf):  # (the SIFT thread's end is waited for
         stop = _cells_pose(p, conf, dense, timings)                  # here, after the coarse levels)
         pnp, guided = stop[3], stop[4]
+        rival = None
         if pnp.ok and int(pnp.inliers.sum()) < conf.whole_image_check_below:
-            pnp, guided = _whole_image_check(p, conf, pnp, guided, timings, extra)
-            stop = (*stop[:3], pnp, guided)
+            rival = _whole_image_check(p, conf, pnp, timings, extra)
         if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
-            return (dense, *stop)
+            return (dense, *stop, rival)
     if not dense.finest:
         dense = _regress(p, conf, models, temporal, timings, start=dense)
-    return (dense, *_cells_pose(p, conf, dense, timings))
+    return (dense, *_cells_pose(p, conf, dense, timings), None)
 
 
 def _stop_config(conf: MethodConfig) -> MethodConfig:
@@ -412,33 +416,57 @@ def _cells_pose(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: di
     return pix, pts, use, pnp, guided
 
 
-def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, guided: tuple, timings: dict,
-                       extra: dict) -> tuple[PnPResult, tuple]:
-    """The keypoints matched over the whole image and solved as method ``sparse`` solves them. Where the
-    dense ``pnp`` pose puts that pose's inliers further than ``guided_radius_px`` from their keypoints
-    (in the median), so that its discs would miss them, and agrees with fewer of those matches (within
-    sparse's threshold), the whole-image pose replaces it (the cells' inliers stay those of the dense
-    pose) and the keypoints are matched near it instead. Why the first condition: the whole-image RANSAC pose is the best fit to its own matches,
-    so it has the most support even beside a right dense pose, whose keypoint rounds then need no other
-    start. Returns the first pose and the guided matches to go on with; ``extra["whole_image_check"]``
-    says which pose won."""
+@dataclass
+class Rival:
+    """The pose of the query's keypoints matched over the whole image, as a second start for the
+    keypoints (:func:`_whole_image_check`), and those matches, which the two final poses are scored on."""
+
+    start: PnPResult
+    guided: tuple           # the keypoints matched near ``start`` (pixels, world points)
+    pix: np.ndarray         # the whole-image matches
+    pts: np.ndarray
+
+    def support(self, pose: np.ndarray, k: Intrinsics) -> int:
+        """How many of the whole-image matches ``pose`` explains, within method ``sparse``'s threshold."""
+        return int((reprojection_errors(pose, self.pix, self.pts, k) < METHODS["sparse"].pnp_threshold_px).sum())
+
+
+def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings: dict, extra: dict) -> Rival | None:
+    """The keypoints matched over the whole image and solved as method ``sparse`` solves them: a rival
+    start to the dense ``pnp`` pose, or None where no whole-image pose is found. Which of the two the
+    query keeps is decided after the keypoints have gone from each (:func:`_verified`);
+    ``extra["whole_image_check"]`` says "dense" until then."""
     t = time.perf_counter()
-    k, threshold = p.pyr.intrinsics, METHODS["sparse"].pnp_threshold_px
+    k = p.pyr.intrinsics
     views = [v for v in p.views if v.kp_desc is not None]
     pix, pts = sparse_correspondences(p.query_keypoints(), views) if views else (np.zeros((0, 2)), np.zeros((0, 3)))
-    other = solve_pnp(pix, pts, k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers)
-
-    def support(pose: np.ndarray) -> int:
-        return int((reprojection_errors(pose, pix, pts, k) < threshold).sum())
-
+    other = solve_pnp(pix, pts, k, METHODS["sparse"].pnp_threshold_px, conf.pnp_solver, min_inliers=conf.min_inliers)
     extra["whole_image_check"] = "dense"
-    if (other.ok and np.median(reprojection_errors(pnp.pose_c2w, pix[other.inliers], pts[other.inliers], k))
-            > conf.guided_radius_px and support(other.pose_c2w) > support(pnp.pose_c2w)):
-        pnp = replace(pnp, pose_c2w=other.pose_c2w)
+    rival = None
+    if other.ok:
         guided = sparse.matches_by_projection(p.query_keypoints(), p.views, other.pose_c2w, k, conf.guided_radius_px)
-        extra["whole_image_check"] = "whole_image"
+        rival = Rival(replace(pnp, pose_c2w=other.pose_c2w), guided, pix, pts)
     timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t)
-    return pnp, guided
+    return rival
+
+
+def _verified(p: Prepared, conf: MethodConfig, models: Models, dense: DenseResult, use: np.ndarray,
+              pix: np.ndarray, pts: np.ndarray, pnp: PnPResult, refined: tuple, rival: Rival, extra: dict) -> tuple:
+    """The keypoints' pose from the dense start (``refined``, :func:`_refined_pose`'s result) or from the
+    rival's, whichever explains more of the whole-image matches (a tie keeps the dense one). Why after
+    the keypoints and not at the two starts: the whole-image pose is the RANSAC optimum of those very
+    matches, so at the start it has the most support even beside a right dense pose (ICL far splits, a
+    tuning set: a dense start that led to 2.4 cm gave way to one that led to 1.4 m), while from either
+    start the keypoints' rounds settle on a pose that the matches then judge on equal terms. Why from
+    every rival, not only one its dense pose would miss: where the two starts are a few centimetres
+    apart, the rounds from each still settle apart (ICL far split query 203: 17 cm from the dense start,
+    0.9 cm from the rival's, whose inliers the dense pose put within 12 px)."""
+    theirs = _refined_pose(p, conf, models, dense, use, pix, pts, rival.start, rival.guided)
+    k = p.pyr.intrinsics
+    if rival.support(theirs[0], k) > rival.support(refined[0], k):
+        extra["whole_image_check"] = "whole_image"
+        return theirs
+    return refined
 
 
 def _map_views(p: Prepared, conf: MethodConfig, dense: DenseResult, pose: np.ndarray) -> list:
