@@ -46,6 +46,14 @@ class MethodConfig:
     # fuller coordinate map (kitchen cells within 10 cm 71.8 -> 75.0 %) but the pose worse there
     # (dsm (2 cm, 2°) 96.7 -> 93.9 %; better on TUM and ICL revisit), so an ablation, off
     covisible_cover: bool = False
+    # ... and of the N frames, this many are kept from the appearance ranking (the best ones the co-visible
+    # frames do not already hold). Why: ranked by how alike their views are, the co-visible frames are
+    # near-twins of one another, and they all follow the first estimate wherever it went; appearance
+    # frames bring other passes over the place and do not depend on that estimate (tuning sets, `dsm`,
+    # 0 -> 2: ICL far split (5 cm, 5°) 87.5 -> 91.7 %, ICL revisit (1 cm, 1°) 60 -> 76 %, TUM cabinet
+    # (2 cm, 2°) 82.8 -> 89.7 %; docs/benchmarks.md). Not for `sparse`, whose whole-image matching has
+    # no dense stage to outvote a wrong frame (ICL far split 66.7 -> 45.8 % with 1)
+    covisible_keep: int = 0
     prior_levels: int = 1           # levels (coarse first) of that first estimate: 1/32 was as good
     prior_threshold_px: float = 32.0  # as 1/16 on generated rooms, and cheaper; PnP threshold one cell
     refine: bool = True             # PnP on per-frame, sub-cell correspondences (pipeline/refine.py)
@@ -135,9 +143,9 @@ METHODS: dict[str, MethodConfig] = {
     # no query has that many; ICL median 0.33 -> 0.23 cm (docs/benchmarks.md, tuning sets)
     "dsm": MethodConfig(DenseConfig(learned=True), min_confidence=0.3, guided=True, keypoints_alone_from=200,
                         keypoints_ransac=True, keypoints_rounds=2, early_levels=2, whole_image_check_below=150,
-                        stop_top1=True),
+                        stop_top1=True, covisible_keep=2),
     "top1": MethodConfig(DenseConfig(learned=False), guided=True, keypoints_alone_from=200, keypoints_ransac=True,
-                         keypoints_rounds=2, early_levels=2, whole_image_check_below=150),
+                         keypoints_rounds=2, early_levels=2, whole_image_check_below=150, covisible_keep=2),
     "sparse": MethodConfig(DenseConfig(learned=False), matcher="sparse", pnp_threshold_px=8.0),
 }
 
@@ -271,6 +279,7 @@ def _retrieve_covisible(p: Prepared, store: SceneStore, conf: MethodConfig) -> N
     if not hits:
         p.extra["retrieval"] = "appearance"
         return
+    hits = hits[:conf.retrieve - conf.covisible_keep]
     seen = {fid for fid, _ in hits}
     hits += [(fid, 0.0) for fid, _ in p.retrieved if fid not in seen][:conf.retrieve - len(hits)]
     p.retrieved = hits
@@ -348,7 +357,7 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
         pnp, guided = stop[3], stop[4]
         rival = None
         if pnp.ok and int(pnp.inliers.sum()) < conf.whole_image_check_below:
-            rival = _whole_image_check(p, conf, pnp, timings, extra)
+            rival = _whole_image_check(p, conf, pnp, stop[:2], timings, extra)
         if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
             return (dense, *stop, rival)
     if not dense.finest:
@@ -419,23 +428,26 @@ def _cells_pose(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: di
 @dataclass
 class Rival:
     """The pose of the query's keypoints matched over the whole image, as a second start for the
-    keypoints (:func:`_whole_image_check`), and those matches, which the two final poses are scored on."""
+    keypoints (:func:`_whole_image_check`), and the evidence the two final poses are judged on."""
 
     start: PnPResult
     guided: tuple           # the keypoints matched near ``start`` (pixels, world points)
-    pix: np.ndarray         # the whole-image matches
-    pts: np.ndarray
+    matches: tuple          # the whole-image matches (pixels, world points)
+    cells: tuple            # the dense stop's cells (pixels, world points)
 
-    def support(self, pose: np.ndarray, k: Intrinsics) -> int:
-        """How many of the whole-image matches ``pose`` explains, within method ``sparse``'s threshold."""
-        return int((reprojection_errors(pose, self.pix, self.pts, k) < METHODS["sparse"].pnp_threshold_px).sum())
+    def support(self, pose: np.ndarray, k: Intrinsics, conf: MethodConfig) -> int:
+        """How many of the whole-image matches ``pose`` explains within method ``sparse``'s threshold,
+        plus how many of the stop's cells within the cells' own (``conf.pnp_threshold_px``)."""
+        return (int((reprojection_errors(pose, *self.matches, k) < METHODS["sparse"].pnp_threshold_px).sum())
+                + int((reprojection_errors(pose, *self.cells, k) < conf.pnp_threshold_px).sum()))
 
 
-def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings: dict, extra: dict) -> Rival | None:
+def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, cells: tuple, timings: dict,
+                       extra: dict) -> Rival | None:
     """The keypoints matched over the whole image and solved as method ``sparse`` solves them: a rival
-    start to the dense ``pnp`` pose, or None where no whole-image pose is found. Which of the two the
-    query keeps is decided after the keypoints have gone from each (:func:`_verified`);
-    ``extra["whole_image_check"]`` says "dense" until then."""
+    start to the dense ``pnp`` pose (made from ``cells``), or None where no whole-image pose is found.
+    Which of the two the query keeps is decided after the keypoints have gone from each
+    (:func:`_verified`); ``extra["whole_image_check"]`` says "dense" until then."""
     t = time.perf_counter()
     k = p.pyr.intrinsics
     views = [v for v in p.views if v.kp_desc is not None]
@@ -445,7 +457,7 @@ def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings:
     rival = None
     if other.ok:
         guided = sparse.matches_by_projection(p.query_keypoints(), p.views, other.pose_c2w, k, conf.guided_radius_px)
-        rival = Rival(replace(pnp, pose_c2w=other.pose_c2w), guided, pix, pts)
+        rival = Rival(replace(pnp, pose_c2w=other.pose_c2w), guided, (pix, pts), cells)
     timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t)
     return rival
 
@@ -453,17 +465,21 @@ def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings:
 def _verified(p: Prepared, conf: MethodConfig, models: Models, dense: DenseResult, use: np.ndarray,
               pix: np.ndarray, pts: np.ndarray, pnp: PnPResult, refined: tuple, rival: Rival, extra: dict) -> tuple:
     """The keypoints' pose from the dense start (``refined``, :func:`_refined_pose`'s result) or from the
-    rival's, whichever explains more of the whole-image matches (a tie keeps the dense one). Why after
-    the keypoints and not at the two starts: the whole-image pose is the RANSAC optimum of those very
-    matches, so at the start it has the most support even beside a right dense pose (ICL far splits, a
-    tuning set: a dense start that led to 2.4 cm gave way to one that led to 1.4 m), while from either
-    start the keypoints' rounds settle on a pose that the matches then judge on equal terms. Why from
-    every rival, not only one its dense pose would miss: where the two starts are a few centimetres
-    apart, the rounds from each still settle apart (ICL far split query 203: 17 cm from the dense start,
-    0.9 cm from the rival's, whose inliers the dense pose put within 12 px)."""
+    rival's, whichever more of the query's other evidence agrees with: the whole-image matches and the
+    stop's cells (:meth:`Rival.support`; a tie keeps the dense one).
+
+    Why after the keypoints and not at the two starts: each start is the RANSAC optimum of one of
+    those sets, so judged there it wins on its own set even beside a right rival (ICL far splits, a
+    tuning set: a dense start that led to 2.4 cm gave way to a whole-image pose that led to 1.4 m),
+    while from either start the keypoints' rounds settle on a pose the two sets then judge on equal
+    terms. Why both sets: where the retrieved frames include another part of the room, the
+    whole-image matches alone can agree on a wrong place (far split query 179: 34 of them for a pose
+    3.6 m off against 13 for one 9.6 cm off; 6 cells against 34). Why from every rival, not only one
+    its dense pose would miss: starts a few centimetres apart still lead the rounds apart (far split
+    query 203: 17 cm from the dense start, 0.9 cm from the rival's)."""
     theirs = _refined_pose(p, conf, models, dense, use, pix, pts, rival.start, rival.guided)
     k = p.pyr.intrinsics
-    if rival.support(theirs[0], k) > rival.support(refined[0], k):
+    if rival.support(theirs[0], k, conf) > rival.support(refined[0], k, conf):
         extra["whole_image_check"] = "whole_image"
         return theirs
     return refined

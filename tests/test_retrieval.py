@@ -1,8 +1,13 @@
 """Co-visibility retrieval: the geometry on a constructed rig, the store's camera table, and the
 pipeline choosing the frames that see the query on real data."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
+from pipeline.camera import Intrinsics
+from pipeline.frames import decode_image
+from pipeline.localize import method_config, prepare
 from pipeline.retrieval import MAX_POINTS, covisible, subsample
 from scene_store.store import SceneStore
 from tests.test_store import record
@@ -128,3 +133,24 @@ def test_dsm_matches_against_the_frames_that_see_the_query(api, icl, q):
     first = by_id[body["retrieved_frames"][0]["frame_id"]]
     assert abs(first - q) <= 12, (q, first)
     assert "covisible_retrieval" in body["timings_ms"]
+
+
+def test_dsm_keeps_the_best_appearance_frames_beside_the_co_visible_ones(api, icl):
+    """Of ``dsm``'s 5 frames, the first 3 are the co-visible ranking's and the last 2 the best of the
+    appearance ranking's that those 3 do not hold (``covisible_keep``), so that a first estimate gone
+    astray cannot take every frame with it."""
+    rt = api.app.state.runtime
+    conf = method_config("dsm", rt.models)
+    assert conf.covisible_keep == 2 and conf.retrieve == 5
+    changed = 0
+    for q in (45, 99, 150, 200):
+        rgb, k = decode_image(icl.image(q)), Intrinsics(**icl.K)
+        both = prepare(rgb, k, rt.store, api.icl_scene, rt.models, conf)
+        co = [f for f, _ in prepare(rgb, k, rt.store, api.icl_scene, rt.models, replace(conf, covisible_keep=0)).retrieved]
+        look = [f for f, _ in prepare(rgb, k, rt.store, api.icl_scene, rt.models, replace(conf, covisible=False)).retrieved]
+        ids = [f for f, _ in both.retrieved]
+        assert both.extra["retrieval"] == "covisible"
+        assert ids[:3] == co[:3] and ids[3:] == [f for f in look if f not in co[:3]][:2], (q, ids, co, look)
+        assert [v.frame_id for v in both.views] == ids
+        changed += ids != co
+    assert changed, "appearance retrieval added no frame the co-visible ranking lacked on any query"

@@ -33,19 +33,31 @@ def _moved(pose: np.ndarray, metres: float, degrees: float) -> np.ndarray:
     return out
 
 
-def _checked(rt, conf, p, pose: np.ndarray) -> tuple[np.ndarray, str]:
-    """The query's dense stop, as the pipeline makes it, with its pose replaced by ``pose``, then the
-    check and the keypoints from each start: (the final pose, which start it came from)."""
+def _from_each(rt, conf, p, pose: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None, str]:
+    """The query's dense stop, as the pipeline makes it (its pose replaced by ``pose`` where given),
+    then the check and the keypoints from each start: (the final pose from the dense start, the one
+    from the whole-image pose or None, which of the two the check kept)."""
     dense = _regress(p, _stop_config(conf), rt.models, None, {}, levels=_early_levels(conf))
-    pix, pts, use, pnp, _ = _cells_pose(p, conf, dense, {})
-    pnp = replace(pnp, pose_c2w=pose)
-    guided = sparse.matches_by_projection(p.query_keypoints(), p.views, pose, p.pyr.intrinsics, conf.guided_radius_px)
+    pix, pts, use, pnp, guided = _cells_pose(p, conf, dense, {})
+    if pose is not None:
+        pnp = replace(pnp, pose_c2w=pose)
+        guided = sparse.matches_by_projection(p.query_keypoints(), p.views, pose, p.pyr.intrinsics,
+                                              conf.guided_radius_px)
     extra = {}
-    rival = _whole_image_check(p, conf, pnp, {}, extra)
-    refined = _refined_pose(p, conf, rt.models, dense, use, pix, pts, pnp, guided)
-    if rival is not None:
-        refined = _verified(p, conf, rt.models, dense, use, pix, pts, pnp, refined, rival, extra)
-    return refined[0], extra["whole_image_check"]
+    rival = _whole_image_check(p, conf, pnp, (pix, pts), {}, extra)
+    ours = _refined_pose(p, conf, rt.models, dense, use, pix, pts, pnp, guided)
+    if rival is None:
+        return ours[0], None, extra["whole_image_check"]
+    theirs = _refined_pose(p, conf, rt.models, dense, use, pix, pts, rival.start, rival.guided)
+    kept = _verified(p, conf, rt.models, dense, use, pix, pts, pnp, ours, rival, extra)
+    assert kept is ours or kept[0].tobytes() == theirs[0].tobytes()
+    return ours[0], theirs[0], extra["whole_image_check"]
+
+
+def _checked(rt, conf, p, pose: np.ndarray) -> tuple[np.ndarray, str]:
+    """:func:`_from_each` on a first pose ``pose``: (the final pose the check kept, which start it came from)."""
+    ours, theirs, won = _from_each(rt, conf, p, pose)
+    return (theirs if won == "whole_image" else ours), won
 
 
 def test_a_first_pose_far_off_gives_way_to_the_whole_image_pose(query, icl):
@@ -74,24 +86,27 @@ def test_a_right_first_pose_is_kept(query, icl):
     np.testing.assert_array_equal(always.pose_c2w, good.pose_c2w)
 
 
-def test_a_query_a_metre_from_the_map_is_localized_over_http_and_counted(fresh, icl):
-    """A scene of ICL frames 0-96 (every 6th) and frame 203, 1.0 m from the nearest of them and turned
-    26°: without the check the keypoints settle near the stop's pose, 96 cm off (1.2 cm with it). And
-    frame 188, as far, whose dense pose is right and whose whole-image pose is 1.4 m off: judged at the
-    two starts the whole-image pose won (the RANSAC optimum of the very matches it was judged on), and
-    the query ended 1.4 m off; judged after the keypoints, the dense pose is kept (2.4 cm)."""
-    sid = fresh.icl_scene("icl-first-part", icl, range(0, 97, 6))
+def test_far_queries_are_localized_over_http_and_counted(fresh, icl):
+    """A scene of ICL frames 0-20 (every 2nd), queried with frames about a metre from the nearest of
+    them and turned 25-30° (the far split's queries, evaluation/splits/icl_livingroom1_far.json).
+    Frame 203: from the dense stop's pose the keypoints settle 21 cm off, from the whole-image pose
+    1.0 cm off, and the check keeps the latter. Frame 200: from the whole-image pose they settle more
+    than a metre off, from the dense stop's 0.6 cm off, and the check keeps the dense one. Judged at
+    the two starts instead (the previous release's rule), a whole-image pose like 200's won on a
+    sparser map, since it is the RANSAC optimum of the very matches it was judged on."""
+    sid = fresh.icl_scene("icl-far-map", icl, range(0, 21, 2))
     kept = 'dsmloc_first_pose_checks_total{{kept="{}",method="dsm"}}'
-    text = fresh.c.get("/metrics").text
-    before = {won: metric_sample(text, kept.format(won), default=0.0) for won in ("whole_image", "dense")}
-    for frame, won in ((203, "whole_image"), (188, "dense")):
+    rt = fresh.app.state.runtime
+    conf = method_config("dsm", rt.models)
+    for frame, won, other_off in ((203, "whole_image", 0.15), (200, "dense", 0.5)):
+        before = metric_sample(fresh.c.get("/metrics").text, kept.format(won), default=0.0)
         r = fresh.localize(sid, icl.image(frame), icl.K, method="dsm")
         assert r.status_code == 200 and r.json()["localized"], r.text
         t, deg = pose_errors(np.asarray(r.json()["pose"]["camera_to_world"]), icl.pose(frame))
         assert t < 0.05 and deg < 2.0, (frame, t, deg)
-        assert metric_sample(fresh.c.get("/metrics").text, kept.format(won)) == before[won] + 1, frame
-    rt = fresh.app.state.runtime
-    unchecked = replace(method_config("dsm", rt.models), whole_image_check_below=0)
-    off = estimate(prepare(decode_image(icl.image(203)), Intrinsics(**icl.K), rt.store, sid, rt.models, unchecked),
-                   unchecked, rt.models, "dsm", coordinate_map=False)
-    assert pose_errors(off.pose_c2w, icl.pose(203))[0] > 0.15
+        assert metric_sample(fresh.c.get("/metrics").text, kept.format(won)) == before + 1, frame
+        # the start the check turned down leads the keypoints far off: the choice is what mattered
+        ours, theirs, chosen = _from_each(rt, conf, prepare(decode_image(icl.image(frame)), Intrinsics(**icl.K),
+                                                            rt.store, sid, rt.models, conf))
+        assert chosen == won and theirs is not None
+        assert pose_errors(ours if won == "whole_image" else theirs, icl.pose(frame))[0] > other_off, frame
