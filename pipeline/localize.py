@@ -51,8 +51,10 @@ class MethodConfig:
     # near-twins of one another, and they all follow the first estimate wherever it went; appearance
     # frames bring other passes over the place and do not depend on that estimate (tuning sets, `dsm`,
     # 0 -> 2: ICL far split (5 cm, 5°) 87.5 -> 91.7 %, ICL revisit (1 cm, 1°) 60 -> 76 %, TUM cabinet
-    # (2 cm, 2°) 82.8 -> 89.7 %; docs/benchmarks.md). Not for `sparse`, whose whole-image matching has
-    # no dense stage to outvote a wrong frame (ICL far split 66.7 -> 45.8 % with 1)
+    # (2 cm, 2°) 82.8 -> 89.7 %; docs/benchmarks.md). The kitchen, run once to accept it, lost 2 queries
+    # within (1 cm, 1°) and 3 within (2 cm, 2°), all where objects moved between its passes: a trade
+    # made for two-pass scenes, disclosed there. Not for `sparse`, whose whole-image matching has no
+    # dense stage to outvote a wrong frame (ICL far split 66.7 -> 45.8 % with 1)
     covisible_keep: int = 0
     prior_levels: int = 1           # levels (coarse first) of that first estimate: 1/32 was as good
     prior_threshold_px: float = 32.0  # as 1/16 on generated rooms, and cheaper; PnP threshold one cell
@@ -91,14 +93,15 @@ class MethodConfig:
     # revisit query within (1 cm, 1°); docs/benchmarks.md)
     stop_cells: int = 0
     # ... and where that PnP keeps fewer inliers than this (of the stop's 1 200 cells; 0 = never), its
-    # pose is checked against the keypoints matched over the whole image, as `sparse` matches them: where
-    # the two disagree, the keypoints go on from each, and the pose that explains more of those matches
-    # is kept (_whole_image_check, _verified). Why: keypoints matched in discs around a pose tens of
-    # centimetres off still find hundreds of lone candidates and settle near it (ICL far split, a
-    # tuning set: `dsm` 23-103 cm off on 12 of 24 queries, whose stop kept 35-156 cells; the others
-    # kept 74-312). Where the first pose is right the check costs a whole-image matching and
-    # changes nothing: with top-1's stop it ran on 4 queries of the tuning sets and 7 of the kitchen,
-    # and no final pose changed (docs/benchmarks.md, "A first pose far off")
+    # pose is checked against the keypoints matched over the whole image, as `sparse` matches them: the
+    # keypoints go on from the dense pose and from theirs, and the final pose that more of those matches
+    # and of the stop's cells agree with is kept (_whole_image_check, _verified). Why: keypoints matched
+    # in discs around a pose tens of centimetres off still find hundreds of lone candidates and settle
+    # near it (ICL far split, a tuning set: `dsm` 23-103 cm off on 12 of 24 queries, whose stop kept
+    # 35-156 cells; the others kept 74-312). Where the first pose is right the check costs a
+    # whole-image matching and a second run of the keypoints' rounds: it ran on 14 kitchen queries, and
+    # one of them took the whole-image start (docs/benchmarks.md, "A first pose far off" and "The
+    # whole-image check judged after the keypoints")
     whole_image_check_below: int = 0
     # ... and that stop is made from the top-1 candidates; Net_coords runs where the dense stage goes on
     # (on the stop's coarsest volume, which no estimate shapes) and for the map. Why: where the keypoints stand alone the stop's
@@ -314,7 +317,7 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
         t4 = time.perf_counter()
         refined = _refined_pose(p, conf, models, dense, use, pix, pts, pnp, guided)
         if rival is not None:
-            refined = _verified(p, conf, models, dense, use, pix, pts, pnp, refined, rival, extra)
+            refined = _verified(p, conf, models, dense, use, pix, pts, refined, rival, extra)
         pnp.pose_c2w, extra["refine_noise_px"], extra["refine_matches"] = refined
         timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
     # the process's CPU (every thread's) until the pose: with one query at a time, as in the benchmark,
@@ -349,16 +352,15 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
     """The dense stage and the PnP on its cells: ``(dense, pix, pts, use, pnp, guided, rival)``. It first
     stops at ``_early_levels``; it goes on to the finest level where the keypoints cannot stand alone (too
     few to reach ``keypoints_alone_from``, or too few matched near the stop's pose), and the PnP is then
-    the finest map's. ``rival``: a second start for the keypoints where the stop's pose was weak
-    (:func:`_whole_image_check`), or None."""
+    the finest map's. ``rival``: a second start for the keypoints where the stop is kept and its pose
+    was weak (:func:`_whole_image_check`), or None."""
     dense = _regress(p, _stop_config(conf), models, temporal, timings, levels=_early_levels(conf) or None)
     if not dense.finest and _keypoints_may_stand_alone(p, conf):  # (the SIFT thread's end is waited for
         stop = _cells_pose(p, conf, dense, timings)                  # here, after the coarse levels)
         pnp, guided = stop[3], stop[4]
-        rival = None
-        if pnp.ok and int(pnp.inliers.sum()) < conf.whole_image_check_below:
-            rival = _whole_image_check(p, conf, pnp, stop[:2], timings, extra)
         if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
+            rival = (_whole_image_check(p, conf, pnp, stop[:2], timings, extra)
+                     if int(pnp.inliers.sum()) < conf.whole_image_check_below else None)
             return (dense, *stop, rival)
     if not dense.finest:
         dense = _regress(p, conf, models, temporal, timings, start=dense)
@@ -463,7 +465,7 @@ def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, cells: t
 
 
 def _verified(p: Prepared, conf: MethodConfig, models: Models, dense: DenseResult, use: np.ndarray,
-              pix: np.ndarray, pts: np.ndarray, pnp: PnPResult, refined: tuple, rival: Rival, extra: dict) -> tuple:
+              pix: np.ndarray, pts: np.ndarray, refined: tuple, rival: Rival, extra: dict) -> tuple:
     """The keypoints' pose from the dense start (``refined``, :func:`_refined_pose`'s result) or from the
     rival's, whichever more of the query's other evidence agrees with: the whole-image matches and the
     stop's cells (:meth:`Rival.support`; a tie keeps the dense one).

@@ -49,7 +49,7 @@ def _from_each(rt, conf, p, pose: np.ndarray | None = None) -> tuple[np.ndarray,
     if rival is None:
         return ours[0], None, extra["whole_image_check"]
     theirs = _refined_pose(p, conf, rt.models, dense, use, pix, pts, rival.start, rival.guided)
-    kept = _verified(p, conf, rt.models, dense, use, pix, pts, pnp, ours, rival, extra)
+    kept = _verified(p, conf, rt.models, dense, use, pix, pts, ours, rival, extra)
     assert kept is ours or kept[0].tobytes() == theirs[0].tobytes()
     return ours[0], theirs[0], extra["whole_image_check"]
 
