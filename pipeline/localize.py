@@ -359,7 +359,7 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
         stop = _cells_pose(p, conf, dense, timings)                  # here, after the coarse levels)
         pnp, guided = stop[3], stop[4]
         if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
-            rival = (_whole_image_check(p, conf, pnp, stop[:2], timings, extra)
+            rival = (_whole_image_check(p, conf, pnp, timings, extra)
                      if int(pnp.inliers.sum()) < conf.whole_image_check_below else None)
             return (dense, *stop, rival)
     if not dense.finest:
@@ -430,25 +430,18 @@ def _cells_pose(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: di
 @dataclass
 class Rival:
     """The pose of the query's keypoints matched over the whole image, as a second start for the
-    keypoints (:func:`_whole_image_check`), and the evidence the two final poses are judged on."""
+    keypoints (:func:`_whole_image_check`), and those matches, on which the two final poses are judged."""
 
     start: PnPResult
     guided: tuple           # the keypoints matched near ``start`` (pixels, world points)
     matches: tuple          # the whole-image matches (pixels, world points)
-    cells: tuple            # the dense stop's cells (pixels, world points)
-
-    def support(self, pose: np.ndarray, k: Intrinsics, conf: MethodConfig) -> int:
-        """How many of the whole-image matches ``pose`` explains within method ``sparse``'s threshold,
-        plus how many of the stop's cells within the cells' own (``conf.pnp_threshold_px``)."""
-        return (int((reprojection_errors(pose, *self.matches, k) < METHODS["sparse"].pnp_threshold_px).sum())
-                + int((reprojection_errors(pose, *self.cells, k) < conf.pnp_threshold_px).sum()))
 
 
-def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, cells: tuple, timings: dict,
-                       extra: dict) -> Rival | None:
+def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings: dict, extra: dict) -> Rival | None:
     """The keypoints matched over the whole image and solved as method ``sparse`` solves them: a rival
-    start to the dense ``pnp`` pose (made from ``cells``), or None where no whole-image pose is found.
-    Which of the two the query keeps is decided after the keypoints have gone from each
+    start to the dense ``pnp`` pose, or None where no whole-image pose is found or too few keypoints
+    match near it to stand alone (the rounds from a start are the keypoints-alone chain, as the dense
+    start's are). Which of the two the query keeps is decided after the keypoints have gone from each
     (:func:`_verified`); ``extra["whole_image_check"]`` says "dense" until then."""
     t = time.perf_counter()
     k = p.pyr.intrinsics
@@ -459,7 +452,8 @@ def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, cells: t
     rival = None
     if other.ok:
         guided = sparse.matches_by_projection(p.query_keypoints(), p.views, other.pose_c2w, k, conf.guided_radius_px)
-        rival = Rival(replace(pnp, pose_c2w=other.pose_c2w), guided, (pix, pts), cells)
+        if len(guided[0]) >= conf.keypoints_alone_from:
+            rival = Rival(replace(pnp, pose_c2w=other.pose_c2w), guided, (pix, pts))
     timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t)
     return rival
 
@@ -468,7 +462,7 @@ def _verified(p: Prepared, conf: MethodConfig, models: Models, dense: DenseResul
               pix: np.ndarray, pts: np.ndarray, refined: tuple, rival: Rival, extra: dict) -> tuple:
     """The keypoints' pose from the dense start (``refined``, :func:`_refined_pose`'s result) or from the
     rival's, whichever more of the query's other evidence agrees with: the whole-image matches and the
-    stop's cells (:meth:`Rival.support`; a tie keeps the dense one).
+    stop's cells ``pix``, ``pts`` (a tie keeps the dense one).
 
     Why after the keypoints and not at the two starts: each start is the RANSAC optimum of one of
     those sets, so judged there it wins on its own set even beside a right rival (ICL far splits, a
@@ -480,8 +474,13 @@ def _verified(p: Prepared, conf: MethodConfig, models: Models, dense: DenseResul
     its dense pose would miss: starts a few centimetres apart still lead the rounds apart (far split
     query 203: 17 cm from the dense start, 0.9 cm from the rival's)."""
     theirs = _refined_pose(p, conf, models, dense, use, pix, pts, rival.start, rival.guided)
-    k = p.pyr.intrinsics
-    if rival.support(theirs[0], k, conf) > rival.support(refined[0], k, conf):
+    k, sparse_px = p.pyr.intrinsics, METHODS["sparse"].pnp_threshold_px
+
+    def support(pose: np.ndarray) -> int:   # the whole-image matches within sparse's threshold, the cells within theirs
+        return (int((reprojection_errors(pose, *rival.matches, k) < sparse_px).sum())
+                + int((reprojection_errors(pose, pix, pts, k) < conf.pnp_threshold_px).sum()))
+
+    if support(theirs[0]) > support(refined[0]):
         extra["whole_image_check"] = "whole_image"
         return theirs
     return refined

@@ -44,7 +44,7 @@ def _from_each(rt, conf, p, pose: np.ndarray | None = None) -> tuple[np.ndarray,
         guided = sparse.matches_by_projection(p.query_keypoints(), p.views, pose, p.pyr.intrinsics,
                                               conf.guided_radius_px)
     extra = {}
-    rival = _whole_image_check(p, conf, pnp, (pix, pts), {}, extra)
+    rival = _whole_image_check(p, conf, pnp, {}, extra)
     ours = _refined_pose(p, conf, rt.models, dense, use, pix, pts, pnp, guided)
     if rival is None:
         return ours[0], None, extra["whole_image_check"]
