@@ -55,11 +55,18 @@ def pool2(x: np.ndarray) -> np.ndarray:
 
 def vlad(desc: np.ndarray, codebook: np.ndarray) -> np.ndarray:
     """VLAD of (n, d) unit descriptors over a (k, d) codebook: residual sums per word, intra-normalised,
-    signed square root, L2 — the usual recipe that keeps bursty words from dominating."""
+    signed square root, L2 — the usual recipe that keeps bursty words from dominating. The residual
+    sums are each word's descriptor sum less its count times the word, summed per run of the
+    descriptors sorted by word: ``np.add.at`` over the 4 800 residuals took 7.5 of every backbone
+    call's ms, this 2.4 (the same descriptor within 2e-8)."""
     assign = np.argmax(desc @ codebook.T, axis=1)
     k, d = codebook.shape
+    order = np.argsort(assign, kind="stable")
+    words = assign[order]
+    starts = np.flatnonzero(np.r_[True, words[1:] != words[:-1]])
+    counts = np.diff(np.r_[starts, len(words)])
     out = np.zeros((k, d), np.float32)
-    np.add.at(out, assign, desc - codebook[assign])
+    out[words[starts]] = np.add.reduceat(desc[order], starts, axis=0) - counts[:, None] * codebook[words[starts]]
     out = l2_normalise(out, axis=1).reshape(-1)
     out = np.sign(out) * np.sqrt(np.abs(out))
     return l2_normalise(out).astype(np.float32)

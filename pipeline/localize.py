@@ -110,6 +110,14 @@ class MethodConfig:
     # `dsm` with this 83.3); the heads still make the map and the pose where the keypoints are too few
     # (TUM cabinet (1 cm, 1°): 51.7 % either way, `top1` 44.8)
     stop_top1: bool = False
+    # ... and that stop's PnP runs on the cells that the first estimate's pose (_retrieve_covisible's)
+    # puts within one of the stop level's cells of their own centre, its inliers then counted over all
+    # the cells; where it keeps fewer than whole_image_check_below of them, the RANSAC over all the
+    # cells runs as without. Why: top-1's stop cells are about 28 % inliers on the kitchen, so RANSAC
+    # over all 1 200 of them needs some 400 hypotheses (34 ms, the largest PnP of a query), and the first
+    # pose already says which cells can be right: about 700 of them, half inliers (14 ms). Tuning sets:
+    # every share the same; ICL revisit p50 159 -> 143 ms (within 10 px instead of a cell: a query lost)
+    stop_from_first: bool = False
     # ... and those keypoints get their own RANSAC first, so that the final pose does not depend on
     # which first estimate found them: refined from the dense pose alone, `dsm` and `top1` ended
     # 1.5 cm apart on the same 670 keypoints (kitchen queries 632-640, 716-728)
@@ -146,9 +154,10 @@ METHODS: dict[str, MethodConfig] = {
     # no query has that many; ICL median 0.33 -> 0.23 cm (docs/benchmarks.md, tuning sets)
     "dsm": MethodConfig(DenseConfig(learned=True), min_confidence=0.3, guided=True, keypoints_alone_from=200,
                         keypoints_ransac=True, keypoints_rounds=2, early_levels=2, whole_image_check_below=150,
-                        stop_top1=True, covisible_keep=2),
+                        stop_top1=True, covisible_keep=2, stop_from_first=True),
     "top1": MethodConfig(DenseConfig(learned=False), guided=True, keypoints_alone_from=200, keypoints_ransac=True,
-                         keypoints_rounds=2, early_levels=2, whole_image_check_below=150, covisible_keep=2),
+                         keypoints_rounds=2, early_levels=2, whole_image_check_below=150, covisible_keep=2,
+                         stop_from_first=True),
     "sparse": MethodConfig(DenseConfig(learned=False), matcher="sparse", pnp_threshold_px=8.0),
 }
 
@@ -228,6 +237,7 @@ class Prepared:
     cpu0: float = 0.0                       # time.process_time() when the query began
     thread_cpu0: float = 0.0                # time.thread_time() then, of the calling thread
     store: SceneStore | None = None         # where more of the scene's frames can be opened
+    first_pose: np.ndarray | None = None    # the co-visible retrieval's first estimate, where it made one
 
     def query_keypoints(self) -> sparse.Keypoints:
         return (self.keypoints.result() if self.keypoints is not None
@@ -275,6 +285,7 @@ def _retrieve_covisible(p: Prepared, store: SceneStore, conf: MethodConfig) -> N
     if not pnp.ok:
         p.extra["retrieval"] = "appearance"
         return
+    p.first_pose = pnp.pose_c2w
     centre, points = pnp.pose_c2w[:3, 3], pts[pnp.inliers]
     ids, poses, ks = store.cameras(p.scene_id)
     hits = retrieval.covisible(ids, poses, ks, points, centre, conf.retrieve, conf.covisible_soft,
@@ -415,8 +426,12 @@ def _cells_pose(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: di
     t3 = time.perf_counter()
     # min_cell_inliers is for the finest level's 4 800 cells; fewer cells, proportionally fewer
     min_cells = conf.min_cell_inliers * n_cells // (INPUT_HW[0] * INPUT_HW[1] // STRIDES[-1] ** 2)
-    pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver,
-                    min_inliers=max(conf.min_inliers, min_cells))
+    pnp = None
+    if not dense.finest and conf.stop_from_first and p.first_pose is not None:
+        pnp = _pnp_from_first(p, conf, pix, pts, max(conf.min_inliers, min_cells))
+    if pnp is None:
+        pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver,
+                        min_inliers=max(conf.min_inliers, min_cells))
     timings["pnp"] = timings.get("pnp", 0.0) + 1e3 * (time.perf_counter() - t3)
     guided = (np.zeros((0, 2)), np.zeros((0, 3)))
     if conf.guided and conf.refine and pnp.ok:
@@ -425,6 +440,22 @@ def _cells_pose(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: di
                                               conf.guided_radius_px)
         timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
     return pix, pts, use, pnp, guided
+
+
+def _pnp_from_first(p: Prepared, conf: MethodConfig, pix: np.ndarray, pts: np.ndarray, min_inliers: int):
+    """The stop's PnP on the cells the first estimate's pose agrees with (``conf.stop_from_first``), its
+    inliers counted over all of ``pix``; None where it keeps fewer than ``conf.whole_image_check_below``
+    of them (or fails), so that a weak stop is the full RANSAC's, as without."""
+    k = p.pyr.intrinsics
+    cell = STRIDES[_early_levels(conf) - 1]                      # px, of the stop's level
+    near = reprojection_errors(p.first_pose, pix, pts, k) < cell
+    pnp = solve_pnp(pix[near], pts[near], k, conf.pnp_threshold_px, conf.pnp_solver, min_inliers=min_inliers)
+    if not pnp.ok:
+        return None
+    inliers = reprojection_errors(pnp.pose_c2w, pix, pts, k) < conf.pnp_threshold_px
+    if inliers.sum() < max(conf.whole_image_check_below, min_inliers):
+        return None
+    return replace(pnp, inliers=inliers)
 
 
 @dataclass

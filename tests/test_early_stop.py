@@ -9,7 +9,9 @@ import pytest
 from pipeline.camera import Intrinsics, pose_errors
 from pipeline.dense import regress
 from pipeline.frames import decode_image
-from pipeline.localize import _early_levels, _keypoints_may_stand_alone, estimate, method_config, prepare
+from pipeline.localize import (_cells_pose, _early_levels, _keypoints_may_stand_alone, _pnp_from_first, estimate,
+                               method_config, prepare)
+from pipeline.pnp import reprojection_errors
 
 
 @pytest.fixture(scope="module")
@@ -100,3 +102,29 @@ def test_no_frame_of_a_sequence_stops(query, api, icl):
                            seqs, "s", float(i), policy="both", coordinate_map=False)
         assert r.localized and r.extra["pose_levels"] == 3, r.extra
         assert r.dense.finest
+
+
+def test_the_stops_ransac_runs_on_the_cells_the_first_pose_agrees_with(query):
+    """``stop_from_first``: RANSAC over the cells the co-visible retrieval's first pose puts within one
+    1/16 cell of their own centre finds the stop's pose from fewer cells; its inliers are counted over
+    all of them, and it lands within a few millimetres of the RANSAC over all cells. A first pose that
+    agrees with too few cells leaves the stop to that full RANSAC, to the bit."""
+    rt, conf, p = query
+    assert conf.stop_from_first and p.first_pose is not None
+    dense = regress(p.pyr, p.views, replace(conf.dense, learned=False), None, levels=2)
+    timings = {}
+    pix, pts, _, prior, _ = _cells_pose(p, conf, dense, timings)
+    pix, pts, _, full, _ = _cells_pose(p, replace(conf, stop_from_first=False), dense, timings)
+    near = reprojection_errors(p.first_pose, pix, pts, p.pyr.intrinsics) < 16
+    assert 0.2 * len(pix) < near.sum() < len(pix)                      # fewer cells, not a handful
+    assert prior.ok and len(prior.inliers) == len(pix)
+    assert abs(int(prior.inliers.sum()) - int(full.inliers.sum())) < 0.1 * full.inliers.sum()
+    t, deg = pose_errors(prior.pose_c2w, full.pose_c2w)
+    assert t < 0.01 and deg < 0.5, (t, deg)
+    shifted = p.first_pose.copy()
+    shifted[:3, 3] += [0.5, 0.0, 0.0]                                  # half a metre aside: agrees with few
+    assert _pnp_from_first(replace(p, first_pose=shifted), conf, pix, pts, conf.min_inliers) is None
+    p_off = replace(p, first_pose=shifted)
+    fallback = _cells_pose(p_off, conf, dense, timings)[3]
+    np.testing.assert_array_equal(fallback.pose_c2w, full.pose_c2w)
+    np.testing.assert_array_equal(fallback.inliers, full.inliers)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.camera import Intrinsics
+from pipeline.features import l2_normalise, vlad
 from pipeline.frames import decode_image
 from pipeline.localize import method_config, prepare
 from pipeline.retrieval import MAX_POINTS, covisible, subsample
@@ -13,6 +14,25 @@ from scene_store.store import SceneStore
 from tests.test_store import record
 
 K = np.array([500.0, 500.0, 319.5, 239.5])
+
+
+def test_vlad_is_the_residual_sum_per_word_normalised():
+    """The run-sum VLAD against its definition: per word, the sum of its descriptors' residuals; then
+    intra-normalised, signed square root, L2. Two words get no descriptor at all (their block stays 0)."""
+    rng = np.random.default_rng(7)
+    codebook = l2_normalise(rng.normal(size=(16, 8)).astype(np.float32))
+    desc = l2_normalise(rng.normal(size=(500, 8)).astype(np.float32))
+    desc = desc[np.argmax(desc @ codebook.T, axis=1) >= 2]          # words 0 and 1 left empty
+    assign = np.argmax(desc @ codebook.T, axis=1)
+    sums = np.zeros_like(codebook)
+    for i, word in enumerate(assign):
+        sums[word] += desc[i] - codebook[word]
+    expected = l2_normalise(sums, axis=1).reshape(-1)
+    expected = l2_normalise(np.sign(expected) * np.sqrt(np.abs(expected)))
+    got = vlad(desc, codebook)
+    assert got.dtype == np.float32 and got.shape == (16 * 8,)
+    np.testing.assert_allclose(got, expected, atol=1e-6)
+    assert not got[:16].any()
 
 
 def look_at(centre, target=(0.0, 0.0, 0.0)):
