@@ -11,10 +11,9 @@ Usage (after a benchmark that kept its store, e.g. ``python -m evaluation.bench 
   is the source scene moved by ``c * 50 m`` along x (poses and 3D points alike), so copies are
   distinct places, and its retrieval descriptors are blended with a fixed random unit vector
   (``0.7 d + 0.3 r``, re-normalised): the copies stay in the index, the camera table and the
-  store as distractors, while the query's own place keeps winning appearance retrieval. The
-  per-frame index rewrite of ``add_frame`` (a copy of the whole FAISS index per frame) is
-  suspended while copying and the index is rebuilt once from the database, as the store does itself
-  when the two disagree; that keeps a 10 000-frame scene a few minutes' work.
+  store as distractors, while the query's own place keeps winning appearance retrieval. Each copy
+  goes through the store's own ``add_frame``, index included (an in-place FAISS append; the
+  persisted index is rewritten a few times in all), so a 10 000-frame scene is a few minutes' work.
 * **Measuring.** Each size is measured alone in a fresh process (``measure`` below), which loads the
   models, opens the store and localizes the same queries (``--queries`` of the split, evenly spaced)
   with each method: p50 / p90 of the query latency and of its stages, the poses' errors against the
@@ -84,18 +83,12 @@ def grow(store: SceneStore, scene_id: str, base: list[FrameRecord], size: int, l
     if n >= size:
         return n
     t0 = time.perf_counter()
-    original = store._append_to_index
-    store._append_to_index = lambda *a, **k: None     # one rebuild at the end instead of one per frame
-    try:
-        while n < size:
-            copy, i = divmod(n, len(base))
-            store.add_frame(scene_id, moved_copy(base[i], copy))
-            n += 1
-            if n % 1000 == 0:
-                log(f"  {n} frames ({time.perf_counter() - t0:.0f} s)")
-    finally:
-        store._append_to_index = original
-        store._refresh_index(scene_id)
+    while n < size:
+        copy, i = divmod(n, len(base))
+        store.add_frame(scene_id, moved_copy(base[i], copy))
+        n += 1
+        if n % 1000 == 0:
+            log(f"  {n} frames ({time.perf_counter() - t0:.0f} s)")
     log(f"scene has {n} frames ({time.perf_counter() - t0:.0f} s to copy)")
     return n
 

@@ -112,6 +112,11 @@ DAMAGE_RECHECK_S = 10.0
 otherwise at most this often per process: damage done behind the store's back shows within this
 long (and at once in the frames a query reads, which :func:`read_view` checks)."""
 
+INDEX_SAVE_MIN = 64
+"""The persisted FAISS index is rewritten after this many added frames at the least, and after an
+eighth of the index otherwise (:meth:`SceneStore._append_to_index`): an import writes it O(log n)
+times, not once per frame."""
+
 _VIEW_FILES = ("feats.npy", "xyz.npy", "kp_xyz.npy", "kp_desc.npy", "kp_uv.npy")
 VIEW_CACHE = 64
 """Opened frames kept per process (:meth:`SceneStore.load_views`): opening one costs five
@@ -194,6 +199,8 @@ class SceneStore:
         self._views: OrderedDict = OrderedDict()     # (scene, uid, keypoints_only) -> (stamp, SceneView)
         self._damage: dict[str, tuple[int, float, str | None]] = {}   # scene -> (version, checked at, problem)
         self._lock = threading.Lock()
+        self._index_lock = threading.Lock()        # an index object's in-place add, against its searches
+        self._index_saved: dict[str, int] = {}     # scene -> frames in its persisted index, as last written
         self.sweep()
 
     def sweep(self) -> None:
@@ -330,21 +337,35 @@ class SceneStore:
                                                  np.concatenate([k, [[i.fx, i.fy, i.cx, i.cy]]])))
 
     def _append_to_index(self, scene_id: str, frame_id: int, descriptor: np.ndarray, version: int) -> None:
-        """Add one frame to the cached index when it is exactly one version behind (the common case
-        of a single writer); otherwise rebuild from the database. Keeps imports O(n), not O(n^2)."""
+        """Add one frame to the cached index, in place, when it is exactly one version behind (the
+        common case of a single writer); otherwise rebuild from the database. The persisted copy is
+        rewritten once the frames added since it was make up an eighth of the index (and at least
+        INDEX_SAVE_MIN): it is derived data, which :meth:`index` checks against the database and
+        rebuilds where it is behind, and a deletion rewrites it at once. Why: copying the whole index
+        and writing it again for every frame cost 0.7 s a frame at 10 000 frames (exact index,
+        160 MiB), more than the frame's own registration; now an import writes it a few times, and
+        every frame's add is a FAISS append."""
         with self._lock:
             cached = self._indexes.get(scene_id)
             if cached is not None and cached[0] == version - 1 and cached[1].is_trained:
-                # add to a copy and swap it in: searches running on the cached object are never
-                # disturbed (FAISS allows concurrent searches, not a search during an add)
-                index = faiss.clone_index(cached[1])
-                index.add_with_ids(np.ascontiguousarray(descriptor[None], np.float32), np.array([frame_id], np.int64))
-                if self.blobs.index_on_append:
-                    self.blobs.save_index(scene_id, version, index)
-                self._indexes[scene_id] = (version, index)
+                index = cached[1]
+                with self._index_lock:      # FAISS allows concurrent searches, not a search during an add
+                    index.add_with_ids(np.ascontiguousarray(descriptor[None], np.float32),
+                                       np.array([frame_id], np.int64))
+                    self._indexes[scene_id] = (version, index)
+                    behind = index.ntotal - self._index_saved.get(scene_id, 0)
+                    if self.blobs.index_on_append and behind >= max(INDEX_SAVE_MIN, index.ntotal // 8):
+                        self._save_index(scene_id, version, index)
                 return
         if self.blobs.index_on_append:
             self._refresh_index(scene_id)
+
+    def _save_index(self, scene_id: str, version: int, index) -> None:
+        try:
+            self.blobs.save_index(scene_id, version, index)
+        except StoreUnavailable:
+            return   # derived data: the next reader of this version builds it again
+        self._index_saved[scene_id] = index.ntotal
 
     def delete_frame(self, scene_id: str, frame_id: int) -> None:
         info = self.get_frame(scene_id, frame_id)
@@ -432,10 +453,7 @@ class SceneStore:
                 self._indexes.pop(scene_id, None)
                 return None
             index = build_index(desc, ids, self.index_spec)
-            try:
-                self.blobs.save_index(scene_id, version, index)
-            except StoreUnavailable:
-                pass   # derived data: the next reader of this version builds it again
+            self._save_index(scene_id, version, index)
             self._indexes[scene_id] = (version, index)
             return index
 
@@ -462,13 +480,15 @@ class SceneStore:
         except Exception:
             return self._refresh_index(scene_id)
         self._indexes[scene_id] = (version, index)
+        self._index_saved[scene_id] = index.ntotal
         return index
 
     def search(self, scene_id: str, descriptor: np.ndarray, n: int) -> list[tuple[int, float]]:
         index = self.index(scene_id)
         if index is None:
             raise ConflictError(f"scene {scene_id!r} has no frames yet: register frames before localizing")
-        hits = search(index, descriptor, n)
+        with self._index_lock:
+            hits = search(index, descriptor, n)
         if not hits:
             raise ConflictError(f"retrieval found no frame of scene {scene_id!r} for this image")
         return hits

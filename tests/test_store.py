@@ -48,6 +48,32 @@ def test_index_rebuilt_when_file_is_corrupt_or_stale(tmp_path):
     assert ids[1] not in [f for f, _ in fresh.search(scene.id, recs[1].descriptor, 3)]
 
 
+def test_an_import_rewrites_the_persisted_index_a_few_times_and_a_stale_one_is_rebuilt(tmp_path, monkeypatch):
+    """Frames are appended to the cached index in place; the file is rewritten only once an eighth of
+    the index (at least INDEX_SAVE_MIN frames) was added since, so it may lag the database, and a
+    fresh process then rebuilds from the database: every frame is found, including the unsaved ones."""
+    import scene_store.store as store_module
+    monkeypatch.setattr(store_module, "INDEX_SAVE_MIN", 4)
+    rng = np.random.default_rng(2)
+    store = SceneStore(tmp_path)
+    saves = []
+    real_save = store.blobs.save_index
+    monkeypatch.setattr(store.blobs, "save_index", lambda sid, v, index: (saves.append(index.ntotal),
+                                                                          real_save(sid, v, index)))
+    scene = store.create_scene("a")
+    recs = [record(rng, None) for _ in range(40)]
+    ids = [store.add_frame(scene.id, r) for r in recs]
+    assert saves == [1, 5, 9, 13, 17, 21, 25, 29, 33, 37], saves    # the first frame builds; then every 4
+    assert store.index(scene.id).ntotal == 40
+    assert store.search(scene.id, recs[39].descriptor, 1)[0][0] == ids[39]
+    fresh = SceneStore(tmp_path)                                    # the file holds 37 of the 40
+    assert sorted(index_ids(fresh.index(scene.id)).tolist()) == ids
+    assert fresh.search(scene.id, recs[38].descriptor, 1)[0][0] == ids[38]
+    store.delete_frame(scene.id, ids[0])                            # a deletion writes it at once
+    assert saves[-1] == 39
+    assert sorted(index_ids(SceneStore(tmp_path).index(scene.id)).tolist()) == ids[1:]
+
+
 def test_sweep_removes_half_written_frames(tmp_path):
     store = SceneStore(tmp_path)
     scene = store.create_scene("a")
