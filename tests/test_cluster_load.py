@@ -19,6 +19,7 @@ from conftest import REPO, Api, free_port
 from test_cluster import MAP, QUERIES, cluster_env, frame_files, k_of, register, room, store_for  # noqa: F401
 
 CLIENTS, PER_CLIENT = 8, 6
+ROUNDS = 2
 
 
 def pinned_replica(cpu: int, data_dir, log):
@@ -67,31 +68,30 @@ def test_two_pinned_replicas_against_one_through_haproxy(cluster_env, server_fac
     with httpx.Client(base_url=writer.url, timeout=120) as c:
         sid = register(Api(c), room, MAP)
     writer.stop()
-    procs = []
+    procs, backends, lbs = [], [], {}
     try:
-        results = {}
+        for cpu in range(2):     # replica 0 serves alone, and beside replica 1
+            p, addr = pinned_replica(cpu, tmp_path / f"r{cpu}", tmp_path / f"r{cpu}.log")
+            procs.append(p)
+            backends.append(addr)
+        for addr in backends:   # warm each replica's cache and index (one request each, direct)
+            with httpx.Client(base_url=f"http://{addr}", timeout=120) as h:
+                assert Api(h).frames(sid) == len(MAP)
+                img = frame_files(room, QUERIES[0])[0]
+                r = h.post(f"/v1/scenes/{sid}/localize", data={"intrinsics": json.dumps(k_of(room))},
+                           files={"image": ("q.png", img, "image/png")})
+                assert r.status_code == 200, r.text
         for n in (1, 2):
-            for p in procs:
-                p.terminate()
-                p.wait(30)
-            procs, backends = [], []
-            for cpu in range(n):
-                p, addr = pinned_replica(cpu, tmp_path / f"r{n}-{cpu}", tmp_path / f"r{n}-{cpu}.log")
-                procs.append(p)
-                backends.append(addr)
-            lb = Haproxy(backends, tmp_path)
-            try:
-                for addr in backends:   # warm each replica's cache and index (one request each, direct)
-                    with httpx.Client(base_url=f"http://{addr}", timeout=120) as h:
-                        assert Api(h).frames(sid) == len(MAP)
-                        img = frame_files(room, QUERIES[0])[0]
-                        r = h.post(f"/v1/scenes/{sid}/localize", data={"intrinsics": json.dumps(k_of(room))},
-                                   files={"image": ("q.png", img, "image/png")})
-                        assert r.status_code == 200, r.text
-                results[n], codes = run_load(lb.url, sid, room)
+            (tmp_path / f"lb{n}").mkdir()
+            lbs[n] = Haproxy(backends[:n], tmp_path / f"lb{n}")
+        # the two set-ups alternate, so that a change in the shared host's load falls on both (one
+        # set-up after the other, a CI run measured the single replica at twice its usual rate)
+        results = {1: [], 2: []}
+        for _ in range(ROUNDS):
+            for n in (1, 2):
+                rate, codes = run_load(lbs[n].url, sid, room)
                 assert set(codes) == {200}, codes
-            finally:
-                lb.close()
+                results[n].append(rate)
         # the cost of a cold frame fetch: object store -> local cache, against a cached read
         store = store_for(tmp_path, cluster_env, "probe")
         ids = [f.id for f in store.list_frames(sid)]
@@ -103,11 +103,14 @@ def test_two_pinned_replicas_against_one_through_haproxy(cluster_env, server_fac
         warm_ms = 1e3 * (time.perf_counter() - t0) / len(ids)
         store.close()
     finally:
+        for lb in lbs.values():
+            lb.close()
         for p in procs:
             p.terminate()
             p.wait(30)
-    speedup = results[2] / results[1]
-    print(f"\ncluster load, {CLIENTS} clients x {PER_CLIENT} localize (top1) through HAProxy: "
-          f"1 replica on 1 core {results[1]:.2f} req/s, 2 replicas on 1 core each {results[2]:.2f} req/s, "
+    one, two = float(np.mean(results[1])), float(np.mean(results[2]))
+    speedup = two / one
+    print(f"\ncluster load, {CLIENTS} clients x {PER_CLIENT} localize (top1) through HAProxy, {ROUNDS} rounds "
+          f"alternating: 1 replica on 1 core {one:.2f} req/s, 2 replicas on 1 core each {two:.2f} req/s, "
           f"speedup {speedup:.2f}x; cold frame fetch {cold_ms:.1f} ms/frame, cached {warm_ms:.2f} ms/frame")
-    assert speedup > 1.3, results       # 1.7x+ on an idle 2-core host; shared CI cores make it noisier
+    assert speedup > 1.3, results       # 1.8x+ on an idle 2-core host; shared CI cores make it noisier
