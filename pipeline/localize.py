@@ -428,7 +428,7 @@ def _cells_pose(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: di
     min_cells = conf.min_cell_inliers * n_cells // (INPUT_HW[0] * INPUT_HW[1] // STRIDES[-1] ** 2)
     pnp = None
     if not dense.finest and conf.stop_from_first and p.first_pose is not None:
-        pnp = _pnp_from_first(p, conf, pix, pts, max(conf.min_inliers, min_cells))
+        pnp = _pnp_from_first(p, conf, pix, pts, INPUT_HW[1] // w, max(conf.min_inliers, min_cells))
     if pnp is None:
         pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver,
                         min_inliers=max(conf.min_inliers, min_cells))
@@ -442,13 +442,14 @@ def _cells_pose(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: di
     return pix, pts, use, pnp, guided
 
 
-def _pnp_from_first(p: Prepared, conf: MethodConfig, pix: np.ndarray, pts: np.ndarray, min_inliers: int):
-    """The stop's PnP on the cells the first estimate's pose agrees with (``conf.stop_from_first``), its
-    inliers counted over all of ``pix``; None where it keeps fewer than ``conf.whole_image_check_below``
-    of them (or fails), so that a weak stop is the full RANSAC's, as without."""
+def _pnp_from_first(p: Prepared, conf: MethodConfig, pix: np.ndarray, pts: np.ndarray, cell_px: int,
+                    min_inliers: int):
+    """The stop's PnP on the cells (``cell_px`` wide) that the first estimate's pose puts within one cell
+    of their centre (``conf.stop_from_first``), its inliers counted over all of ``pix``; None where it
+    keeps fewer than ``conf.whole_image_check_below`` of them (or fails), so that a weak stop is the
+    full RANSAC's, as without."""
     k = p.pyr.intrinsics
-    cell = STRIDES[_early_levels(conf) - 1]                      # px, of the stop's level
-    near = reprojection_errors(p.first_pose, pix, pts, k) < cell
+    near = reprojection_errors(p.first_pose, pix, pts, k) < cell_px
     pnp = solve_pnp(pix[near], pts[near], k, conf.pnp_threshold_px, conf.pnp_solver, min_inliers=min_inliers)
     if not pnp.ok:
         return None

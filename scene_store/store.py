@@ -351,10 +351,12 @@ class SceneStore:
                 with self._index_lock:      # FAISS allows concurrent searches, not a search during an add
                     index.add_with_ids(np.ascontiguousarray(descriptor[None], np.float32),
                                        np.array([frame_id], np.int64))
-                    self._indexes[scene_id] = (version, index)
-                    behind = index.ntotal - self._index_saved.get(scene_id, 0)
-                    if self.blobs.index_on_append and behind >= max(INDEX_SAVE_MIN, index.ntotal // 8):
-                        self._save_index(scene_id, version, index)
+                self._indexes[scene_id] = (version, index)
+                # the write only reads the index, as searches do, so they need not wait for it; the next
+                # add does (self._lock)
+                behind = index.ntotal - self._index_saved.get(scene_id, 0)
+                if self.blobs.index_on_append and behind >= max(INDEX_SAVE_MIN, index.ntotal // 8):
+                    self._save_index(scene_id, version, index)
                 return
         if self.blobs.index_on_append:
             self._refresh_index(scene_id)

@@ -123,7 +123,7 @@ def test_the_stops_ransac_runs_on_the_cells_the_first_pose_agrees_with(query):
     assert t < 0.01 and deg < 0.5, (t, deg)
     shifted = p.first_pose.copy()
     shifted[:3, 3] += [0.5, 0.0, 0.0]                                  # half a metre aside: agrees with few
-    assert _pnp_from_first(replace(p, first_pose=shifted), conf, pix, pts, conf.min_inliers) is None
+    assert _pnp_from_first(replace(p, first_pose=shifted), conf, pix, pts, 16, conf.min_inliers) is None
     p_off = replace(p, first_pose=shifted)
     fallback = _cells_pose(p_off, conf, dense, timings)[3]
     np.testing.assert_array_equal(fallback.pose_c2w, full.pose_c2w)
