@@ -78,3 +78,31 @@ def export_fine(path, opset: int = 17) -> None:
     torch.onnx.export(model, (dummy,), str(path), input_names=["pairs"], output_names=["offset", "confidence"],
                       dynamic_axes={"pairs": {0: "n"}, "offset": {0: "n"}, "confidence": {0: "n"}},
                       opset_version=opset, dynamo=False)
+
+
+# the layers quantize_fine leaves in float32: the 64 bin logits (their errors go through the softmax's
+# temperature into the offset) and the expectation over the bins
+FINE_FLOAT_NODES = ("/mlp/mlp.12/Gemm_MatMul", "/MatMul")
+
+
+def quantize_fine(src, dst) -> None:
+    """``src`` (:func:`export_fine`'s float32 model) with the weights of its four 512-wide layers in int8
+    and their inputs quantized per call (onnxruntime's dynamic quantization; no calibration data).
+
+    Why: on the path where a query has too few keypoints to stand alone (TUM cabinet, compressed
+    images), the fine matcher runs on up to 1 000 cells x 5 frames and was the largest stage, 0.9 M
+    multiply-adds a pair; int8 is 2-3x faster on these cores (VNNI). What it costs is measured, not
+    assumed: on ICL the offsets move a median 0.12 px (``tests/test_model_export.py``), the points'
+    placement error goes 1.27 -> 1.28 cm (``tests/test_refine.py``), and docs/benchmarks.md has the
+    tuning sets' poses both ways."""
+    import tempfile
+    from pathlib import Path
+
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    with tempfile.TemporaryDirectory() as tmp:
+        inferred = Path(tmp) / "fine_shapes.onnx"
+        quant_pre_process(str(src), str(inferred))
+        quantize_dynamic(str(inferred), str(dst), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"],
+                         nodes_to_exclude=list(FINE_FLOAT_NODES))

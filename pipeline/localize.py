@@ -68,6 +68,12 @@ class MethodConfig:
     refine_residual_scale: float = 2.5
     refine_min_px: float = 3.0
     refine_dense: bool = True       # the refinement uses the cells' sub-cell correspondences ...
+    # ... placed inside their cells by the fine matcher in int8 (fine_int8.onnx; false: the float32
+    # fine.onnx it was quantized from). Why: where the keypoints are too few to stand alone (TUM
+    # cabinet, a tuning set) it runs on up to 1 000 cells x 5 frames, the largest part of the
+    # refinement: 147 -> 86 ms, the query 473 -> 405 ms, every share the same or better
+    # (model_export.backbone.quantize_fine; docs/benchmarks.md)
+    refine_int8: bool = True
     guided: bool = False            # ... and/or SIFT keypoints matched near where the map's pose puts
     guided_radius_px: float = 12.0  # the scene's keypoints (sparse.matches_by_projection), in this disc
     # With at least this many keypoints matched near the map's pose, they alone refine it (the cells'
@@ -562,9 +568,9 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
         chosen = np.zeros(use.shape, bool)
         chosen[use] = pnp.inliers
         h, w = use.shape
-        cells = refine.correspondences(dense.coords_world, p.pyr.feats[-1], p.views, models.fine,
-                                       refine.spread(chosen, conf.refine_cells), cell_centres(h, w),
-                                       conf.refine_window)
+        cells = refine.correspondences(dense.coords_world, p.pyr.feats[-1], p.views,
+                                       models.fine_matcher(conf.refine_int8), refine.spread(chosen, conf.refine_cells),
+                                       cell_centres(h, w), conf.refine_window)
         counts["dense"] = len(cells[0])
     scored = guided if alone and conf.keypoints_own_noise else (pix[pnp.inliers], pts[pnp.inliers])
     noise, threshold = _loss_threshold(conf, pnp.pose_c2w, scored, k)

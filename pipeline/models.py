@@ -19,7 +19,13 @@ class Models:
     backbone: Backbone
     heads: Heads | None        # None when no trained heads ship: method=dsm then answers 409
     manifest: dict
-    fine: FineMatcher | None = None   # XFeat's fine matcher (pipeline/refine.py); cell-level without it
+    fine: FineMatcher | None = None   # XFeat's fine matcher (pipeline/refine.py), int8; cell-level without it
+    fine_float: FineMatcher | None = None   # the same in float32, which the int8 one is checked against
+
+    def fine_matcher(self, int8: bool = True) -> FineMatcher | None:
+        """The fine matcher a query runs (``MethodConfig.refine_int8``); the int8 one where only the
+        float32 one ships (an export folder made before it existed), and the other way round."""
+        return (self.fine or self.fine_float) if int8 else (self.fine_float or self.fine)
 
 
 def _session(path: Path, threads: int):
@@ -61,6 +67,6 @@ def load_models(artifacts: Path = ARTIFACTS, threads: int = 2) -> Models:
     heads = None
     if all(p.exists() for p in coord_files) and (artifacts / "conf.onnx").exists():
         heads = Heads([_session(p, threads) for p in coord_files], _session(artifacts / "conf.onnx", threads))
-    fine_path = artifacts / "fine.onnx"
-    fine = FineMatcher(_session(fine_path, threads)) if fine_path.exists() else None
-    return Models(backbone, heads, manifest, fine)
+    fine, fine_float = (FineMatcher(_session(artifacts / name, threads)) if (artifacts / name).exists() else None
+                        for name in ("fine_int8.onnx", "fine.onnx"))
+    return Models(backbone, heads, manifest, fine, fine_float)

@@ -74,14 +74,18 @@ def models():
 
 @pytest.fixture(scope="module")
 def fine(models):
-    assert models.fine is not None, "fine.onnx must ship in model_export/artifacts"
+    assert models.fine is not None, "fine_int8.onnx must ship in model_export/artifacts"
     return models.fine
 
 
-def test_fine_matcher_places_real_points_inside_their_cells(icl_frames, icl_views, fine):
+@pytest.mark.parametrize("int8", [True, False], ids=["int8", "float32"])
+def test_fine_matcher_places_real_points_inside_their_cells(icl_frames, icl_views, models, int8):
     """Given the true coordinate map of ICL frame 30, every retrieved frame's correspondence to a cell
     centre is a third closer to the truth with the fine matcher than the matched cell's own point
-    (measured: median 1.27 vs 1.87 cm; the five frames are 10-30 frames from the query)."""
+    (measured: median 1.27 vs 1.87 cm, 1.28 with the served int8 matcher; the five frames are 10-30
+    frames from the query)."""
+    fine = models.fine_matcher(int8)
+    assert fine is (models.fine if int8 else models.fine_float) and fine is not None
     query, views = icl_views
     truth = _true_centres(icl_frames[30])
     use = np.isfinite(truth[..., 0])
