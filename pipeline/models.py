@@ -23,8 +23,8 @@ class Models:
     fine_float: FineMatcher | None = None   # the same in float32, which the int8 one is checked against
 
     def fine_matcher(self, int8: bool = True) -> FineMatcher | None:
-        """The fine matcher a query runs (``MethodConfig.refine_int8``); the int8 one where only the
-        float32 one ships (an export folder made before it existed), and the other way round."""
+        """The fine matcher a query runs (``MethodConfig.refine_int8``): the one asked for, or the other
+        where only that ships (an export folder made before the int8 one existed)."""
         return (self.fine or self.fine_float) if int8 else (self.fine_float or self.fine)
 
 
