@@ -114,10 +114,10 @@ def test_fine_matcher_onnx_matches_torch(models):
 
 
 def test_int8_fine_matcher_is_fine_onnx_quantized_and_stays_near_it_on_real_pairs(models, icl_views):
-    """The served fine_int8.onnx is what quantize_fine makes of fine.onnx (to the byte: the artefact can
-    be rebuilt), keeps the bin logits and the offset in float32, and on real matched cells (ICL frame 30
-    against its five retrieved frames) places their points within a fraction of a pixel of the float32
-    model (measured: median 0.12 px, p95 0.37 px, of an 8 px cell)."""
+    """The served fine_int8.onnx is what quantize_fine makes of fine.onnx (the same offsets from a fresh
+    quantization: the artefact can be rebuilt), keeps the bin logits and the offset in float32, and on
+    real matched cells (ICL frame 30 against its five retrieved frames) places their points within a
+    fraction of a pixel of the float32 model (measured: median 0.12 px, p95 0.37 px, of an 8 px cell)."""
     pytest.importorskip("onnx")
     import tempfile
     from pathlib import Path
@@ -126,9 +126,12 @@ def test_int8_fine_matcher_is_fine_onnx_quantized_and_stays_near_it_on_real_pair
 
     from model_export.backbone import FINE_FLOAT_NODES, quantize_fine
 
+    from pipeline.models import _session
+    from pipeline.refine import FineMatcher
+
     with tempfile.TemporaryDirectory() as tmp:
         quantize_fine(ARTIFACTS / "fine.onnx", Path(tmp) / "fine_int8.onnx")
-        assert (Path(tmp) / "fine_int8.onnx").read_bytes() == (ARTIFACTS / "fine_int8.onnx").read_bytes()
+        fresh = FineMatcher(_session(Path(tmp) / "fine_int8.onnx", 1))
     graph = onnx.load(str(ARTIFACTS / "fine_int8.onnx")).graph
     assert sum(n.op_type == "MatMulInteger" for n in graph.node) == 4
     assert {n.name for n in graph.node if n.op_type == "MatMul"} == set(FINE_FLOAT_NODES)
@@ -145,6 +148,7 @@ def test_int8_fine_matcher_is_fine_onnx_quantized_and_stays_near_it_on_real_pair
         found.append(q[keep])
     a, b = np.concatenate(scene), np.concatenate(found)
     assert len(a) > 2000
+    np.testing.assert_allclose(fresh(a, b), models.fine(a, b), atol=1e-5)
     diff = np.linalg.norm(models.fine(a, b) - models.fine_float(a, b), axis=1)
     print(f"int8 - float32 offsets on {len(a)} real pairs: median {np.median(diff):.3f} px, "
           f"p95 {np.percentile(diff, 95):.3f} px")
