@@ -91,7 +91,8 @@ def quantize_fine(src, dst) -> None:
 
     Why: on the path where a query has too few keypoints to stand alone (TUM cabinet, compressed
     images), the fine matcher runs on up to 1 000 cells x 5 frames and was the largest stage, 0.9 M
-    multiply-adds a pair; int8 is 2-3x faster on these cores (VNNI). What it costs is measured, not
+    multiply-adds a pair; in int8 (these cores have VNNI) TUM cabinet's refinement took 147 -> 86 ms
+    (docs/results/fine-int8-tum.txt). What it costs is measured, not
     assumed: on ICL the offsets move a median 0.12 px (``tests/test_model_export.py``), the points'
     placement error goes 1.27 -> 1.28 cm (``tests/test_refine.py``), and docs/benchmarks.md has the
     tuning sets' poses both ways."""

@@ -148,8 +148,9 @@ def test_int8_fine_matcher_is_fine_onnx_quantized_and_stays_near_it_on_real_pair
         found.append(q[keep])
     a, b = np.concatenate(scene), np.concatenate(found)
     assert len(a) > 2000
-    np.testing.assert_allclose(fresh(a, b), models.fine(a, b), atol=1e-5)
-    diff = np.linalg.norm(models.fine(a, b) - models.fine_float(a, b), axis=1)
+    served = models.fine(a, b)
+    np.testing.assert_allclose(fresh(a, b), served, atol=1e-5)
+    diff = np.linalg.norm(served - models.fine_float(a, b), axis=1)
     print(f"int8 - float32 offsets on {len(a)} real pairs: median {np.median(diff):.3f} px, "
           f"p95 {np.percentile(diff, 95):.3f} px")
     assert np.median(diff) < 0.25 and np.percentile(diff, 95) < 1.5

@@ -29,22 +29,20 @@ def test_spread_keeps_a_covering_subset_within_budget():
     assert np.array_equal(spread(cells, 10_000), cells)               # under budget: all of them
 
 
-def test_fine_matcher_choice_falls_back_to_the_one_that_ships(tmp_path):
+def test_fine_matcher_choice_falls_back_to_the_one_that_ships(tmp_path, models):
     """An export folder made before fine_int8.onnx existed still refines sub-cell (with its float32
     matcher, whatever the method asks), and one with both serves each as asked."""
     import shutil
 
     from model_export import ARTIFACTS
-    from pipeline.models import load_models
 
     for name in ("xfeat.onnx", "vlad_codebook.npy", "fine.onnx"):
         shutil.copyfile(ARTIFACTS / name, tmp_path / name)
     old = load_models(tmp_path, threads=1)
     assert old.fine is None and old.fine_float is not None
     assert old.fine_matcher(True) is old.fine_float and old.fine_matcher(False) is old.fine_float
-    both = load_models(threads=1)
-    assert both.fine_matcher(True) is both.fine and both.fine_matcher(False) is both.fine_float
-    assert both.fine is not both.fine_float
+    assert models.fine_matcher(True) is models.fine and models.fine_matcher(False) is models.fine_float
+    assert models.fine is not models.fine_float
 
 
 def test_interpolation_is_exact_on_a_plane_and_refuses_an_edge():
