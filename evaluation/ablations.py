@@ -5,7 +5,7 @@ scene frames. Writes a markdown table headed by the command line that reproduces
     python -m evaluation.ablations ../shared/data/7scenes_redkitchen \\
         --rgb-intrinsics 525,525,320,240 --depth-intrinsics 585,585,320,240 --out docs/ablations.md
 
-Variants of ``--base B`` (``dsm`` or ``top1``): ``B``, ``B+sort=false``, ``B+covisible=false``, ``B+refine=false``, ``B+pose_map=false``, ``B+early_levels=0``, ``B+retrieve=1``,
+Variants of ``--base B`` (``dsm`` or ``top1``): ``B``, ``B+sort=false``, ``B+covisible=false``, ``B+refine=false``, ``B+pose_map=false``, ``B+early_levels=0``, ``dsm+heads_from=0`` (``dsm`` only), ``B+retrieve=1``,
 ``B+retrieve=3``, ``B+retrieve=5``, ``B+retrieve=10`` (:func:`pipeline.localize.parse_method`); they are
 scored by :func:`evaluation.bench.run_benchmark` on the same registered scene, query by query, so the rows
 differ only in the method. Every benchmark option applies (``--every``, ``--limit-queries``,
@@ -31,8 +31,10 @@ RETRIEVE = (1, 3, 5, 10)
 
 def variants(base: str) -> list[str]:
     """The method specs of one ablation run, baseline first."""
+    dense = parse_method(base).dense
+    paper_heads = [f"{base}+heads_from=0"] if dense.learned and dense.heads_from else []   # Net_coords on every level
     return [base, f"{base}+sort=false", f"{base}+covisible=false", f"{base}+refine=false",
-            f"{base}+pose_map=false", f"{base}+early_levels=0", *(f"{base}+retrieve={n}" for n in RETRIEVE)]
+            f"{base}+pose_map=false", f"{base}+early_levels=0", *paper_heads, *(f"{base}+retrieve={n}" for n in RETRIEVE)]
 
 
 def describe(spec: str, base: str) -> str:
@@ -58,6 +60,9 @@ def describe(spec: str, base: str) -> str:
     if conf.early_levels != ref.early_levels:
         parts.append("the pose always from the finest level (no first stop for keypoints)" if not conf.early_levels
                      else f"a first stop at {conf.early_levels} levels where keypoints can make the pose")
+    if conf.dense.heads_from != ref.dense.heads_from and conf.dense.learned:
+        parts.append("Net_coords on every level (the paper)" if not conf.dense.heads_from
+                     else f"Net_coords from level {conf.dense.heads_from} on, top-1 above it")
     if conf.retrieve != ref.retrieve:
         parts.append(f"{conf.retrieve} retrieved frame{'s' if conf.retrieve != 1 else ''}")
     if conf == ref:

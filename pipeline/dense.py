@@ -21,9 +21,21 @@ from .heads import Heads
 class DenseConfig:
     learned: bool = True        # Net_coords (True) or top-1 candidate (False)
     head_levels: int = 3        # with learned: Net_coords on the first (coarsest) this many levels, top-1 below
+    heads_from: int = 0         # ... and top-1 above this level (the paper: 0, Net_coords on every level)
     top_k: int = TOP_K
     sort: bool = True           # sorted top-K (the paper) or unsorted first-K (ablation)
     window: int = 7             # d x d window at finer levels
+
+    def uses_heads(self, level: int) -> bool:
+        """Whether Net_coords makes this level's estimate (else its top-1 candidate)."""
+        return self.learned and self.heads_from <= level < self.head_levels
+
+
+def _made_alike(a: DenseConfig | None, b: DenseConfig, levels: int) -> bool:
+    """Whether the first ``levels`` levels come out the same under ``a`` as under ``b``, so that a result
+    made with ``a`` can be gone on from with ``b`` (a top-1 stop, then Net_coords on the finest level)."""
+    return (a is not None and (a.top_k, a.sort, a.window) == (b.top_k, b.sort, b.window)
+            and all(a.uses_heads(lv) == b.uses_heads(lv) for lv in range(levels)))
 
 
 @dataclass
@@ -62,11 +74,12 @@ def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Head
     levels, coarse first: a cheap first estimate, scored by the top-1 margin instead of Net_conf
     (which is trained at the finest level only). ``start``, such an estimate of the same query and
     views, is gone on from rather than computed again (the same result as one call, to the bit);
-    made with another ``conf`` (``dsm``'s stop from the top-1 candidates), only its coarsest volume is
-    taken, which no estimate shapes, and the levels are run again from there."""
+    made with a ``conf`` whose levels so far differ from this one's (``_made_alike``: a top-1 stop
+    before Net_coords' coarse levels), only its coarsest volume is taken, which no estimate shapes,
+    and the levels are run again from there."""
     levels = len(pyr.feats) if levels is None else levels
     coarse = None
-    if start is not None and start.config != conf:
+    if start is not None and not _made_alike(start.config, conf, start.levels):
         same_volume = start.config is not None and (start.config.top_k, start.config.sort) == (conf.top_k, conf.sort)
         coarse, start = (start.volumes[0] if same_volume else None), None
     first = 0 if start is None else start.levels
@@ -93,7 +106,7 @@ def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Head
         t1 = time.perf_counter()
         t_corr += t1 - t0
         n = vol.norm
-        if conf.learned and level < conf.head_levels:
+        if conf.uses_heads(level):
             prev_abs = np.zeros_like(query[..., :3]) if prev_up is None else (prev_up - n.mean) / n.scale
             pred = heads.coords(vol, query, prev_abs.astype(np.float32))
         else:

@@ -22,6 +22,8 @@ def test_ablation_variants_say_what_they_change():
     assert "dsm+early_levels=0" in variants("dsm")
     assert describe("dsm+early_levels=0", "dsm").startswith("the pose always from the finest level")
     assert describe("dsm+retrieve=5", "dsm") == "same configuration as the baseline"
+    assert "dsm+heads_from=0" in variants("dsm") and not any("heads_from" in v for v in variants("top1"))
+    assert describe("dsm+heads_from=0", "dsm") == "Net_coords on every level (the paper)"
 
 
 @pytest.mark.slow

@@ -33,6 +33,28 @@ def test_going_on_from_a_stop_is_the_single_call(query):
     np.testing.assert_array_equal(on.confidence, once.confidence)      # Net_conf, at the finest level only
 
 
+def test_a_top1_stop_is_gone_on_from_where_net_coords_runs_on_the_finest_level_only(query):
+    """``dsm`` (``heads_from=2``) goes on from its top-1 stop (``stop_top1``) without correlating the
+    coarse levels again; with Net_coords on every level (the paper's, ``heads_from=0``) only the stop's
+    coarsest volume is kept and 1/16 is made again from Net_coords' 1/32 estimate."""
+    rt, conf, p = query
+    heads = rt.models.heads
+    assert conf.dense.heads_from == 2 and conf.stop_top1
+    stop = regress(p.pyr, p.views, replace(conf.dense, learned=False), heads, levels=2)
+    on = regress(p.pyr, p.views, conf.dense, heads, start=stop)
+    once = regress(p.pyr, p.views, conf.dense, heads)
+    assert all(a is b for a, b in zip(on.volumes[:2], stop.volumes, strict=True))   # nothing correlated again
+    np.testing.assert_array_equal(on.coords_world, once.coords_world)
+    np.testing.assert_array_equal(on.confidence, once.confidence)
+    paper = replace(conf.dense, heads_from=0)
+    again = regress(p.pyr, p.views, paper, heads, start=stop)
+    assert again.volumes[0] is stop.volumes[0] and again.volumes[1] is not stop.volumes[1]
+    np.testing.assert_array_equal(again.coords_world, regress(p.pyr, p.views, paper, heads).coords_world)
+    # the finest level's estimate is Net_coords' (not its top-1 candidate) in both
+    assert not np.array_equal(on.coords_world, regress(p.pyr, p.views, replace(conf.dense, learned=False),
+                                                       heads).coords_world)
+
+
 def test_keypoints_from_the_coarse_pose_make_the_pose_and_the_map_comes_after_it(query, icl):
     rt, conf, p = query
     pose_only = estimate(p, conf, rt.models, "dsm", coordinate_map=False)
