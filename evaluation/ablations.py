@@ -34,7 +34,8 @@ def variants(base: str) -> list[str]:
     dense = parse_method(base).dense
     paper_heads = [f"{base}+heads_from=0"] if dense.learned and dense.heads_from else []   # Net_coords on every level
     return [base, f"{base}+sort=false", f"{base}+covisible=false", f"{base}+refine=false",
-            f"{base}+pose_map=false", f"{base}+early_levels=0", *paper_heads, *(f"{base}+retrieve={n}" for n in RETRIEVE)]
+            f"{base}+pose_map=false", f"{base}+early_levels=0", *paper_heads,
+            *(f"{base}+retrieve={n}" for n in RETRIEVE)]
 
 
 def describe(spec: str, base: str) -> str:

@@ -110,8 +110,9 @@ class MethodConfig:
     # whole-image check judged after the keypoints")
     whole_image_check_below: int = 0
     # ... and that stop is made from the top-1 candidates; Net_coords runs where the dense stage goes on
-    # (on the stop's coarsest volume, which no estimate shapes) and for the map. Why: where the keypoints stand alone the stop's
-    # pose only places their discs, and on a viewpoint gap of a metre Net_coords' coarse levels
+    # and for the map (on the stop's coarsest volume, which no estimate shapes, where it runs on the
+    # coarse levels; from the stop itself where it runs on the finest only, dsm's heads_from=2). Why:
+    # where the keypoints stand alone the stop's pose only places their discs, and on a viewpoint gap of a metre Net_coords' coarse levels
     # misplaced it where top-1 did not (ICL far split: `dsm` 70.8 % within (5 cm, 5°), `top1` 83.3,
     # `dsm` with this 83.3); the heads still make the map and the pose where the keypoints are too few
     # (TUM cabinet (1 cm, 1°): 51.7 % either way, `top1` 44.8)
@@ -164,9 +165,9 @@ METHODS: dict[str, MethodConfig] = {
     # (2 cm, 2°) 82.8 -> 89.7 %); with the finest path forced on five other tuning sets the poses are
     # the same within noise (paired: 13/11, 8/17, 11/10, 34/27, 27/27 queries better/worse), and a
     # coordinate map after a stop costs the 1/8 level alone (docs/benchmarks.md, "This release")
-    "dsm": MethodConfig(DenseConfig(learned=True, heads_from=2), min_confidence=0.3, guided=True, keypoints_alone_from=200,
-                        keypoints_ransac=True, keypoints_rounds=2, early_levels=2, whole_image_check_below=150,
-                        stop_top1=True, covisible_keep=2, stop_from_first=True),
+    "dsm": MethodConfig(DenseConfig(learned=True, heads_from=2), min_confidence=0.3, guided=True,
+                        keypoints_alone_from=200, keypoints_ransac=True, keypoints_rounds=2, early_levels=2,
+                        whole_image_check_below=150, stop_top1=True, covisible_keep=2, stop_from_first=True),
     "top1": MethodConfig(DenseConfig(learned=False), guided=True, keypoints_alone_from=200, keypoints_ransac=True,
                          keypoints_rounds=2, early_levels=2, whole_image_check_below=150, covisible_keep=2,
                          stop_from_first=True),
