@@ -9,6 +9,7 @@ import json
 import os
 import shutil
 import sqlite3
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -55,20 +56,28 @@ def job_row(r):
 class SqliteMetadata:
     def __init__(self, root: Path):
         self.db_path = Path(root) / "dsmloc.sqlite"
+        self._local = threading.local()
         with self._db() as db:
             db.executescript(_SCHEMA)
 
     @contextmanager
     def _db(self):
-        db = sqlite3.connect(self.db_path, timeout=30, isolation_level=None)
-        try:
+        """This thread's connection, opened on its first use. Why kept: opening one and setting its
+        pragmas cost about as much as the statements a query runs on it (a kitchen query made 8
+        connections, 3.8 ms of its calling thread's time). Every statement runs in autocommit (or in
+        :meth:`_tx`'s transaction), so a kept connection holds no snapshot between two uses and sees
+        every commit; a forked child opens its own."""
+        db = getattr(self._local, "db", None)
+        if db is None or self._local.pid != os.getpid():
+            db = sqlite3.connect(self.db_path, timeout=30, isolation_level=None)
             db.execute("PRAGMA journal_mode=WAL")
             db.execute("PRAGMA foreign_keys=ON")
             db.execute("PRAGMA synchronous=FULL")
             db.row_factory = sqlite3.Row
-            yield db
-        finally:
-            db.close()
+            self._local.db, self._local.pid = db, os.getpid()
+        elif db.in_transaction:          # left open by a failed ROLLBACK: start clean
+            db.rollback()
+        yield db
 
     @contextmanager
     def _tx(self, mode: str = "IMMEDIATE"):

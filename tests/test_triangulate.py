@@ -40,24 +40,33 @@ def test_pairs_within_reads_a_table_or_searches_and_finds_the_same_pairs(monkeyp
     assert all(np.array_equal(x, y) for x, y in zip(sparse.pairs_within(a, far, 8.0), table))
 
 
-def test_disc_matches_agree_with_a_search_over_every_pair():
+@pytest.mark.parametrize("groups", [1, 3])
+def test_disc_matches_agree_with_a_search_over_every_pair(groups):
+    """Per group of scene keypoints (a retrieved frame each), with the twins repeated in every group
+    and distances that tie, the matches of a plain search over every pair."""
     rng = np.random.default_rng(1)
-    q_xy, s_uv = rng.uniform(0, 60, (80, 2)), rng.uniform(0, 60, (90, 2))
+    q_xy, s_uv = rng.uniform(0, 60, (80, 2)), rng.uniform(0, 60, (90 * groups, 2))
     q_desc = rng.integers(0, 40, (80, 128)).astype(np.uint8)
-    s_desc = rng.integers(0, 40, (90, 128)).astype(np.uint8)
-    s_desc[:30] = q_desc[:30]               # some true twins, close in the image
-    s_uv[:30] = q_xy[:30] + rng.normal(0, 2, (30, 2))
-    qi, si = sparse.disc_matches(q_xy, q_desc, s_uv, s_desc, 8.0, 0.9)
+    s_desc = rng.integers(0, 40, (90 * groups, 128)).astype(np.uint8)
+    group = np.repeat(np.arange(groups), 90)
+    for g in range(groups):                 # some true twins, close in the image, in every group
+        s_desc[90 * g:90 * g + 30] = q_desc[:30]
+        s_uv[90 * g:90 * g + 30] = q_xy[:30] + rng.normal(0, 2, (30, 2))
+    s_desc[-5:] = s_desc[-10:-5]            # scene keypoints at equal distances from every query one
+    s_uv[-5:] = s_uv[-10:-5]
+    qi, si = sparse.disc_matches(q_xy, q_desc, s_uv, s_desc, 8.0, 0.9, group if groups > 1 else None)
     near = np.linalg.norm(q_xy[:, None] - s_uv[None], axis=-1) < 8.0
     dist = np.where(near, np.linalg.norm(q_desc[:, None].astype(float) - s_desc[None].astype(float), axis=-1), np.inf)
-    want = set()
-    for q in range(len(q_xy)):
-        order = np.argsort(dist[q])
-        best, second = dist[q, order[0]], dist[q, order[1]]
-        if np.isfinite(best) and best < 0.9 * second and best <= dist[:, order[0]].min():
-            want.add((q, int(order[0])))
-    assert set(zip(qi.tolist(), si.tolist())) == want
-    assert {(i, i) for i in range(30)} & want       # the twins are found
+    want = []
+    for g in range(groups):
+        for q in range(len(q_xy)):
+            row = np.where(group == g, dist[q], np.inf)
+            order = np.argsort(row, kind="stable")         # a tie goes to the first scene keypoint
+            best, second = row[order[0]], row[order[1]]
+            if np.isfinite(best) and best < 0.9 * second and best <= dist[:, order[0]].min():
+                want.append((q, int(order[0])))
+    assert list(zip(qi.tolist(), si.tolist())) == want      # ordered by group, then query keypoint
+    assert {(i, 90 * g + i) for i in range(30) for g in range(groups)} & set(want)   # the twins are found
 
 
 @pytest.fixture(scope="module")
