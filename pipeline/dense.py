@@ -30,6 +30,16 @@ class DenseConfig:
         """Whether Net_coords makes this level's estimate (else its top-1 candidate)."""
         return self.learned and self.heads_from <= level < self.head_levels
 
+    def candidates(self, level: int, last: int) -> int:
+        """How many sorted candidates a cell keeps at ``level`` (of levels 0..``last``): ``top_k`` where
+        a network reads the volume (Net_coords there, Net_conf at the last level), else the two that
+        the top-1 estimate and its margin (:func:`_top1_confidence`) read. Why: at a top-1 level the
+        other 14 were sorted and de-duplicated for nothing (`dsm`'s two coarse levels, every level of
+        `top1`); the top-1 candidate is the same either way, so is every estimate and pose."""
+        if self.uses_heads(level) or (self.learned and level == last):
+            return self.top_k
+        return min(2, self.top_k)
+
 
 def _made_alike(a: DenseConfig | None, b: DenseConfig, levels: int) -> bool:
     """Whether the first ``levels`` levels come out the same under ``a`` as under ``b``, so that a result
@@ -74,13 +84,15 @@ def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Head
     levels, coarse first: a cheap first estimate, scored by the top-1 margin instead of Net_conf
     (which is trained at the finest level only). ``start``, such an estimate of the same query and
     views, is gone on from rather than computed again (the same result as one call, to the bit);
-    made with a ``conf`` whose levels so far differ from this one's (``_made_alike``: a top-1 stop
-    before Net_coords' coarse levels), only its coarsest volume is taken, which no estimate shapes,
-    and the levels are run again from there."""
+    made with a ``conf`` whose levels so far differ from this one's (``_made_alike``), only its
+    coarsest volume is taken, which no estimate shapes, where it holds the candidates this ``conf``
+    reads there (:meth:`DenseConfig.candidates`), and the levels are run again from there."""
     levels = len(pyr.feats) if levels is None else levels
+    last = len(pyr.feats) - 1
     coarse = None
     if start is not None and not _made_alike(start.config, conf, start.levels):
-        same_volume = start.config is not None and (start.config.top_k, start.config.sort) == (conf.top_k, conf.sort)
+        same_volume = (start.config is not None and start.config.sort == conf.sort
+                       and start.volumes[0].corr.shape[-1] == conf.candidates(0, last))
         coarse, start = (start.volumes[0] if same_volume else None), None
     first = 0 if start is None else start.levels
     # the views' features stay float16 (memory-mapped) here: each level's are converted to float32
@@ -97,11 +109,12 @@ def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Head
         if level < first:
             continue
         t0 = time.perf_counter()
+        k = conf.candidates(level, last)
         if level == 0:
-            vol = coarse if coarse is not None else coarse_volume(query, views, world_to_ref, conf.top_k, conf.sort)
+            vol = coarse if coarse is not None else coarse_volume(query, views, world_to_ref, k, conf.sort)
             prev_up = None
         else:
-            vol = fine_volume(query, views, world_to_ref, level, est, conf.window, conf.top_k, conf.sort)
+            vol = fine_volume(query, views, world_to_ref, level, est, conf.window, k, conf.sort)
             prev_up = upsample(est)
         t1 = time.perf_counter()
         t_corr += t1 - t0

@@ -35,8 +35,9 @@ def test_going_on_from_a_stop_is_the_single_call(query):
 
 def test_a_top1_stop_is_gone_on_from_where_net_coords_runs_on_the_finest_level_only(query):
     """``dsm`` (``heads_from=2``) goes on from its top-1 stop (``stop_top1``) without correlating the
-    coarse levels again; with Net_coords on every level (the paper's, ``heads_from=0``) only the stop's
-    coarsest volume is kept and 1/16 is made again from Net_coords' 1/32 estimate."""
+    coarse levels again; with Net_coords on every level (the paper's, ``heads_from=0``) the levels are
+    made again, since the stop's volumes keep the two candidates a top-1 level reads and Net_coords
+    reads sixteen; a top-1 stop's coarsest volume is kept by a top-1 continuation that does not stop."""
     rt, conf, p = query
     heads = rt.models.heads
     assert conf.dense.heads_from == 2 and conf.stop_top1
@@ -48,8 +49,12 @@ def test_a_top1_stop_is_gone_on_from_where_net_coords_runs_on_the_finest_level_o
     np.testing.assert_array_equal(on.confidence, once.confidence)
     paper = replace(conf.dense, heads_from=0)
     again = regress(p.pyr, p.views, paper, heads, start=stop)
-    assert again.volumes[0] is stop.volumes[0] and again.volumes[1] is not stop.volumes[1]
+    assert stop.volumes[0].corr.shape[-1] == 2 and again.volumes[0].corr.shape[-1] == conf.dense.top_k
     np.testing.assert_array_equal(again.coords_world, regress(p.pyr, p.views, paper, heads).coords_world)
+    top1 = replace(conf.dense, learned=False, top_k=8)        # not made alike (K), yet level 0 reads two
+    kept = regress(p.pyr, p.views, top1, heads, start=stop)
+    assert kept.volumes[0] is stop.volumes[0] and kept.volumes[1] is not stop.volumes[1]
+    np.testing.assert_array_equal(kept.coords_world, regress(p.pyr, p.views, top1, heads).coords_world)
     # the finest level's estimate is Net_coords' (not its top-1 candidate) in both
     assert not np.array_equal(on.coords_world, regress(p.pyr, p.views, replace(conf.dense, learned=False),
                                                        heads).coords_world)
