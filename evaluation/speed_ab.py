@@ -12,10 +12,14 @@ gives both the same load, so their ratio means something when their absolute tim
 
 The baseline is ``pipeline/correlation.py`` and ``pipeline/dense.py`` as of ``--baseline`` (read
 with ``git show``, imported under other names, its relative imports pointed at this tree's
-``pipeline``), run with that revision's onnxruntime options (``--baseline-spinning``: worker threads
+packages), run with that revision's onnxruntime options (``--baseline-spinning``: worker threads
 spin between runs, the default before this branch) and its OpenBLAS and FAISS (OpenMP) threads
-(``--baseline-threads``; one each in the working tree's arm).
+(``--baseline-threads``; one each in the working tree's arm). ``--baseline-sparse`` adds that
+revision's disc matching (``pipeline/sparse.py``: ``disc_matches``, ``pairs_within``) and
+``--baseline-store`` its SQLite connections (``scene_store/embedded.py``: ``SqliteMetadata._db``).
 Everything else (backbone, retrieval, PnP, refinement) is this tree's code in both arms.
+``--pose-only`` times what a request without ``return_coordinates`` waits for (the benchmark's p50),
+and the table then says how many queries got the same pose, to the bit, in both arms.
 """
 from __future__ import annotations
 
@@ -34,19 +38,40 @@ REPO = Path(__file__).resolve().parents[1]
 STAGES = ("backbone", "retrieval", "covisible_retrieval", "matching", "correlation", "heads", "pnp", "refine", "query")
 
 
+def baseline_module(rev: str, path: str) -> types.ModuleType:
+    """``path`` (e.g. ``pipeline/dense.py``) as of ``rev``, imported as ``baseline_<name>``; its relative
+    imports point at this tree's package, but at the modules already imported from ``rev`` (dense's
+    correlation)."""
+    package, name = Path(path).parent.name, Path(path).stem
+    src = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=REPO, check=True, capture_output=True, text=True).stdout
+    src = re.sub(r"from \.(\w+) import",
+                 lambda m: f"from baseline_{m[1]} import" if f"baseline_{m[1]}" in sys.modules
+                 else f"from {package}.{m[1]} import", src)
+    mod = types.ModuleType(f"baseline_{name}")
+    sys.modules[mod.__name__] = mod
+    exec(compile(src, f"{rev}:{path}", "exec"), mod.__dict__)
+    return mod
+
+
 def baseline_regress(rev: str):
     """``pipeline.dense.regress`` as of ``rev``, with that revision's correlation module."""
-    mods = {}
-    for name in ("correlation", "dense"):
-        src = subprocess.run(["git", "show", f"{rev}:pipeline/{name}.py"], cwd=REPO, check=True,
-                             capture_output=True, text=True).stdout
-        src = src.replace("from .correlation import", "from baseline_correlation import")
-        src = re.sub(r"from \.(\w+) import", r"from pipeline.\1 import", src)
-        mod = types.ModuleType(f"baseline_{name}")
-        sys.modules[mod.__name__] = mod
-        exec(compile(src, f"{rev}:pipeline/{name}.py", "exec"), mod.__dict__)
-        mods[name] = mod
-    return mods["dense"].regress
+    baseline_module(rev, "pipeline/correlation.py")
+    return baseline_module(rev, "pipeline/dense.py").regress
+
+
+def baseline_swaps(rev: str, sparse: bool, store: bool) -> list[tuple[object, str, object]]:
+    """(owner, attribute, the baseline's value) for everything the baseline arm takes from ``rev``."""
+    from pipeline import localize as pl
+    from pipeline import sparse as ps
+    from scene_store.embedded import SqliteMetadata
+
+    swaps = [(pl, "regress", baseline_regress(rev))]      # the dense stage, first estimate included
+    if sparse:
+        old = baseline_module(rev, "pipeline/sparse.py")
+        swaps += [(ps, "disc_matches", old.disc_matches), (ps, "pairs_within", old.pairs_within)]
+    if store:
+        swaps.append((SqliteMetadata, "_db", baseline_module(rev, "scene_store/embedded.py").SqliteMetadata._db))
+    return swaps
 
 
 def _spinning_session(path, threads):
@@ -60,13 +85,13 @@ def _spinning_session(path, threads):
 
 
 def run(data_dir: Path, store_dir: Path, rgb_k, rev: str, n_queries: int, methods: Sequence[str],
-        spinning: bool, threads: int, rounds: int = 2) -> dict:
+        spinning: bool, threads: int, rounds: int = 2, sparse: bool = False, store_connections: bool = False,
+        pose_only: bool = False, split: Path | None = None) -> dict:
     import faiss
     from threadpoolctl import threadpool_limits
 
     from pipeline import localize as pl
     from pipeline import models as pm
-    from pipeline.dense import regress
     from pipeline.frames import decode_image
     from scene_store.layouts import read_layout
     from scene_store.store import SceneStore
@@ -76,8 +101,8 @@ def run(data_dir: Path, store_dir: Path, rgb_k, rev: str, n_queries: int, method
     store = SceneStore(store_dir)
     scene = next(s.id for s in store.list_scenes() if s.frames)
     layout = read_layout(data_dir)
-    _, queries = load_split(data_dir / "split.json")
-    names = queries[::max(1, len(queries) // n_queries)][:n_queries]
+    _, queries = load_split(split or data_dir / "split.json")
+    names = queries if n_queries <= 0 else queries[::max(1, len(queries) // n_queries)][:n_queries]
     index = {n: i for i, n in enumerate(layout.frames.names)}
     images = [decode_image(layout.frames[index[n]].image) for n in names]
     after = pm.load_models()
@@ -89,27 +114,42 @@ def run(data_dir: Path, store_dir: Path, rgb_k, rev: str, n_queries: int, method
             pm._session = own
     else:
         before = pm.load_models()
-    arms = {"before": (before, threads, baseline_regress(rev)), "after": (after, 1, regress)}
+    swaps = baseline_swaps(rev, sparse, store_connections)
+    own = [(owner, attr, getattr(owner, attr)) for owner, attr, _ in swaps]
+    arms = {"before": (before, threads, swaps), "after": (after, 1, own)}
     rows: dict = {}
+    poses: dict = {}
     try:
         for r in range(rounds):
             for qi, rgb in enumerate(images):
                 for arm in (("before", "after") if (r + qi) % 2 == 0 else ("after", "before")):
-                    models, n_threads, fn = arms[arm]
-                    pl.regress = fn                         # the dense stage of this arm, first estimate included
+                    models, n_threads, values = arms[arm]
+                    for owner, attr, value in values:
+                        setattr(owner, attr, value)
                     faiss.omp_set_num_threads(n_threads)
                     with threadpool_limits(n_threads, user_api="blas"):
                         for m in methods:
                             t = time.perf_counter()
-                            res = pl.localize(rgb, rgb_k or layout.intrinsics, store, scene, models, m)
+                            res = pl.localize(rgb, rgb_k or layout.intrinsics, store, scene, models, m,
+                                              coordinate_map=not pose_only)
                             rec = {k: v for k, v in res.timings_ms.items() if k != "total"}
                             rec["query"] = 1e3 * (time.perf_counter() - t)
                             rows.setdefault((arm, m), []).append(rec)
+                            poses.setdefault((m, r, qi), {})[arm] = res.pose_c2w
     finally:
-        pl.regress = regress
+        for owner, attr, value in own:
+            setattr(owner, attr, value)
         faiss.omp_set_num_threads(1)
-    return {f"{arm}|{m}": {s: float(np.median([x[s] for x in v if s in x])) for s in STAGES if any(s in x for x in v)}
-            for (arm, m), v in rows.items()}
+    out = {f"{arm}|{m}": {s: float(np.median([x[s] for x in v if s in x])) for s in STAGES if any(s in x for x in v)}
+           for (arm, m), v in rows.items()}
+    for m in methods:
+        pairs = [v for (mm, _, _), v in poses.items() if mm == m]
+        out[f"same|{m}"] = sum(_same(v["before"], v["after"]) for v in pairs) / len(pairs)
+    return out
+
+
+def _same(a, b) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
 
 
 def format_ab(medians: dict, methods: Sequence[str]) -> str:
@@ -122,6 +162,8 @@ def format_ab(medians: dict, methods: Sequence[str]) -> str:
             cells += ["-", "-", "-"] if b is None or a is None else [f"{b:.0f}", f"{a:.0f}", f"{b / max(a, 1e-9):.2f}x"]
         if any(c != "-" for c in cells):
             lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    if all(f"same|{m}" in medians for m in methods):
+        lines.append("same pose in both arms: " + ", ".join(f"{m} {100 * medians[f'same|{m}']:.0f} %" for m in methods))
     if "sparse" in methods:
         for arm in ("before", "after"):
             sp = medians[f"{arm}|sparse"]["query"]
@@ -139,13 +181,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--baseline-spinning", action=argparse.BooleanOptionalAction, default=True)
     p.add_argument("--baseline-threads", type=int, default=2, help="OpenBLAS and FAISS threads of the baseline arm")
     p.add_argument("--methods", default="sparse,top1,dsm")
-    p.add_argument("--queries", type=int, default=12)
+    p.add_argument("--queries", type=int, default=12, help="spread over the split's queries; 0: every one")
+    p.add_argument("--rounds", type=int, default=2, help="passes over the queries")
+    p.add_argument("--split", type=Path, help="split file (default: DATA_DIR/split.json)")
+    p.add_argument("--baseline-sparse", action="store_true", help="the baseline's disc matching too (pipeline/sparse.py)")
+    p.add_argument("--baseline-store", action="store_true",
+                   help="the baseline's SQLite connections too (scene_store/embedded.py)")
+    p.add_argument("--pose-only", action="store_true", help="no coordinate map: the pose's latency, as the benchmark's")
     args = p.parse_args(argv)
     from .bench import parse_intrinsics
 
     methods = [m for m in args.methods.split(",") if m]
     medians = run(args.data_dir, args.store, parse_intrinsics(args.rgb_intrinsics, "--rgb-intrinsics"), args.baseline,
-                  args.queries, methods, args.baseline_spinning, args.baseline_threads)
+                  args.queries, methods, args.baseline_spinning, args.baseline_threads, args.rounds,
+                  args.baseline_sparse, args.baseline_store, args.pose_only, args.split)
     print(format_ab(medians, methods))
     return 0
 
