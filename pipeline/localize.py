@@ -164,7 +164,8 @@ METHODS: dict[str, MethodConfig] = {
     # of correlating 1/16 again (TUM cabinet p50 213 -> 202 ms, (1 cm, 1°) 51.7 -> 55.2 %, as a video
     # (2 cm, 2°) 82.8 -> 89.7 %); with the finest path forced on five other tuning sets the poses are
     # the same within noise (paired: 13/11, 8/17, 11/10, 34/27, 27/27 queries better/worse), and a
-    # coordinate map after a stop costs the 1/8 level alone (docs/benchmarks.md, "This release")
+    # coordinate map after a stop costs the 1/8 level alone (docs/benchmarks.md, section "Net_coords on
+    # the finest level only")
     "dsm": MethodConfig(DenseConfig(learned=True, heads_from=2), min_confidence=0.3, guided=True,
                         keypoints_alone_from=200, keypoints_ransac=True, keypoints_rounds=2, early_levels=2,
                         whole_image_check_below=150, stop_top1=True, covisible_keep=2, stop_from_first=True),
