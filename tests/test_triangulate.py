@@ -43,7 +43,8 @@ def test_pairs_within_reads_a_table_or_searches_and_finds_the_same_pairs(monkeyp
 @pytest.mark.parametrize("groups", [1, 3])
 def test_disc_matches_agree_with_a_search_over_every_pair(groups):
     """Per group of scene keypoints (a retrieved frame each), with the twins repeated in every group
-    and distances that tie, the matches of a plain search over every pair."""
+    and scene keypoints that are exact copies of others (their ties fail the ratio test and meet the
+    mutual check with equality), the matches of a plain search over every pair, in their order."""
     rng = np.random.default_rng(1)
     q_xy, s_uv = rng.uniform(0, 60, (80, 2)), rng.uniform(0, 60, (90 * groups, 2))
     q_desc = rng.integers(0, 40, (80, 128)).astype(np.uint8)
@@ -52,7 +53,7 @@ def test_disc_matches_agree_with_a_search_over_every_pair(groups):
     for g in range(groups):                 # some true twins, close in the image, in every group
         s_desc[90 * g:90 * g + 30] = q_desc[:30]
         s_uv[90 * g:90 * g + 30] = q_xy[:30] + rng.normal(0, 2, (30, 2))
-    s_desc[-5:] = s_desc[-10:-5]            # scene keypoints at equal distances from every query one
+    s_desc[-5:] = s_desc[-10:-5]            # copies: at equal distances from every query keypoint
     s_uv[-5:] = s_uv[-10:-5]
     qi, si = sparse.disc_matches(q_xy, q_desc, s_uv, s_desc, 8.0, 0.9, group if groups > 1 else None)
     near = np.linalg.norm(q_xy[:, None] - s_uv[None], axis=-1) < 8.0
@@ -61,7 +62,7 @@ def test_disc_matches_agree_with_a_search_over_every_pair(groups):
     for g in range(groups):
         for q in range(len(q_xy)):
             row = np.where(group == g, dist[q], np.inf)
-            order = np.argsort(row, kind="stable")         # a tie goes to the first scene keypoint
+            order = np.argsort(row, kind="stable")
             best, second = row[order[0]], row[order[1]]
             if np.isfinite(best) and best < 0.9 * second and best <= dist[:, order[0]].min():
                 want.append((q, int(order[0])))
