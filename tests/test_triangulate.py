@@ -43,8 +43,8 @@ def test_pairs_within_reads_a_table_or_searches_and_finds_the_same_pairs(monkeyp
 @pytest.mark.parametrize("groups", [1, 3])
 def test_disc_matches_agree_with_a_search_over_every_pair(groups):
     """Per group of scene keypoints (a retrieved frame each), with the twins repeated in every group
-    and scene keypoints that are exact copies of others (their ties fail the ratio test and meet the
-    mutual check with equality), the matches of a plain search over every pair, in their order."""
+    and scene keypoints that are exact copies of others (a tie, which the ratio test refuses), the
+    matches of a plain search over every pair, in their order."""
     rng = np.random.default_rng(1)
     q_xy, s_uv = rng.uniform(0, 60, (80, 2)), rng.uniform(0, 60, (90 * groups, 2))
     q_desc = rng.integers(0, 40, (80, 128)).astype(np.uint8)
