@@ -15,11 +15,25 @@ cannot be reached, which the HTTP layer answers with 503: a client should retry,
 """
 from __future__ import annotations
 
+import threading
 from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+
+
+_NPY_HEADERS = threading.Lock()
+
+
+def load_npy(path: Path, mmap_mode: str | None = None) -> np.ndarray:
+    """``np.load`` of one ``.npy`` file, one thread at a time. Why: numpy parses the header with
+    ``ast.literal_eval``, and CPython 3.11's parser keeps its recursion depth in state the threads
+    share, so two threads opening frames at once (an import's two-sided triangulation, two requests)
+    can fail with ``SystemError: AST constructor recursion depth mismatch`` (CPython gh-106905; it
+    failed an import in CI). Memory-mapped, the lock covers the header and the mapping, not the reads."""
+    with _NPY_HEADERS:
+        return np.load(path, mmap_mode=mmap_mode)
 
 
 class StoreUnavailable(Exception):

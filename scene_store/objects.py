@@ -35,7 +35,7 @@ from urllib.parse import urlparse
 
 from pipeline.errors import DamagedSceneError
 
-from .backends import StoreUnavailable
+from .backends import StoreUnavailable, load_npy
 
 log = logging.getLogger("dsmloc.store")
 FRAME_FILES = {"feats.npy", "xyz.npy", "kp_xyz.npy", "kp_desc.npy", "kp_uv.npy"}
@@ -247,7 +247,7 @@ class S3Blobs:
         this replica's cached copy dropped; other replicas serve their cached copy until it is
         evicted (a frame's old keypoints are still valid ones, only less precise)."""
         fdir = self.frame_dir(scene_id, uid)
-        arrays = {p.name: np.load(p) for p in fdir.glob("*.npy")}
+        arrays = {p.name: load_npy(p) for p in fdir.glob("*.npy")}
         arrays[name] = array
         self.put_frame(scene_id, uid, arrays)
         self.cache.drop(uid)

@@ -40,7 +40,7 @@ from pipeline.camera import Intrinsics
 from pipeline.correlation import SceneView
 from pipeline.errors import ConflictError, DamagedSceneError, InputError, NotFoundError
 
-from .backends import Blobs, Metadata, StoreUnavailable
+from .backends import Blobs, Metadata, StoreUnavailable, load_npy
 from .index import build_index, index_ids, search
 
 _ID = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
@@ -141,8 +141,8 @@ def _levels(scene_id: str, fdir: Path, row) -> tuple[list, list]:
     """A stored frame's feature and coordinate levels, memory-mapped."""
     f_levels, x_levels, o = [], [], 0
     try:
-        feats = np.load(fdir / "feats.npy", mmap_mode="r")
-        xyz = np.load(fdir / "xyz.npy", mmap_mode="r")
+        feats = load_npy(fdir / "feats.npy", "r")
+        xyz = load_npy(fdir / "xyz.npy", "r")
         for h, w, c in json.loads(row["shapes"]):
             f_levels.append(feats[o:o + h * w].reshape(h, w, c))
             x_levels.append(np.asarray(xyz[o:o + h * w]).reshape(h, w, 3))
@@ -164,12 +164,12 @@ def read_view(scene_id: str, fdir: Path, row, keypoints_only: bool = False) -> S
     kp_xyz = kp_desc = kp_uv = None
     if (fdir / "kp_xyz.npy").exists():
         try:
-            kp_xyz = np.load(fdir / "kp_xyz.npy", mmap_mode="r")
-            kp_desc = np.load(fdir / "kp_desc.npy", mmap_mode="r")
+            kp_xyz = load_npy(fdir / "kp_xyz.npy", "r")
+            kp_desc = load_npy(fdir / "kp_desc.npy", "r")
             if kp_xyz.shape[1:] != (3,) or kp_desc.shape != (len(kp_xyz), 128):
                 raise ValueError("keypoint arrays do not match")
             if (fdir / "kp_uv.npy").exists():      # frames stored before triangulated keypoints have none
-                kp_uv = np.load(fdir / "kp_uv.npy", mmap_mode="r")
+                kp_uv = load_npy(fdir / "kp_uv.npy", "r")
                 if kp_uv.shape != (len(kp_xyz), 2):
                     raise ValueError("keypoint pixels do not match")
         except (OSError, ValueError, EOFError) as e:
