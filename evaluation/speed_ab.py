@@ -16,8 +16,10 @@ packages), run with that revision's onnxruntime options (``--baseline-spinning``
 spin between runs, the default before this branch) and its OpenBLAS and FAISS (OpenMP) threads
 (``--baseline-threads``; one each in the working tree's arm). ``--baseline-sparse`` adds that
 revision's disc matching (``pipeline/sparse.py``: ``disc_matches``, ``pairs_within``) and
-``--baseline-store`` its SQLite connections (``scene_store/embedded.py``: ``SqliteMetadata._db``).
-Everything else (backbone, retrieval, PnP, refinement) is this tree's code in both arms.
+``--baseline-store`` its SQLite connections (``scene_store/embedded.py``: ``SqliteMetadata._db``),
+``--baseline-pose`` its order of the dense pose's steps (``pipeline/localize.py``: ``_dense_pose``, with
+the helpers it calls as of that revision). Everything else (backbone, retrieval, PnP, refinement) is this
+tree's code in both arms.
 ``--pose-only`` times what a request without ``return_coordinates`` waits for (the benchmark's p50),
 and the table then says how many queries got the same pose, to the bit, in both arms.
 """
@@ -47,6 +49,7 @@ def baseline_module(rev: str, path: str) -> types.ModuleType:
     src = re.sub(r"from \.(\w+) import",
                  lambda m: f"from baseline_{m[1]} import" if f"baseline_{m[1]}" in sys.modules
                  else f"from {package}.{m[1]} import", src)
+    src = src.replace("from . import", f"from {package} import")
     mod = types.ModuleType(f"baseline_{name}")
     sys.modules[mod.__name__] = mod
     exec(compile(src, f"{rev}:{path}", "exec"), mod.__dict__)
@@ -59,7 +62,7 @@ def baseline_regress(rev: str):
     return baseline_module(rev, "pipeline/dense.py").regress
 
 
-def baseline_swaps(rev: str, sparse: bool, store: bool) -> list[tuple[object, str, object]]:
+def baseline_swaps(rev: str, sparse: bool, store: bool, pose: bool = False) -> list[tuple[object, str, object]]:
     """(owner, attribute, the baseline's value) for everything the baseline arm takes from ``rev``."""
     from pipeline import localize as pl
     from pipeline import sparse as ps
@@ -71,6 +74,8 @@ def baseline_swaps(rev: str, sparse: bool, store: bool) -> list[tuple[object, st
         swaps += [(ps, "disc_matches", old.disc_matches), (ps, "pairs_within", old.pairs_within)]
     if store:
         swaps.append((SqliteMetadata, "_db", baseline_module(rev, "scene_store/embedded.py").SqliteMetadata._db))
+    if pose:
+        swaps.append((pl, "_dense_pose", baseline_module(rev, "pipeline/localize.py")._dense_pose))
     return swaps
 
 
@@ -86,7 +91,7 @@ def _spinning_session(path, threads):
 
 def run(data_dir: Path, store_dir: Path, rgb_k, rev: str, n_queries: int, methods: Sequence[str],
         spinning: bool, threads: int, rounds: int = 2, sparse: bool = False, store_connections: bool = False,
-        pose_only: bool = False, split: Path | None = None) -> dict:
+        pose_only: bool = False, split: Path | None = None, pose_steps: bool = False) -> dict:
     import faiss
     from threadpoolctl import threadpool_limits
 
@@ -114,7 +119,7 @@ def run(data_dir: Path, store_dir: Path, rgb_k, rev: str, n_queries: int, method
             pm._session = own
     else:
         before = pm.load_models()
-    swaps = baseline_swaps(rev, sparse, store_connections)
+    swaps = baseline_swaps(rev, sparse, store_connections, pose_steps)
     own = [(owner, attr, getattr(owner, attr)) for owner, attr, _ in swaps]
     arms = {"before": (before, threads, swaps), "after": (after, 1, own)}
     rows: dict = {}
@@ -187,6 +192,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--baseline-sparse", action="store_true", help="the baseline's disc matching too (pipeline/sparse.py)")
     p.add_argument("--baseline-store", action="store_true",
                    help="the baseline's SQLite connections too (scene_store/embedded.py)")
+    p.add_argument("--baseline-pose", action="store_true",
+                   help="the baseline's order of the dense pose's steps too (pipeline/localize.py: _dense_pose)")
     p.add_argument("--pose-only", action="store_true", help="no coordinate map: the pose's latency, as the benchmark's")
     args = p.parse_args(argv)
     from .bench import parse_intrinsics
@@ -194,7 +201,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     methods = [m for m in args.methods.split(",") if m]
     medians = run(args.data_dir, args.store, parse_intrinsics(args.rgb_intrinsics, "--rgb-intrinsics"), args.baseline,
                   args.queries, methods, args.baseline_spinning, args.baseline_threads, args.rounds,
-                  args.baseline_sparse, args.baseline_store, args.pose_only, args.split)
+                  args.baseline_sparse, args.baseline_store, args.pose_only, args.split, args.baseline_pose)
     print(format_ab(medians, methods))
     return 0
 

@@ -380,16 +380,19 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
     the finest map's. ``rival``: a second start for the keypoints where the stop is kept and its pose
     was weak (:func:`_whole_image_check`), or None."""
     dense = _regress(p, _stop_config(conf), models, temporal, timings, levels=_early_levels(conf) or None)
-    if not dense.finest and _keypoints_may_stand_alone(p, conf):  # (the SIFT thread's end is waited for
-        stop = _cells_pose(p, conf, dense, timings)                  # here, after the coarse levels)
-        pnp, guided = stop[3], stop[4]
-        if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
-            rival = (_whole_image_check(p, conf, pnp, timings, extra)
-                     if int(pnp.inliers.sum()) < conf.whole_image_check_below else None)
-            return (dense, *stop, rival)
     if not dense.finest:
+        # the stop's PnP needs no keypoints, so it runs before they are waited for: SIFT's thread is often
+        # still at work then, and the PnP overlaps it instead of following it
+        stop = _cells_pnp(p, conf, dense, timings)
+        if _keypoints_may_stand_alone(p, conf):
+            pnp, guided = stop[3], _guided(p, conf, stop[3], timings)
+            if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
+                rival = (_whole_image_check(p, conf, pnp, timings, extra)
+                         if int(pnp.inliers.sum()) < conf.whole_image_check_below else None)
+                return (dense, *stop, guided, rival)
         dense = _regress(p, conf, models, temporal, timings, start=dense)
-    return (dense, *_cells_pose(p, conf, dense, timings), None)
+    cells = _cells_pnp(p, conf, dense, timings)
+    return (dense, *cells, _guided(p, conf, cells[3], timings), None)
 
 
 def _stop_config(conf: MethodConfig) -> MethodConfig:
@@ -423,9 +426,8 @@ def _regress(p: Prepared, conf: MethodConfig, models: Models, temporal: Temporal
     return dense
 
 
-def _cells_pose(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: dict):
-    """PnP + RANSAC on the dense stage's cells, and the keypoints matched near that pose:
-    ``(pix, pts, use, pnp, guided)``."""
+def _cells_pnp(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: dict):
+    """PnP + RANSAC on the dense stage's cells: ``(pix, pts, use, pnp)``."""
     h, w = dense.coords_world.shape[:2]
     use = dense.support & np.isfinite(dense.coords_world[..., 0])
     if dense.finest:     # Net_conf's confidence, which min_confidence and keep_best are thresholds of
@@ -447,13 +449,19 @@ def _cells_pose(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: di
         pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver,
                         min_inliers=max(conf.min_inliers, min_cells))
     timings["pnp"] = timings.get("pnp", 0.0) + 1e3 * (time.perf_counter() - t3)
-    guided = (np.zeros((0, 2)), np.zeros((0, 3)))
-    if conf.guided and conf.refine and pnp.ok:
-        t4 = time.perf_counter()
-        guided = sparse.matches_by_projection(p.query_keypoints(), p.views, pnp.pose_c2w, p.pyr.intrinsics,
-                                              conf.guided_radius_px)
-        timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
-    return pix, pts, use, pnp, guided
+    return pix, pts, use, pnp
+
+
+def _guided(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The query's keypoints matched near where the cells' pose puts the scene's (pixels, world points);
+    none where the method guides no refinement or the PnP failed."""
+    if not (conf.guided and conf.refine and pnp.ok):
+        return np.zeros((0, 2)), np.zeros((0, 3))
+    t4 = time.perf_counter()
+    guided = sparse.matches_by_projection(p.query_keypoints(), p.views, pnp.pose_c2w, p.pyr.intrinsics,
+                                          conf.guided_radius_px)
+    timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
+    return guided
 
 
 def _pnp_from_first(p: Prepared, conf: MethodConfig, pix: np.ndarray, pts: np.ndarray, cell_px: int,

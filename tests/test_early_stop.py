@@ -9,7 +9,7 @@ import pytest
 from pipeline.camera import Intrinsics, pose_errors
 from pipeline.dense import regress
 from pipeline.frames import decode_image
-from pipeline.localize import (_cells_pose, _early_levels, _keypoints_may_stand_alone, _pnp_from_first, estimate,
+from pipeline.localize import (_cells_pnp, _early_levels, _keypoints_may_stand_alone, _pnp_from_first, estimate,
                                method_config, prepare)
 from pipeline.pnp import reprojection_errors
 
@@ -140,8 +140,8 @@ def test_the_stops_ransac_runs_on_the_cells_the_first_pose_agrees_with(query):
     assert conf.stop_from_first and p.first_pose is not None
     dense = regress(p.pyr, p.views, replace(conf.dense, learned=False), None, levels=2)
     timings = {}
-    pix, pts, _, prior, _ = _cells_pose(p, conf, dense, timings)
-    pix, pts, _, full, _ = _cells_pose(p, replace(conf, stop_from_first=False), dense, timings)
+    pix, pts, _, prior = _cells_pnp(p, conf, dense, timings)
+    pix, pts, _, full = _cells_pnp(p, replace(conf, stop_from_first=False), dense, timings)
     near = reprojection_errors(p.first_pose, pix, pts, p.pyr.intrinsics) < 16
     assert 0.2 * len(pix) < near.sum() < len(pix)                      # fewer cells, not a handful
     assert prior.ok and len(prior.inliers) == len(pix)
@@ -152,6 +152,6 @@ def test_the_stops_ransac_runs_on_the_cells_the_first_pose_agrees_with(query):
     shifted[:3, 3] += [0.5, 0.0, 0.0]                                  # half a metre aside: agrees with few
     assert _pnp_from_first(replace(p, first_pose=shifted), conf, pix, pts, 16, conf.min_inliers) is None
     p_off = replace(p, first_pose=shifted)
-    fallback = _cells_pose(p_off, conf, dense, timings)[3]
+    fallback = _cells_pnp(p_off, conf, dense, timings)[3]
     np.testing.assert_array_equal(fallback.pose_c2w, full.pose_c2w)
     np.testing.assert_array_equal(fallback.inliers, full.inliers)

@@ -26,15 +26,17 @@ def test_ab_table_rows_and_ratios():
 
 
 def test_the_baseline_arm_can_take_the_disc_matching_and_the_store_connections_too(tmp_path):
-    """``--baseline-sparse`` / ``--baseline-store``: that revision's functions, working on this tree's
-    objects (HEAD here, so the same matches and the same rows)."""
+    """``--baseline-sparse`` / ``--baseline-store`` / ``--baseline-pose``: that revision's functions, working
+    on this tree's objects (HEAD here, so the same matches and the same rows); the baseline's pose steps
+    reach this tree's modules (``from . import``) and the baseline's dense stage."""
     from evaluation.speed_ab import baseline_swaps
     from pipeline import localize, sparse
     from scene_store.embedded import SqliteMetadata
 
-    swaps = baseline_swaps("HEAD", sparse=True, store=True)
+    swaps = baseline_swaps("HEAD", sparse=True, store=True, pose=True)
     assert [(owner, attr) for owner, attr, _ in swaps] == [
-        (localize, "regress"), (sparse, "disc_matches"), (sparse, "pairs_within"), (SqliteMetadata, "_db")]
+        (localize, "regress"), (sparse, "disc_matches"), (sparse, "pairs_within"), (SqliteMetadata, "_db"),
+        (localize, "_dense_pose")]
     assert all(value is not getattr(owner, attr) and value.__module__.startswith("baseline_")
                for owner, attr, value in swaps)
     rng = np.random.default_rng(3)
@@ -47,3 +49,5 @@ def test_the_baseline_arm_can_take_the_disc_matching_and_the_store_connections_t
     meta.insert_scene("s1", "one", 1.0)
     with swaps[3][2](meta) as db:          # the baseline's connection, on this tree's metadata
         assert db.execute("SELECT name FROM scenes").fetchone()["name"] == "one"
+    steps = swaps[4][2].__globals__
+    assert steps["sparse"] is sparse and steps["regress"] is swaps[0][2]

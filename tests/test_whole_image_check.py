@@ -12,7 +12,7 @@ import pytest
 from pipeline import sparse
 from pipeline.camera import Intrinsics, pose_errors
 from pipeline.frames import decode_image
-from pipeline.localize import (_cells_pose, _early_levels, _refined_pose, _regress, _stop_config, _verified,
+from pipeline.localize import (_cells_pnp, _early_levels, _guided, _refined_pose, _regress, _stop_config, _verified,
                                 _whole_image_check, estimate, method_config, prepare)
 from tests.conftest import metric_sample
 
@@ -38,7 +38,8 @@ def _from_each(rt, conf, p, pose: np.ndarray | None = None) -> tuple[np.ndarray,
     then the check and the keypoints from each start: (the final pose from the dense start, the one
     from the whole-image pose or None, which of the two the check kept)."""
     dense = _regress(p, _stop_config(conf), rt.models, None, {}, levels=_early_levels(conf))
-    pix, pts, use, pnp, guided = _cells_pose(p, conf, dense, {})
+    pix, pts, use, pnp = _cells_pnp(p, conf, dense, {})
+    guided = _guided(p, conf, pnp, {})
     if pose is not None:
         pnp = replace(pnp, pose_c2w=pose)
         guided = sparse.matches_by_projection(p.query_keypoints(), p.views, pose, p.pyr.intrinsics,
@@ -77,7 +78,7 @@ def test_a_right_first_pose_is_kept(query, icl):
     good = estimate(p, conf, rt.models, "dsm", coordinate_map=False)
     assert good.extra.get("whole_image_check") is None     # frame 99 keeps hundreds of cells: no check
     first = _regress(p, _stop_config(conf), rt.models, None, {}, levels=_early_levels(conf))
-    pose, won = _checked(rt, conf, p, _cells_pose(p, conf, first, {})[3].pose_c2w)
+    pose, won = _checked(rt, conf, p, _cells_pnp(p, conf, first, {})[3].pose_c2w)
     assert won == "dense"
     np.testing.assert_array_equal(pose, good.pose_c2w)
     # checked on every query (a threshold above any count), a right pose comes out the same
