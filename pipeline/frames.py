@@ -259,10 +259,25 @@ def reproject_depth(depth_m: np.ndarray, depth_k: Intrinsics, image_k: Intrinsic
         ui, vi = ui[cols[0]:cols[-1] + 1], vi[rows[0]:rows[-1] + 1]
         col_runs = np.flatnonzero(np.r_[True, ui[1:] != ui[:-1]])
         row_runs = np.flatnonzero(np.r_[True, vi[1:] != vi[:-1]])
-        z = np.minimum.reduceat(np.minimum.reduceat(z, col_runs, axis=1), row_runs, axis=0)
+        z = _runs_minimum(_runs_minimum(z, row_runs, axis=0), col_runs, axis=1)
         out[np.ix_(vi[row_runs], ui[col_runs])] = np.where(np.isfinite(z), z, 0)
     if image_k.fx > depth_k.fx or image_k.fy > depth_k.fy:
         _fill_from_nearest_source(out, src, valid, depth_k, image_k)
+    return out
+
+
+def _runs_minimum(x: np.ndarray, starts: np.ndarray, axis: int) -> np.ndarray:
+    """``np.minimum.reduceat(x, starts, axis)`` for runs a few long, as that many strided takes: the same
+    minima, but reduceat along the columns of a 480x640 depth map took 2.8 ms of a kitchen frame's
+    registration, the takes 0.3 (a run is at most ceil(depth fx / image fx) pixels: 2 for 7-Scenes);
+    reduceat itself for longer runs, where the takes would be many."""
+    ends = np.r_[starts[1:], x.shape[axis]]
+    longest = int((ends - starts).max())
+    if longest > 4:
+        return np.minimum.reduceat(x, starts, axis=axis)
+    out = x.take(starts, axis=axis)
+    for j in range(1, longest):
+        np.minimum(out, x.take(np.minimum(starts + j, ends - 1), axis=axis), out=out)
     return out
 
 
