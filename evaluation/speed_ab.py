@@ -117,8 +117,8 @@ def run(data_dir: Path, store_dir: Path, rgb_k, rev: str, n_queries: int, method
             before = pm.load_models()
         finally:
             pm._session = own
-    else:
-        before = pm.load_models()
+    else:       # the same onnxruntime sessions in both arms: two loads of one model read 42 against 45 ms
+        before = after
     swaps = baseline_swaps(rev, sparse, store_connections, pose_steps)
     own = [(owner, attr, getattr(owner, attr)) for owner, attr, _ in swaps]
     arms = {"before": (before, threads, swaps), "after": (after, 1, own)}
