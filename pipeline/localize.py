@@ -381,10 +381,12 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
     was weak (:func:`_whole_image_check`), or None."""
     dense = _regress(p, _stop_config(conf), models, temporal, timings, levels=_early_levels(conf) or None)
     if not dense.finest:
-        # the stop's PnP needs no keypoints, so it runs before they are waited for: SIFT's thread is often
-        # still at work then, and the PnP overlaps it instead of following it
-        stop = _cells_pnp(p, conf, dense, timings)
+        # the stop's PnP needs no keypoints: while SIFT's thread is still at work it runs first, overlapping
+        # it, instead of after the wait (a query whose keypoints turn out too few then made it for nothing)
+        sifting = p.keypoints is not None and not p.keypoints.done()
+        stop = _cells_pnp(p, conf, dense, timings) if sifting else None
         if _keypoints_may_stand_alone(p, conf):
+            stop = stop or _cells_pnp(p, conf, dense, timings)
             pnp, guided = stop[3], _guided(p, conf, stop[3], timings)
             if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
                 rival = (_whole_image_check(p, conf, pnp, timings, extra)
