@@ -362,3 +362,20 @@ def test_nearest_rotation_is_a_rotation_and_fixes_rotations():
     noisy = nearest_rotation(r * 0.99 + 1e-3 * rng.normal(size=(3, 3)))
     assert np.allclose(noisy @ noisy.T, np.eye(3)) and np.linalg.det(noisy) == pytest.approx(1.0)
     assert rotation_angle_deg(noisy @ r.T) < 0.2
+
+
+def test_runs_minimum_is_reduceat_for_short_and_long_runs():
+    """The strided takes that replace ``np.minimum.reduceat`` in ``reproject_depth`` give its minima for
+    runs of 1-4 pixels (7-Scenes has 1-2), and reduceat itself answers for longer ones."""
+    from pipeline.frames import _runs_minimum
+
+    rng = np.random.default_rng(11)
+    x = rng.uniform(0.5, 4.0, (37, 53)).astype(np.float32)
+    x[rng.random(x.shape) < 0.2] = np.inf                    # no depth there, as reproject_depth marks it
+    for longest in (1, 2, 4, 6):
+        for axis in (0, 1):
+            n = x.shape[axis]
+            starts = np.unique(np.r_[0, np.cumsum(rng.integers(1, longest + 1, n))])
+            starts = starts[starts < n]
+            np.testing.assert_array_equal(_runs_minimum(x, starts, axis), np.minimum.reduceat(x, starts, axis=axis))
+
