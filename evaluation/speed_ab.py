@@ -62,7 +62,7 @@ def baseline_regress(rev: str):
     return baseline_module(rev, "pipeline/dense.py").regress
 
 
-def baseline_swaps(rev: str, sparse: bool, store: bool, pose: bool = False) -> list[tuple[object, str, object]]:
+def baseline_swaps(rev: str, sparse: bool, store: bool, pose_steps: bool = False) -> list[tuple[object, str, object]]:
     """(owner, attribute, the baseline's value) for everything the baseline arm takes from ``rev``."""
     from pipeline import localize as pl
     from pipeline import sparse as ps
@@ -74,7 +74,7 @@ def baseline_swaps(rev: str, sparse: bool, store: bool, pose: bool = False) -> l
         swaps += [(ps, "disc_matches", old.disc_matches), (ps, "pairs_within", old.pairs_within)]
     if store:
         swaps.append((SqliteMetadata, "_db", baseline_module(rev, "scene_store/embedded.py").SqliteMetadata._db))
-    if pose:
+    if pose_steps:
         swaps.append((pl, "_dense_pose", baseline_module(rev, "pipeline/localize.py")._dense_pose))
     return swaps
 

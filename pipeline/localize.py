@@ -386,7 +386,8 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
         sifting = p.keypoints is not None and not p.keypoints.done()
         stop = _cells_pnp(p, conf, dense, timings) if sifting else None
         if _keypoints_may_stand_alone(p, conf):
-            stop = stop or _cells_pnp(p, conf, dense, timings)
+            if stop is None:
+                stop = _cells_pnp(p, conf, dense, timings)
             pnp, guided = stop[3], _guided(p, conf, stop[3], timings)
             if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
                 rival = (_whole_image_check(p, conf, pnp, timings, extra)

@@ -33,7 +33,7 @@ def test_the_baseline_arm_can_take_the_disc_matching_and_the_store_connections_t
     from pipeline import localize, sparse
     from scene_store.embedded import SqliteMetadata
 
-    swaps = baseline_swaps("HEAD", sparse=True, store=True, pose=True)
+    swaps = baseline_swaps("HEAD", sparse=True, store=True, pose_steps=True)
     assert [(owner, attr) for owner, attr, _ in swaps] == [
         (localize, "regress"), (sparse, "disc_matches"), (sparse, "pairs_within"), (SqliteMetadata, "_db"),
         (localize, "_dense_pose")]
