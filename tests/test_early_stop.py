@@ -1,6 +1,7 @@
 """The dense stage's first stop (``MethodConfig.early_levels``): where the keypoints matched near a
 coarse pose are enough to make the pose alone, the finer levels run only for a requested coordinate
 map. On the real ICL scene and the real ONNX models."""
+from concurrent.futures import Future
 from dataclasses import replace
 
 import numpy as np
@@ -9,8 +10,8 @@ import pytest
 from pipeline.camera import Intrinsics, pose_errors
 from pipeline.dense import regress
 from pipeline.frames import decode_image
-from pipeline.localize import (_cells_pnp, _early_levels, _keypoints_may_stand_alone, _pnp_from_first, estimate,
-                               method_config, prepare)
+from pipeline.localize import (_cells_pnp, _dense_pose, _early_levels, _keypoints_may_stand_alone, _pnp_from_first,
+                               estimate, method_config, prepare)
 from pipeline.pnp import reprojection_errors
 
 
@@ -95,6 +96,38 @@ def test_a_stop_whose_keypoints_fall_short_goes_on_to_the_full_path(query):
     assert stop.extra["pose_levels"] == 2 and on.extra["pose_levels"] == direct.extra["pose_levels"] == 3
     few = estimate(p, replace(conf, stop_cells=300), rt.models, "dsm", coordinate_map=False)   # the ablation
     assert few.extra["pose_levels"] == 2 and 25 <= few.inliers <= 300 < stop.inliers
+
+
+class _StillRunning(Future):
+    """SIFT's future as the stop finds it while SIFT's thread is still at work: not done, yet its
+    result is there when asked for (so that the test does not depend on the threads' timing)."""
+
+    def __init__(self, done: Future):
+        super().__init__()
+        self._keypoints = done
+
+    def done(self) -> bool:
+        return False
+
+    def result(self, timeout=None):
+        return self._keypoints.result(timeout)
+
+
+def test_the_stops_pnp_made_before_or_after_the_keypoints_gives_the_same_pose(query):
+    """``_dense_pose`` makes the stop's PnP first while SIFT's thread is still at work, after the wait
+    where it has ended: the two orders give the same cells, PnP and keypoint matches, to the bit."""
+    rt, conf, p = query
+    assert p.keypoints is not None and p.keypoints.result() is not None     # SIFT done: the PnP after
+    after = _dense_pose(p, conf, rt.models, None, {}, {})
+    before = _dense_pose(replace(p, keypoints=_StillRunning(p.keypoints)), conf, rt.models, None, {}, {})
+    assert not after[0].finest and after[4].ok and len(after[5][0]) >= conf.keypoints_alone_from   # a stop
+    for a, b in zip(after[1:6], before[1:6], strict=True):
+        if hasattr(a, "pose_c2w"):
+            np.testing.assert_array_equal(a.pose_c2w, b.pose_c2w)
+            np.testing.assert_array_equal(a.inliers, b.inliers)
+        else:
+            for x, y in zip(a if isinstance(a, tuple) else (a,), b if isinstance(b, tuple) else (b,), strict=True):
+                np.testing.assert_array_equal(x, y)
 
 
 def test_a_second_round_of_keypoints_makes_the_pose_independent_of_the_first_pose(api, icl):
