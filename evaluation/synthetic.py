@@ -46,9 +46,26 @@ def displace_depth(scene, baseline_m: float) -> None:
         _, f.depth_m = scene.room_of(i).render(f.pose @ shift, scene.intrinsics, w, h, rng=rng, kinect_noise=True)
 
 
-def main(argv=None):
+def write_room(seed: int, frames: int, out: Path, depth_baseline: float = 0.0, changes: int = 0,
+               map_every: int = 1) -> tuple[dict, list[str]]:
+    """Generate room ``seed`` and write it to ``out`` in 7-Scenes layout with its revisit ``split.json``;
+    returns the split and the names of the objects the queries' half finds changed."""
     from scenegen import generate_scene, write_7scenes_layout
 
+    if seed < 200000:
+        raise ValueError("use seeds >= 200000: lower ones are training or validation rooms")
+    if changes < 0:
+        raise ValueError("--changes must be >= 0")
+    scene = generate_scene(seed, n_frames=frames, kinect_noise=True, changes=changes, changed_from=frames // 2)
+    if depth_baseline:
+        displace_depth(scene, depth_baseline)
+    write_7scenes_layout(scene, out)
+    split = revisit_split([f.pose for f in scene.frames], frames // 2, map_every=map_every)
+    (out / "split.json").write_text(json.dumps(split, indent=1))
+    return split, list(scene.changes)
+
+
+def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seed", type=int, default=200001)
     ap.add_argument("--frames", type=int, default=160)
@@ -59,19 +76,12 @@ def main(argv=None):
     ap.add_argument("--changes", type=int, default=0, metavar="N",
                     help="the queries' half sees N movable objects taken away or turned (default: 0)")
     args = ap.parse_args(argv)
-    if args.seed < 200000:
-        ap.error("use seeds >= 200000: lower ones are training or validation rooms")
-    if args.changes < 0:
-        ap.error("--changes must be >= 0")
-    scene = generate_scene(args.seed, n_frames=args.frames, kinect_noise=True, changes=args.changes,
-                           changed_from=args.frames // 2)
-    if args.depth_baseline:
-        displace_depth(scene, args.depth_baseline)
-    write_7scenes_layout(scene, args.out)
-    split = revisit_split([f.pose for f in scene.frames], args.frames // 2, map_every=args.map_every)
-    (args.out / "split.json").write_text(json.dumps(split, indent=1))
+    try:
+        split, changed = write_room(args.seed, args.frames, args.out, args.depth_baseline, args.changes, args.map_every)
+    except ValueError as e:
+        ap.error(str(e))
     print(f"{args.out}: {len(split['map'])} map frames, {len(split['query'])} queries"
-          + (f"; the queries' half changed: {', '.join(scene.changes) or 'nothing movable in this room'}"
+          + (f"; the queries' half changed: {', '.join(changed) or 'nothing movable in this room'}"
              if args.changes else ""))
 
 
