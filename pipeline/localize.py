@@ -21,7 +21,7 @@ from .dense import DenseConfig, DenseResult, regress
 from .errors import ConflictError
 from .features import INPUT_HW, STRIDES
 from .models import Models
-from .pnp import PnPResult, refine_pose, reprojection_errors, solve_pnp
+from .pnp import PnPResult, no_correspondences, refine_pose, reprojection_errors, solve_pnp
 from .sequences import SequenceState, Sequences
 
 
@@ -51,7 +51,7 @@ class MethodConfig:
     # near-twins of one another, and they all follow the first estimate wherever it went; appearance
     # frames bring other passes over the place and do not depend on that estimate (tuning sets, `dsm`,
     # 0 -> 2: ICL far split (5 cm, 5°) 87.5 -> 91.7 %, ICL revisit (1 cm, 1°) 60 -> 76 %, TUM cabinet
-    # (2 cm, 2°) 82.8 -> 89.7 %; docs/benchmarks.md). The kitchen, run once to accept it, lost 2 queries
+    # (2 cm, 2°) 82.8 -> 89.7 %; docs/history/accuracy.md). The kitchen, run once to accept it, lost 2 queries
     # within (1 cm, 1°) and 3 within (2 cm, 2°), all where objects moved between its passes: a trade
     # made for two-pass scenes, disclosed there. Not for `sparse`, whose whole-image matching has no
     # dense stage to outvote a wrong frame (ICL far split 66.7 -> 45.8 % with 1)
@@ -72,7 +72,7 @@ class MethodConfig:
     # fine.onnx it was quantized from). Why: where the keypoints are too few to stand alone (TUM
     # cabinet, a tuning set) it runs on up to 1 000 cells x 5 frames, the largest part of the
     # refinement: 147 -> 86 ms, the query 473 -> 405 ms, every share the same or better
-    # (model_export.backbone.quantize_fine; docs/benchmarks.md)
+    # (model_export.backbone.quantize_fine; docs/history/speed.md)
     refine_int8: bool = True
     guided: bool = False            # ... and/or SIFT keypoints matched near where the map's pose puts
     guided_radius_px: float = 12.0  # the scene's keypoints (sparse.matches_by_projection), in this disc
@@ -96,7 +96,7 @@ class MethodConfig:
     early_levels: int = 0
     # ... and the PnP at that stop runs on at most this many of its cells, spread over the image
     # (refine.spread; 0 = all): measured, not kept (400: PnP 12.7 -> 4.0 ms, but top1 lost an ICL
-    # revisit query within (1 cm, 1°); docs/benchmarks.md)
+    # revisit query within (1 cm, 1°); docs/history/accuracy.md)
     stop_cells: int = 0
     # ... and where that PnP keeps fewer inliers than this (of the stop's 1 200 cells; 0 = never), its
     # pose is checked against the keypoints matched over the whole image, as `sparse` matches them: the
@@ -106,7 +106,7 @@ class MethodConfig:
     # near it (ICL far split, a tuning set: `dsm` 23-103 cm off on 12 of 24 queries, whose stop kept
     # 35-156 cells; the others kept 74-312). Where the first pose is right the check costs a
     # whole-image matching and a second run of the keypoints' rounds: it ran on 14 kitchen queries, and
-    # one of them took the whole-image start (docs/benchmarks.md, "A first pose far off" and "The
+    # one of them took the whole-image start (docs/history/accuracy.md, "A first pose far off" and "The
     # whole-image check judged after the keypoints")
     whole_image_check_below: int = 0
     # ... and that stop is made from the top-1 candidates; Net_coords runs where the dense stage goes on
@@ -155,16 +155,16 @@ class MethodConfig:
 
 METHODS: dict[str, MethodConfig] = {
     # dense methods refine on their cells' sub-cell matches and on keypoints matched near the map's
-    # pose; chosen on TUM fr3 cabinet (tuning scene): (1 cm, 1°) 51.7 -> 58.6 % (docs/benchmarks.md);
+    # pose; chosen on TUM fr3 cabinet (tuning scene): (1 cm, 1°) 51.7 -> 58.6 % (docs/history/accuracy.md);
     # on the keypoints alone, with their own RANSAC, where 200 or more match: chosen on a generated
     # room with an unregistered depth camera (dsm median 0.16 -> 0.11 cm); unchanged on TUM, where
-    # no query has that many; ICL median 0.33 -> 0.23 cm (docs/benchmarks.md, tuning sets)
+    # no query has that many; ICL median 0.33 -> 0.23 cm (docs/history/accuracy.md, tuning sets)
     # Net_coords on the finest level only, top-1 on the two coarse ones (heads_from=2; the paper: every
     # level): where the keypoints are too few the finest level then goes on from the top-1 stop instead
     # of correlating 1/16 again (TUM cabinet p50 213 -> 202 ms, (1 cm, 1°) 51.7 -> 55.2 %, as a video
     # (2 cm, 2°) 82.8 -> 89.7 %); with the finest path forced on five other tuning sets the poses are
     # the same within noise (paired: 13/11, 8/17, 11/10, 34/27, 27/27 queries better/worse), and a
-    # coordinate map after a stop costs the 1/8 level alone (docs/benchmarks.md, section "Net_coords on
+    # coordinate map after a stop costs the 1/8 level alone (docs/history/accuracy.md, section "Net_coords on
     # the finest level only")
     "dsm": MethodConfig(DenseConfig(learned=True, heads_from=2), min_confidence=0.3, guided=True,
                         keypoints_alone_from=200, keypoints_ransac=True, keypoints_rounds=2, early_levels=2,
@@ -459,7 +459,7 @@ def _guided(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings: dict) -> t
     """The query's keypoints matched near where the cells' pose puts the scene's (pixels, world points);
     none where the method guides no refinement or the PnP failed."""
     if not (conf.guided and conf.refine and pnp.ok):
-        return np.zeros((0, 2)), np.zeros((0, 3))
+        return no_correspondences()
     t4 = time.perf_counter()
     guided = sparse.matches_by_projection(p.query_keypoints(), p.views, pnp.pose_c2w, p.pyr.intrinsics,
                                           conf.guided_radius_px)
@@ -503,7 +503,7 @@ def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings:
     t = time.perf_counter()
     k = p.pyr.intrinsics
     views = [v for v in p.views if v.kp_desc is not None]
-    pix, pts = sparse_correspondences(p.query_keypoints(), views) if views else (np.zeros((0, 2)), np.zeros((0, 3)))
+    pix, pts = sparse_correspondences(p.query_keypoints(), views) if views else no_correspondences()
     other = solve_pnp(pix, pts, k, METHODS["sparse"].pnp_threshold_px, conf.pnp_solver, min_inliers=conf.min_inliers)
     extra["whole_image_check"] = "dense"
     rival = None
@@ -579,10 +579,9 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
     tighter disc. Returns the pose, that median residual (px) and the correspondences' counts, which
     the benchmark records per query."""
     k = p.pyr.intrinsics
-    empty = (np.zeros((0, 2)), np.zeros((0, 3)))
     alone = bool(conf.guided and conf.keypoints_alone_from and len(guided[0]) >= conf.keypoints_alone_from)
     counts = {"guided": len(guided[0]), "keypoints_alone": alone}
-    cells = empty
+    cells = no_correspondences()
     if conf.refine_dense and not alone:
         chosen = np.zeros(use.shape, bool)
         chosen[use] = pnp.inliers
@@ -639,7 +638,7 @@ def localize_video(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, s
     ``policy="both"`` computes the single-frame and the fused estimate and keeps the one with more
     PnP inliers, as the reference test script does; ``"fallback"`` computes the single-frame estimate
     only when the fused one failed or kept a smaller inlier share than the previous frame had, which
-    keeps a video frame's latency close to a single frame's (docs/benchmarks.md measures both).
+    keeps a video frame's latency close to a single frame's (docs/history/accuracy.md measures both).
     """
     conf = conf or method_config(method, models)
     if conf.matcher != "dense":

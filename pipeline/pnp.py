@@ -2,7 +2,7 @@
 
 Two solvers behind one function: OpenCV's USAC (MAGSAC++ scoring, local optimisation) and poselib's
 LO-RANSAC with a final bundle adjustment. ``benchmark`` measures both; the default is whichever was
-more accurate there (see docs/benchmarks.md).
+more accurate there (see docs/history/accuracy.md, the ICL living room).
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from .features import INPUT_HW
 # ran exactly that (a median 1001 iterations each, 67 ms of a 231 ms kitchen dsm query). Above it,
 # RANSAC stops once the inliers found make a better model unlikely (success probability 0.9999):
 # about 20 hypotheses at the dense map's 70 % inliers. With 100: the same accuracy to the query on
-# kitchen-revisit-sfm (docs/benchmarks.md, "Speed"), PnP 46 -> 17 ms, refinement 34 -> 22 ms.
+# kitchen-revisit-sfm (docs/history/speed.md), PnP 46 -> 17 ms, refinement 34 -> 22 ms.
 MIN_ITERATIONS = 100
 
 
@@ -33,6 +33,12 @@ class PnPResult:
 def _camera(k: Intrinsics) -> dict:
     """poselib's camera for the backbone resolution (pixel centres as OpenCV's)."""
     return {"model": "PINHOLE", "width": INPUT_HW[1], "height": INPUT_HW[0], "params": [k.fx, k.fy, k.cx, k.cy]}
+
+
+def no_correspondences() -> tuple[np.ndarray, np.ndarray]:
+    """An empty set of 2D-3D correspondences, (pixels (0, 2), world points (0, 3)): what a matching step
+    that found none returns, so that callers count and concatenate it as any other."""
+    return np.zeros((0, 2)), np.zeros((0, 3))
 
 
 def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px: float = 6.0,

@@ -16,7 +16,7 @@ Why a stage between the map and PnP:
   around it disagree in depth (an edge, where interpolation would invent geometry) the
   correspondence is dropped.
 
-The query keeps its exact cell-centre pixels, so PnP is unchanged; ``docs/benchmarks.md`` measures
+The query keeps its exact cell-centre pixels, so PnP is unchanged; ``docs/history/accuracy.md`` measures
 the stage on the tuning scenes (``refine=false`` is the paper's PnP on the coordinate map).
 """
 from __future__ import annotations
@@ -26,6 +26,7 @@ import numpy as np
 from .camera import invert_pose
 from .correlation import SceneView, window_cells
 from .features import STRIDES
+from .pnp import no_correspondences
 
 CELL = STRIDES[-1]          # pixels per finest cell
 DEPTH_SPREAD = 1.1          # max / min depth of the four cells a point is interpolated from
@@ -115,5 +116,5 @@ def correspondences(coords_world: np.ndarray, query: np.ndarray, views: list[Sce
         out_pix.append(pix[found][ok])
         out_pts.append(pts[ok])
     if not out_pix:
-        return np.zeros((0, 2)), np.zeros((0, 3))
+        return no_correspondences()
     return np.concatenate(out_pix).astype(np.float64), np.concatenate(out_pts)

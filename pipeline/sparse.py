@@ -18,6 +18,7 @@ import numpy as np
 
 from .camera import Intrinsics, invert_pose, project_elementwise, transform
 from .features import INPUT_HW, to_model_resolution
+from .pnp import no_correspondences
 
 MAX_KEYPOINTS = 2000
 
@@ -211,7 +212,7 @@ def matches_by_projection(kp: Keypoints, views, pose_c2w: np.ndarray, k: Intrins
     SIFT's sub-pixel position. Returns (pixels (m, 2), world points (m, 3)) over all views."""
     views = [v for v in views if v.kp_xyz is not None and len(v.kp_xyz)]
     if not views or len(kp.xy) == 0:
-        return np.zeros((0, 2)), np.zeros((0, 3))
+        return no_correspondences()
     xyz = np.concatenate([np.asarray(v.kp_xyz, np.float64) for v in views])
     desc = np.concatenate([np.asarray(v.kp_desc) for v in views])
     group = np.repeat(np.arange(len(views), dtype=np.int64), [len(v.kp_xyz) for v in views])
