@@ -4,7 +4,7 @@ For each query of a ``dsmloc bench --json`` run: the camera-centre distance from
 frame the method retrieved, against the nearest registered frame that looks the same way (rotation
 within the revisit rule's 30 degrees). A query matched to frames much further away than the
 nearest one is a retrieval failure, whatever the matcher does afterwards; this is how the kitchen's
-second pass was found matched to frames a metre behind it (docs/benchmarks.md).
+second pass was found matched to frames a metre behind it (docs/history/accuracy.md).
 
     python -m evaluation.retrieval_gap docs/results/kitchen-revisit-sfm.json dsm \
         --data ../shared/data/7scenes_redkitchen --poses ../shared/data/7scenes_redkitchen/sfm_poses

@@ -94,7 +94,7 @@ def quantize_fine(src, dst) -> None:
     multiply-adds a pair; in int8 (these cores have VNNI) TUM cabinet's refinement took 147 -> 86 ms
     (docs/results/fine-int8-tum.txt). What it costs is measured, not
     assumed: on ICL the offsets move a median 0.12 px (``tests/test_model_export.py``), the points'
-    placement error goes 1.27 -> 1.28 cm (``tests/test_refine.py``), and docs/benchmarks.md has the
+    placement error goes 1.27 -> 1.28 cm (``tests/test_refine.py``), and docs/history/accuracy.md has the
     tuning sets' poses both ways."""
     import tempfile
     from pathlib import Path

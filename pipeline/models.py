@@ -32,7 +32,7 @@ def _session(path: Path, threads: int):
     """An onnxruntime session whose worker threads sleep between runs instead of spinning: a query
     alternates short model runs with numpy and poselib work, and on 2 cores the spinning threads
     took the CPU from that work (a kitchen dsm query 2.0x slower, every stage, in an A/B in one
-    process: docs/benchmarks.md, "Speed")."""
+    process: docs/history/speed.md)."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()

@@ -3,7 +3,7 @@
 Why: a keypoint lifted with its own frame's depth inherits that depth map's error, and a depth camera
 and the poses it is registered with rarely agree to the centimetre: on kitchen-revisit-sfm (Kinect
 depth, SfM poses) the depth-lifted map put `sparse` at 60 % within (1 cm, 1°) and the same keypoints
-triangulated across the map's frames at 81 % (docs/benchmarks.md). The poses are what a user
+triangulated across the map's frames at 81 % (docs/history/accuracy.md). The poses are what a user
 localizes against, so the points should agree with them, as a map triangulated from known poses
 (hloc, COLMAP) does; depth stays as the prior that finds the matches and as the fallback.
 

@@ -12,7 +12,7 @@ A query does not wait for the quiet: it is taken to say that the uploads are don
 it retrieved are refined first (:meth:`MapRefiner.asked`). A client that starts localizing the moment
 its last upload ends (``../shared/tools/api_client.py`` does) would otherwise run its first queries on
 the map as registration left it for the 2 s quiet and the 7-11 s the kitchen's 200 frames take, and
-those queries were the ones that lost precision over HTTP (docs/benchmarks.md). Uploads may go on
+those queries were the ones that lost precision over HTTP (docs/history/accuracy.md). Uploads may go on
 after a query all the same (a robot mapping while others localize): each new frame queues the frames
 it neighbours again, even one being refined at that moment, so every frame is refined against all the
 frames around it in the end, however uploads and queries interleave (a frame re-queued while one

@@ -334,7 +334,7 @@ def _trace_angle_deg(r: np.ndarray) -> float:
 def test_rotation_error_ignores_scale_of_ground_truth_rotations(shared_data):
     """7-Scenes' pose files hold rotations scaled by 0.9998-0.99996: an exact estimate must score 0°,
     where the trace formula on the raw product read 0.97-1.33° (median 1.11°) over the kitchen-revisit
-    queries (the figures pipeline/camera.py and docs/benchmarks.md quote). Rotations of the other
+    queries (the figures pipeline/camera.py and docs/history/accuracy.md quote). Rotations of the other
     scenes are orthonormal to 1e-7, so their scores never moved."""
     kitchen = shared_data / "7scenes_redkitchen"
     queries = json.loads((kitchen / "split.json").read_text())["query"]
