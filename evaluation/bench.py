@@ -116,6 +116,15 @@ def _finite_or_none(x):
     return x
 
 
+def check_methods(methods: Sequence[str]) -> None:
+    """A ``ValueError`` naming every method that is not a name of :data:`pipeline.localize.METHODS`
+    (with optional ``+key=value`` overrides and an ``@video`` / ``@video-both`` suffix)."""
+    unknown = [m for m in methods if m.split("@")[0].split("+")[0] not in METHODS
+               or m.partition("@")[2] not in ("", "video", "video-both")]
+    if unknown:
+        raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
+
+
 def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS, *,
                   rgb_intrinsics: Intrinsics | None = None, depth_intrinsics: Intrinsics | None = None,
                   depth_scale: float | None = None, split: Path | str | None = None,
@@ -146,10 +155,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
     """
     say = log or (lambda _msg: None)
     data_dir = Path(data_dir)
-    unknown = [m for m in methods if m.split("@")[0].split("+")[0] not in METHODS
-               or m.partition("@")[2] not in ("", "video", "video-both")]
-    if unknown:
-        raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
+    check_methods(methods)
     if every < 1:
         raise ValueError("every must be >= 1")
     layout = read_layout(data_dir)

@@ -24,8 +24,9 @@ Usage::
 Each set's full result is ``DIR/<set>.json`` (``dsmloc bench --json``'s format) and the summary
 table ``DIR/summary.md``. The generated rooms are written once into ``--rooms`` (default
 ``DIR/rooms``) and reused; they are deterministic in their seed. ``--compare`` pairs two runs query by
-query: per set and method, the shares of each and how many queries only one of them gets within
-each threshold (``evaluation.paired``'s counts, across runs instead of across methods).
+query: per set and method, the shares of each, how many queries only one of them gets within each
+threshold (``evaluation.paired``'s counts, across runs instead of across methods), and how many came
+closer or went further.
 """
 from __future__ import annotations
 
@@ -38,7 +39,7 @@ from pathlib import Path
 
 from pipeline.errors import DsmlocError
 
-from .bench import json_ready, run_benchmark
+from .bench import check_methods, json_ready, run_benchmark
 from .metrics import POSE_THRESHOLDS, pose_key
 from .paired import sign_test, within
 
@@ -106,17 +107,22 @@ def run(methods: list[str], sets: list[TuningSet], out: Path, rooms: Path | None
     """Benchmark ``methods`` on every set; each result written to ``out/<set>.json`` as it finishes,
     the summary to ``out/summary.md``. Returns ``{set: result}``. ``limit_queries``: the first N of
     each set's queries, a smoke run (a setting is chosen on all of them)."""
+    from pipeline.models import load_models
+
     say = log or (lambda _m: None)
     rooms = rooms or out / "rooms"
+    check_methods(methods)
     out.mkdir(parents=True, exist_ok=True)
     # the shared folders checked first, so that a missing one fails before a room is generated or a set run
     data = {ts.name: prepare(ts, rooms) for ts in sets if ts.scene}
     data.update({ts.name: prepare(ts, rooms) for ts in sets if not ts.scene})
+    models = load_models()
     results = {}
     for ts in sets:
         say(f"{ts.name}: {data[ts.name]}")
         split = SPLITS / ts.split if ts.split else None
-        result = json_ready(run_benchmark(data[ts.name], methods, split=split, limit_queries=limit_queries))
+        result = json_ready(run_benchmark(data[ts.name], methods, split=split, limit_queries=limit_queries,
+                                          models=models))
         (out / f"{ts.name}.json").write_text(json.dumps(result, indent=1, allow_nan=False))
         results[ts.name] = result
     (out / "summary.md").write_text(summary_table(results) + "\n")
@@ -144,18 +150,27 @@ def summary_table(results: dict[str, dict]) -> str:
 
 
 def load_run(folder: Path) -> dict[str, dict]:
-    """A run's results by set name, as :func:`run` wrote them."""
-    found = {p.stem: json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))}
+    """A run's results by set name, as :func:`run` wrote them, in the protocol's order."""
+    order = {s.name: i for i, s in enumerate(SETS)}
+    paths = sorted(folder.glob("*.json"), key=lambda f: (order.get(f.stem, len(SETS)), f.stem))
+    found = {f.stem: json.loads(f.read_text()) for f in paths}
     if not found:
         raise ValueError(f"{folder}: no tuning results (<set>.json) there")
     return found
 
 
+def _t(rec: dict) -> float:
+    """A query's translation error in metres, a query without a pose as infinitely far."""
+    return rec["t_m"] if rec["localized"] and rec["t_m"] is not None else float("inf")
+
+
 def compare(old: dict[str, dict], new: dict[str, dict]) -> str:
-    """Set by set, for every method both runs have: each run's shares, and the queries (matched by
-    name) only one run gets within each threshold, with the sign test's p-value."""
+    """Set by set, for every method both runs have: each run's shares, the queries (matched by name)
+    only one run gets within each threshold, with the sign test's p-value, and how many queries' poses
+    came closer to the truth or went further by more than a micrometre (none either way: the same
+    poses, as an exact change must give)."""
     head = ["set", "method"] + [f"({100 * t:g} cm, {r:g}°) old → new, only old / only new (p)"
-                                for t, r in POSE_THRESHOLDS[:3]]
+                                for t, r in POSE_THRESHOLDS[:3]] + ["closer / further (> 1 µm)"]
     rows = [head, ["---"] * len(head)]
     for name in [n for n in new if n in old]:
         qa = {q["name"]: q for q in old[name]["queries"]}
@@ -172,6 +187,8 @@ def compare(old: dict[str, dict], new: dict[str, dict]) -> str:
                 only_b = sum(b and not a for a, b in zip(ga, gb))
                 cells.append(f"{100 * sum(ga) / len(names):.1f} → {100 * sum(gb) / len(names):.1f}, "
                              f"{only_a} / {only_b} ({sign_test(only_a, only_a + only_b):.2f})")
+            moved = [_t(qb[n]["methods"][m]) - _t(qa[n]["methods"][m]) for n in names]
+            cells.append(f"{sum(d < -1e-6 for d in moved)} / {sum(d > 1e-6 for d in moved)}")
             rows.append([name, m] + cells)
     return "\n".join("| " + " | ".join(r) + " |" for r in rows)
 

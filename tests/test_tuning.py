@@ -31,6 +31,9 @@ def test_a_missing_shared_scene_is_named_before_any_set_runs(tmp_path, monkeypat
     with pytest.raises(ValueError, match=r"tuning set tum needs .*nowhere/tum_fr3_cabinet"):
         tuning.run(["sparse"], [tuning.BY_NAME["room-kinect"], tuning.BY_NAME["tum"]], tmp_path / "out")
     assert not list((tmp_path / "out").glob("*.json")) and not (tmp_path / "out" / "rooms").exists()
+    with pytest.raises(ValueError, match="unknown method.*dms"):        # the methods too, before any work
+        tuning.run(["dms"], [tuning.BY_NAME["room-kinect"]], tmp_path / "out2")
+    assert not (tmp_path / "out2").exists()
 
 
 def test_the_shared_sets_are_where_the_protocol_says():
@@ -55,9 +58,12 @@ def test_a_run_writes_each_set_and_compares_query_by_query(tmp_path):
     same = tuning.compare(results, tuning.load_run(tmp_path / "a"))
     rows = [line.split(" | ")[2:] for line in same.splitlines() if line.startswith("| room-small |")]
     assert len(rows) == 2
-    for cell in (c.strip(" |") for row in rows for c in row):       # each share the same, no query apart
-        old, _, rest = cell.partition(" → ")
-        assert rest.startswith(old + ", 0 / 0 (1.00)"), cell
+    for row in rows:            # each share the same, no query apart, no pose moved
+        *shares, moved = (c.strip(" |") for c in row)
+        assert moved == "0 / 0", row
+        for cell in shares:
+            old, _, rest = cell.partition(" → ")
+            assert rest.startswith(old + ", 0 / 0 (1.00)"), cell
 
     worse = copy.deepcopy(result)
     worse["queries"][0]["methods"]["top1"]["t_m"] = 1.0
@@ -67,7 +73,7 @@ def test_a_run_writes_each_set_and_compares_query_by_query(tmp_path):
                           str(tmp_path / "b")], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert cli.returncode == 0, cli.stderr
     row = next(line for line in cli.stdout.splitlines() if line.startswith("| room-small | top1 |"))
-    assert row.endswith("100.0 → 75.0, 1 / 0 (1.00) |"), row                # (5 cm, 5°): the one query lost
+    assert row.endswith("100.0 → 75.0, 1 / 0 (1.00) | 0 / 1 |"), row      # (5 cm, 5°): the one query lost
     empty = subprocess.run([sys.executable, "-m", "evaluation.tuning", "--compare", str(tmp_path),
                             str(tmp_path / "b")], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert empty.returncode == 2 and "no tuning results" in empty.stderr
