@@ -77,7 +77,8 @@ def main(argv=None):
                     help="the queries' half sees N movable objects taken away or turned (default: 0)")
     args = ap.parse_args(argv)
     try:
-        split, changed = write_room(args.seed, args.frames, args.out, args.depth_baseline, args.changes, args.map_every)
+        split, changed = write_room(args.seed, args.frames, args.out, args.depth_baseline, args.changes,
+                                    args.map_every)
     except ValueError as e:
         ap.error(str(e))
     print(f"{args.out}: {len(split['map'])} map frames, {len(split['query'])} queries"

@@ -135,7 +135,8 @@ def _pct(x) -> str:
 
 def summary_table(results: dict[str, dict]) -> str:
     """One row per set and method: median error, the shares within the first three thresholds, p50."""
-    head = ["set", "method", "queries", "median cm / °"] + [f"({100 * t:g} cm, {r:g}°)" for t, r in POSE_THRESHOLDS[:3]] + ["p50 ms"]
+    head = (["set", "method", "queries", "median cm / °"]
+            + [f"({100 * t:g} cm, {r:g}°)" for t, r in POSE_THRESHOLDS[:3]] + ["p50 ms"])
     rows = [head, ["---"] * len(head)]
     for name, result in results.items():
         for m, s in result["summary"].items():

@@ -268,8 +268,9 @@ def reproject_depth(depth_m: np.ndarray, depth_k: Intrinsics, image_k: Intrinsic
 
 def _runs_minimum(x: np.ndarray, starts: np.ndarray, axis: int) -> np.ndarray:
     """``np.minimum.reduceat(x, starts, axis)`` for runs a few long, as that many strided takes: the same
-    minima, but the two reduceats of a 480x640 depth map took 3.5 ms, the takes 0.6 (docs/history/speed.md; a run is at most ceil(depth fx / image fx) pixels: 2 for 7-Scenes); reduceat itself for
-    longer runs, where the takes would be many."""
+    minima, but the two reduceats of a 480x640 depth map took 3.5 ms, the takes 0.6
+    (docs/history/speed.md; a run is at most ceil(depth fx / image fx) pixels: 2 for 7-Scenes);
+    reduceat itself for longer runs, where the takes would be many."""
     ends = np.r_[starts[1:], x.shape[axis]]
     longest = int((ends - starts).max())
     if longest > 4:
