@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from dataclasses import dataclass
@@ -168,10 +169,11 @@ def _t(rec: dict) -> float:
 def compare(old: dict[str, dict], new: dict[str, dict]) -> str:
     """Set by set, for every method both runs have: each run's shares, the queries (matched by name)
     only one run gets within each threshold, with the sign test's p-value, and how many queries' poses
-    came closer to the truth or went further by more than a micrometre (none either way: the same
-    poses, as an exact change must give)."""
-    head = ["set", "method"] + [f"({100 * t:g} cm, {r:g}°) old → new, only old / only new (p)"
-                                for t, r in POSE_THRESHOLDS[:3]] + ["closer / further (> 1 µm)"]
+    came closer to the truth or went further by more than a micrometre, with the largest change of a
+    translation error (none either way and 0.000 mm: the same poses, as an exact change must give)."""
+    head = (["set", "method"] + [f"({100 * t:g} cm, {r:g}°) old → new, only old / only new (p)"
+                                 for t, r in POSE_THRESHOLDS[:3]]
+            + ["closer / further (> 1 µm), largest change of the error"])
     rows = [head, ["---"] * len(head)]
     for name in [n for n in new if n in old]:
         qa = {q["name"]: q for q in old[name]["queries"]}
@@ -189,7 +191,11 @@ def compare(old: dict[str, dict], new: dict[str, dict]) -> str:
                 cells.append(f"{100 * sum(ga) / len(names):.1f} → {100 * sum(gb) / len(names):.1f}, "
                              f"{only_a} / {only_b} ({sign_test(only_a, only_a + only_b):.2f})")
             moved = [_t(qb[n]["methods"][m]) - _t(qa[n]["methods"][m]) for n in names]
-            cells.append(f"{sum(d < -1e-6 for d in moved)} / {sum(d > 1e-6 for d in moved)}")
+            finite = [abs(d) for d in moved if math.isfinite(d)]
+            largest = f"{1e3 * max(finite):.3f} mm" if finite else "-"
+            if any(math.isinf(d) for d in moved):
+                largest += ", and a pose lost or found"
+            cells.append(f"{sum(d < -1e-6 for d in moved)} / {sum(d > 1e-6 for d in moved)}, {largest}")
             rows.append([name, m] + cells)
     return "\n".join("| " + " | ".join(r) + " |" for r in rows)
 

@@ -60,7 +60,7 @@ def test_a_run_writes_each_set_and_compares_query_by_query(tmp_path):
     assert len(rows) == 2
     for row in rows:            # each share the same, no query apart, no pose moved
         *shares, moved = (c.strip(" |") for c in row)
-        assert moved == "0 / 0", row
+        assert moved == "0 / 0, 0.000 mm", row
         for cell in shares:
             old, _, rest = cell.partition(" → ")
             assert rest.startswith(old + ", 0 / 0 (1.00)"), cell
@@ -73,7 +73,7 @@ def test_a_run_writes_each_set_and_compares_query_by_query(tmp_path):
                           str(tmp_path / "b")], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert cli.returncode == 0, cli.stderr
     row = next(line for line in cli.stdout.splitlines() if line.startswith("| room-small | top1 |"))
-    assert row.endswith("100.0 → 75.0, 1 / 0 (1.00) | 0 / 1 |"), row      # (5 cm, 5°): the one query lost
+    assert "100.0 → 75.0, 1 / 0 (1.00) | 0 / 1, " in row, row              # (5 cm, 5°): the one query lost
     empty = subprocess.run([sys.executable, "-m", "evaluation.tuning", "--compare", str(tmp_path),
                             str(tmp_path / "b")], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert empty.returncode == 2 and "no tuning results" in empty.stderr
