@@ -21,7 +21,7 @@ from .dense import DenseConfig, DenseResult, regress
 from .errors import ConflictError
 from .features import INPUT_HW, STRIDES
 from .models import Models
-from .pnp import PnPResult, no_correspondences, refine_pose, reprojection_errors, solve_pnp
+from .pnp import MIN_ITERATIONS, PnPResult, no_correspondences, refine_pose, reprojection_errors, solve_pnp
 from .sequences import SequenceState, Sequences
 
 
@@ -137,6 +137,13 @@ class MethodConfig:
     # the round before, their threshold scaled to their residuals there, and get a RANSAC again: the
     # keypoints' pose then depends less on which first pose found them
     keypoints_rounds: int = 1
+    # ... each RANSAC stopping after this many hypotheses at the least, where its own rule allows. The
+    # keypoints matched near a pose are mostly inliers (74 % at the kitchen's median, 900 of them), where
+    # that rule asks for about 50; the dense cells' floor (pnp.MIN_ITERATIONS, 100) only repeated the
+    # search there: 6.0 -> 4.7 ms a call, both on the calling thread after SIFT's. Tuning sets: every
+    # share the same, 3 of 227 queries moved (closer, by up to 0.9 mm); the kitchen, run once to accept
+    # it: every share the same (docs/history/speed.md)
+    keypoints_min_iterations: int = 20
     # The coordinate map matched again from the final pose (pipeline/posed_map.py): each cell's point
     # chosen among the retrieved frames' points that the pose puts in the cell, by correlation
     # ("corr") or nearest the camera ("nearest", an ablation)
@@ -592,14 +599,16 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
         counts["dense"] = len(cells[0])
     scored = guided if alone and conf.keypoints_own_noise else (pix[pnp.inliers], pts[pnp.inliers])
     noise, threshold = _loss_threshold(conf, pnp.pose_c2w, scored, k)
-    own = (solve_pnp(guided[0], guided[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers)
+    own = (solve_pnp(guided[0], guided[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers,
+                     min_iterations=conf.keypoints_min_iterations)
            if alone and conf.keypoints_ransac else None)
     for _ in range(conf.keypoints_rounds - 1 if own is not None else 0):   # matched again from their own pose
         if not own.ok:
             break
         again = sparse.matches_by_projection(p.query_keypoints(), p.views, own.pose_c2w, k, conf.guided_radius_px)
         noise, threshold = _loss_threshold(conf, own.pose_c2w, again, k)
-        own = solve_pnp(again[0], again[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers)
+        own = solve_pnp(again[0], again[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers,
+                        min_iterations=conf.keypoints_min_iterations)
     if own is not None and own.ok:
         pose = own.pose_c2w
     else:

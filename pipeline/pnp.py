@@ -43,8 +43,9 @@ def no_correspondences() -> tuple[np.ndarray, np.ndarray]:
 
 def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px: float = 6.0,
               solver: str = "poselib", max_iterations: int = 2000, min_inliers: int = 12,
-              seed: int = 0) -> PnPResult:
-    """Camera-to-world pose from 2D pixels (OpenCV pixel centres) and their world points (metres)."""
+              seed: int = 0, min_iterations: int = MIN_ITERATIONS) -> PnPResult:
+    """Camera-to-world pose from 2D pixels (OpenCV pixel centres) and their world points (metres);
+    ``min_iterations``: poselib's floor of hypotheses (OpenCV's USAC has none)."""
     n = len(pts2d)
     none = np.zeros(n, bool)
     if n < max(min_inliers, 6):
@@ -57,7 +58,7 @@ def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px:
         pose, info = poselib.estimate_absolute_pose(
             pts2d, pts3d, _camera(k),
             {"max_reproj_error": threshold_px, "max_iterations": max_iterations,
-             "min_iterations": MIN_ITERATIONS, "seed": seed}, {})
+             "min_iterations": min_iterations, "seed": seed}, {})
         inliers = np.asarray(info["inliers"], bool)
         w2c = np.eye(4)
         w2c[:3, :4] = pose.Rt

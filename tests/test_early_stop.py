@@ -188,3 +188,27 @@ def test_the_stops_ransac_runs_on_the_cells_the_first_pose_agrees_with(query):
     fallback = _cells_pnp(p_off, conf, dense, timings)[3]
     np.testing.assert_array_equal(fallback.pose_c2w, full.pose_c2w)
     np.testing.assert_array_equal(fallback.inliers, full.inliers)
+
+
+def test_the_keypoints_ransacs_take_their_own_floor_of_hypotheses(query, monkeypatch):
+    """``keypoints_min_iterations`` reaches the keypoints' RANSACs, and only theirs (the cells' keep
+    pnp.MIN_ITERATIONS); on keypoints that are mostly inliers the floor changes the work, not the pose."""
+    import pipeline.localize as localize_module
+
+    rt, conf, p = query
+    floors = []
+    real = localize_module.solve_pnp
+
+    def observed(*args, **kwargs):           # the real solver, its floor noted
+        floors.append(kwargs.get("min_iterations"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(localize_module, "solve_pnp", observed)
+    low = estimate(p, conf, rt.models, "dsm", coordinate_map=False)
+    assert low.extra["refine_matches"]["keypoints_alone"] and conf.keypoints_min_iterations == 20
+    assert floors.count(20) >= conf.keypoints_rounds and set(floors) == {None, 20}, floors
+    floors.clear()
+    high = estimate(p, replace(conf, keypoints_min_iterations=100), rt.models, "dsm", coordinate_map=False)
+    assert floors.count(100) >= conf.keypoints_rounds and set(floors) == {None, 100}, floors
+    t, deg = pose_errors(low.pose_c2w, high.pose_c2w)
+    assert t < 1e-3 and deg < 0.05, (t, deg)
