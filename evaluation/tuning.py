@@ -33,18 +33,17 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from model_export.datasets import SHARED_DATA, TRAINABLE
 from pipeline.errors import DsmlocError
 
 from .bench import check_methods, json_ready, run_benchmark
 from .metrics import POSE_THRESHOLDS, pose_key
 from .paired import sign_test, within
 
-SHARED_DATA = Path(os.environ.get("DSMLOC_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
 SPLITS = Path(__file__).resolve().parent / "splits"
 
 
@@ -71,7 +70,6 @@ SETS = (
     TuningSet("room-kinect", room={"seed": 200008, "frames": 240, "depth_baseline": 0.025}),
 )
 BY_NAME = {s.name: s for s in SETS}
-EVALUATION_ONLY = ("7scenes_redkitchen",)
 
 
 def select(names: str | None) -> list[TuningSet]:
@@ -89,8 +87,8 @@ def prepare(ts: TuningSet, rooms: Path) -> Path:
     """The set's data folder: the shared scene (a ``ValueError`` naming it where the clone has none),
     or the generated room, written on first use."""
     data = ts.data_dir(rooms)
-    if ts.scene in EVALUATION_ONLY:      # a guard for whoever edits SETS: the kitchen is evaluation only
-        raise ValueError(f"{ts.scene} is the evaluation scene: it is never a tuning set")
+    if ts.scene and ts.scene not in TRAINABLE:   # a guard for whoever edits SETS: the kitchen is evaluation only
+        raise ValueError(f"{ts.scene} is not a trainable scene (shared/data/README.md): never a tuning set")
     if ts.scene:
         if not data.is_dir():
             raise ValueError(f"tuning set {ts.name} needs {data} (the shared data; DSMLOC_SHARED_DATA "

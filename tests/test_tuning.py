@@ -21,7 +21,7 @@ def test_the_sets_are_the_trainable_scenes_and_never_the_kitchen():
     for s in tuning.SETS:
         if s.split:
             assert (tuning.SPLITS / s.split).is_file(), s
-    with pytest.raises(ValueError, match="evaluation scene"):
+    with pytest.raises(ValueError, match="7scenes_redkitchen is not a trainable scene"):
         tuning.prepare(tuning.TuningSet("k", "7scenes_redkitchen", "x.json"), REPO)
     assert tuning.SHARED_DATA.resolve() == SHARED_DATA.resolve()
 
