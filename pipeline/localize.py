@@ -21,7 +21,7 @@ from .dense import DenseConfig, DenseResult, regress
 from .errors import ConflictError
 from .features import INPUT_HW, STRIDES
 from .models import Models
-from .pnp import MIN_ITERATIONS, PnPResult, no_correspondences, refine_pose, reprojection_errors, solve_pnp
+from .pnp import PnPResult, no_correspondences, refine_pose, reprojection_errors, solve_pnp
 from .sequences import SequenceState, Sequences
 
 
@@ -142,7 +142,7 @@ class MethodConfig:
     # that rule asks for about 50; the dense cells' floor (pnp.MIN_ITERATIONS, 100) only repeated the
     # search there: 6.0 -> 4.7 ms a call, both on the calling thread after SIFT's. Tuning sets: every
     # share the same, 3 of 227 queries moved (closer, by up to 0.9 mm); the kitchen, run once to accept
-    # it: every share the same (docs/history/speed.md)
+    # it: every share the same (docs/benchmarks.md, "Speed")
     keypoints_min_iterations: int = 20
     # The coordinate map matched again from the final pose (pipeline/posed_map.py): each cell's point
     # chosen among the retrieved frames' points that the pose puts in the cell, by correlation

@@ -378,4 +378,3 @@ def test_runs_minimum_is_reduceat_for_short_and_long_runs():
             starts = np.unique(np.r_[0, np.cumsum(rng.integers(1, longest + 1, n))])
             starts = starts[starts < n]
             np.testing.assert_array_equal(_runs_minimum(x, starts, axis), np.minimum.reduceat(x, starts, axis=axis))
-
