@@ -144,6 +144,16 @@ class MethodConfig:
     # share the same, 3 of 227 queries moved (closer, by up to 0.9 mm); the kitchen, run once to accept
     # it: every share the same (docs/benchmarks.md, "Speed")
     keypoints_min_iterations: int = 20
+    # The cells' RANSACs that follow a pose score it as their first model (pnp.solve_pnp's initial_pose):
+    # the stop's the first estimate's pose, which chose its cells (stop_from_first), and the finest
+    # level's, where the dense stage goes on, the stop's. The hypotheses are the same; poselib's local
+    # optimisation, run on each new best model, mostly no longer runs for samples that only come near
+    # that pose: on 53 recorded kitchen calls the stop's 7.6 -> 4.1 ms; TUM cabinet's PnP stage `dsm`
+    # 29.6 -> 22.1 ms, `top1` 103 -> 80. Tuning sets: every share the same (docs/history/speed.md). The
+    # keypoints' RANSACs seeded likewise with the pose their matches were found near (4.8 -> 2.6 ms a
+    # call) made the keypoints' pose depend on where it started: ICL revisit (1 cm, 1°) 76 -> 68 %, and
+    # with the second round alone seeded an ICL far query's whole-image check chose a start 3.6 m off
+    cells_ransac_seeded: bool = True
     # The coordinate map matched again from the final pose (pipeline/posed_map.py): each cell's point
     # chosen among the retrieved frames' points that the pose puts in the cell, by correlation
     # ("corr") or nearest the camera ("nearest", an ablation)
@@ -387,6 +397,7 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
     the finest map's. ``rival``: a second start for the keypoints where the stop is kept and its pose
     was weak (:func:`_whole_image_check`), or None."""
     dense = _regress(p, _stop_config(conf), models, temporal, timings, levels=_early_levels(conf) or None)
+    stop = None
     if not dense.finest:
         # the stop's PnP needs no keypoints: while SIFT's thread is still at work it runs first, overlapping
         # it, instead of after the wait (a query whose keypoints turn out too few then made it for nothing)
@@ -401,7 +412,8 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
                          if int(pnp.inliers.sum()) < conf.whole_image_check_below else None)
                 return (dense, *stop, guided, rival)
         dense = _regress(p, conf, models, temporal, timings, start=dense)
-    cells = _cells_pnp(p, conf, dense, timings)
+    seed = stop[3].pose_c2w if conf.cells_ransac_seeded and stop is not None and stop[3].ok else None
+    cells = _cells_pnp(p, conf, dense, timings, seed)
     return (dense, *cells, _guided(p, conf, cells[3], timings), None)
 
 
@@ -436,8 +448,10 @@ def _regress(p: Prepared, conf: MethodConfig, models: Models, temporal: Temporal
     return dense
 
 
-def _cells_pnp(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: dict):
-    """PnP + RANSAC on the dense stage's cells: ``(pix, pts, use, pnp)``."""
+def _cells_pnp(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: dict,
+               initial_pose: np.ndarray | None = None):
+    """PnP + RANSAC on the dense stage's cells: ``(pix, pts, use, pnp)``; ``initial_pose``: a pose the
+    RANSAC over all of them scores first (the stop's, for the finest level's)."""
     h, w = dense.coords_world.shape[:2]
     use = dense.support & np.isfinite(dense.coords_world[..., 0])
     if dense.finest:     # Net_conf's confidence, which min_confidence and keep_best are thresholds of
@@ -457,7 +471,7 @@ def _cells_pnp(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: dic
         pnp = _pnp_from_first(p, conf, pix, pts, INPUT_HW[1] // w, max(conf.min_inliers, min_cells))
     if pnp is None:
         pnp = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver,
-                        min_inliers=max(conf.min_inliers, min_cells))
+                        min_inliers=max(conf.min_inliers, min_cells), initial_pose=initial_pose)
     timings["pnp"] = timings.get("pnp", 0.0) + 1e3 * (time.perf_counter() - t3)
     return pix, pts, use, pnp
 
@@ -482,7 +496,8 @@ def _pnp_from_first(p: Prepared, conf: MethodConfig, pix: np.ndarray, pts: np.nd
     full RANSAC's, as without."""
     k = p.pyr.intrinsics
     near = reprojection_errors(p.first_pose, pix, pts, k) < cell_px
-    pnp = solve_pnp(pix[near], pts[near], k, conf.pnp_threshold_px, conf.pnp_solver, min_inliers=min_inliers)
+    pnp = solve_pnp(pix[near], pts[near], k, conf.pnp_threshold_px, conf.pnp_solver, min_inliers=min_inliers,
+                    initial_pose=p.first_pose if conf.cells_ransac_seeded else None)
     if not pnp.ok:
         return None
     inliers = reprojection_errors(pnp.pose_c2w, pix, pts, k) < conf.pnp_threshold_px

@@ -35,6 +35,16 @@ def _camera(k: Intrinsics) -> dict:
     return {"model": "PINHOLE", "width": INPUT_HW[1], "height": INPUT_HW[0], "params": [k.fx, k.fy, k.cx, k.cy]}
 
 
+def _poselib_pose(pose_c2w: np.ndarray):
+    """poselib's CameraPose (world-to-camera) of a camera-to-world pose."""
+    import poselib
+
+    w2c = invert_pose(pose_c2w)
+    pose = poselib.CameraPose()
+    pose.R, pose.t = w2c[:3, :3], w2c[:3, 3]
+    return pose
+
+
 def no_correspondences() -> tuple[np.ndarray, np.ndarray]:
     """An empty set of 2D-3D correspondences, (pixels (0, 2), world points (0, 3)): what a matching step
     that found none returns, so that callers count and concatenate it as any other."""
@@ -43,9 +53,15 @@ def no_correspondences() -> tuple[np.ndarray, np.ndarray]:
 
 def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px: float = 6.0,
               solver: str = "poselib", max_iterations: int = 2000, min_inliers: int = 12,
-              seed: int = 0, min_iterations: int = MIN_ITERATIONS) -> PnPResult:
+              seed: int = 0, min_iterations: int = MIN_ITERATIONS, initial_pose: np.ndarray | None = None) -> PnPResult:
     """Camera-to-world pose from 2D pixels (OpenCV pixel centres) and their world points (metres);
-    ``min_iterations``: poselib's floor of hypotheses (OpenCV's USAC has none)."""
+    ``min_iterations``: poselib's floor of hypotheses (OpenCV's USAC has none).
+
+    ``initial_pose`` (camera-to-world; poselib only; OpenCV's USAC ignores it): a pose near the
+    answer, scored as RANSAC's first model, which any better hypothesis replaces. What it saves is
+    poselib's local optimisation, run on every new best model: a sample that only comes near that
+    pose is no longer a new best (the stop's RANSAC on 53 recorded kitchen calls: a median 8 local
+    optimisations -> 3, 215 hypotheses -> 204, 7.6 -> 4.1 ms)."""
     n = len(pts2d)
     none = np.zeros(n, bool)
     if n < max(min_inliers, 6):
@@ -55,10 +71,11 @@ def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px:
     if solver == "poselib":
         import poselib
 
+        initial = {} if initial_pose is None else {"initial_pose": _poselib_pose(initial_pose)}
         pose, info = poselib.estimate_absolute_pose(
             pts2d, pts3d, _camera(k),
             {"max_reproj_error": threshold_px, "max_iterations": max_iterations,
-             "min_iterations": min_iterations, "seed": seed}, {})
+             "min_iterations": min_iterations, "seed": seed}, {}, **initial)
         inliers = np.asarray(info["inliers"], bool)
         w2c = np.eye(4)
         w2c[:3, :4] = pose.Rt
@@ -99,9 +116,7 @@ def refine_pose(pose_c2w: np.ndarray, pts2d: np.ndarray, pts3d: np.ndarray, k: I
         return pose_c2w
     import poselib
 
-    w2c = invert_pose(pose_c2w)
-    init = poselib.CameraPose()
-    init.R, init.t = w2c[:3, :3], w2c[:3, 3]
+    init = _poselib_pose(pose_c2w)
     scale = threshold_px / 2 if loss == "CAUCHY" else threshold_px
     pose, _info = poselib.refine_absolute_pose(np.ascontiguousarray(pts2d, np.float64),
                                                np.ascontiguousarray(pts3d, np.float64), init, _camera(k),

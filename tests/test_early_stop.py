@@ -12,7 +12,7 @@ from pipeline.dense import regress
 from pipeline.frames import decode_image
 from pipeline.localize import (_cells_pnp, _dense_pose, _early_levels, _keypoints_may_stand_alone, _pnp_from_first,
                                estimate, method_config, prepare)
-from pipeline.pnp import reprojection_errors
+from pipeline.pnp import reprojection_errors, solve_pnp
 
 
 @pytest.fixture(scope="module")
@@ -83,10 +83,13 @@ def test_a_stop_whose_keypoints_fall_short_goes_on_to_the_full_path(query):
     stop = estimate(p, conf, rt.models, "dsm", coordinate_map=False)
     short = replace(conf, keypoints_alone_from=stop.extra["refine_matches"]["guided"] + 1)
     on = estimate(p, short, rt.models, "dsm", coordinate_map=False)
+    unseeded = estimate(p, replace(short, cells_ransac_seeded=False), rt.models, "dsm", coordinate_map=False)
     direct = estimate(p, replace(short, early_levels=0), rt.models, "dsm", coordinate_map=False)
     assert on.dense.finest
-    np.testing.assert_array_equal(on.pose_c2w, direct.pose_c2w)
-    assert on.inliers == direct.inliers
+    np.testing.assert_array_equal(unseeded.pose_c2w, direct.pose_c2w)
+    assert unseeded.inliers == direct.inliers
+    t, deg = pose_errors(on.pose_c2w, direct.pose_c2w)       # its RANSAC scored the stop's pose first
+    assert t < 1e-3 and deg < 0.05, (t, deg)
     # a query that could not match that many even in every frame goes on before any PnP at the stop
     never = replace(conf, keypoints_alone_from=len(p.query_keypoints().xy) * len(p.views) + 1)
     assert _keypoints_may_stand_alone(p, conf) and not _keypoints_may_stand_alone(p, never)
@@ -212,3 +215,55 @@ def test_the_keypoints_ransacs_take_their_own_floor_of_hypotheses(query, monkeyp
     assert floors.count(100) >= conf.keypoints_rounds and set(floors) == {None, 100}, floors
     t, deg = pose_errors(low.pose_c2w, high.pose_c2w)
     assert t < 1e-3 and deg < 0.05, (t, deg)
+
+
+def test_the_cells_ransacs_score_the_pose_before_them_and_the_keypoints_do_not(query, monkeypatch):
+    """``cells_ransac_seeded``: the stop's RANSAC is given the first estimate's pose as its first model,
+    the finest level's (where the stop's keypoints fall short) the stop's pose, and the keypoints'
+    rounds none (they stay independent of where they started); each pose is the unseeded one's within
+    a millimetre."""
+    import pipeline.localize as localize_module
+
+    rt, conf, p = query
+    calls = []
+    real = localize_module.solve_pnp
+
+    def observed(*args, **kwargs):           # the real solver, its initial pose and result noted
+        result = real(*args, **kwargs)
+        calls.append((kwargs.get("initial_pose"), result.pose_c2w))
+        return result
+
+    monkeypatch.setattr(localize_module, "solve_pnp", observed)
+    alone = estimate(p, conf, rt.models, "dsm", coordinate_map=False)
+    assert conf.cells_ransac_seeded and alone.extra["refine_matches"]["keypoints_alone"]
+    seeded = [initial for initial, _ in calls if initial is not None]
+    assert len(calls) >= 1 + conf.keypoints_rounds and len(seeded) == 1, [c[0] is not None for c in calls]
+    np.testing.assert_array_equal(seeded[0], p.first_pose)
+    calls.clear()
+    short = replace(conf, keypoints_alone_from=alone.extra["refine_matches"]["guided"] + 1)
+    on = estimate(p, short, rt.models, "dsm", coordinate_map=False)
+    assert on.dense.finest and len(calls) == 2
+    (stop_seed, stop_pose), (finest_seed, _) = calls
+    np.testing.assert_array_equal(stop_seed, p.first_pose)
+    np.testing.assert_array_equal(finest_seed, stop_pose)
+    for seeded_result, config in ((alone, conf), (on, short)):
+        calls.clear()
+        plain = estimate(p, replace(config, cells_ransac_seeded=False), rt.models, "dsm", coordinate_map=False)
+        assert calls and all(initial is None for initial, _ in calls)
+        t, deg = pose_errors(seeded_result.pose_c2w, plain.pose_c2w)
+        assert t < 1e-3 and deg < 0.05, (t, deg)
+
+def test_a_wrong_initial_pose_does_not_hold_the_ransac(query):
+    """The initial pose is only RANSAC's first model: half a metre off, it agrees with few of the stop's
+    cells, and the pose found is the one found without it."""
+    rt, conf, p = query
+    dense = regress(p.pyr, p.views, replace(conf.dense, learned=False), None, levels=2)
+    pix, pts, _, plain = _cells_pnp(p, replace(conf, stop_from_first=False), dense, {})
+    off = plain.pose_c2w.copy()
+    off[:3, 3] += [0.5, 0.0, 0.0]
+    seeded = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver,
+                       min_inliers=conf.min_inliers, initial_pose=off)
+    assert seeded.ok and (reprojection_errors(off, pix, pts, p.pyr.intrinsics) < conf.pnp_threshold_px).sum() < 0.2 * plain.inliers.sum()
+    t, deg = pose_errors(seeded.pose_c2w, plain.pose_c2w)
+    assert t < 2e-3 and deg < 0.1, (t, deg)
+    assert abs(int(seeded.inliers.sum()) - int(plain.inliers.sum())) <= 0.02 * plain.inliers.sum()
