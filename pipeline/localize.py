@@ -149,7 +149,7 @@ class MethodConfig:
     # level's, where the dense stage goes on, the stop's. The hypotheses are the same; poselib's local
     # optimisation, run on each new best model, mostly no longer runs for samples that only come near
     # that pose: on 53 recorded kitchen calls the stop's 7.6 -> 4.1 ms; TUM cabinet's PnP stage `dsm`
-    # 29.6 -> 22.1 ms, `top1` 103 -> 80. Tuning sets: every share the same (docs/history/speed.md). The
+    # 30.1 -> 24.7 ms, `top1` 96.1 -> 86.3. Tuning sets: every share the same (docs/benchmarks.md). The
     # keypoints' RANSACs seeded likewise with the pose their matches were found near (4.8 -> 2.6 ms a
     # call) made the keypoints' pose depend on where it started: ICL revisit (1 cm, 1°) 76 -> 68 %, and
     # with the second round alone seeded an ICL far query's whole-image check chose a start 3.6 m off
