@@ -253,6 +253,7 @@ def test_the_cells_ransacs_score_the_pose_before_them_and_the_keypoints_do_not(q
         t, deg = pose_errors(seeded_result.pose_c2w, plain.pose_c2w)
         assert t < 1e-3 and deg < 0.05, (t, deg)
 
+
 def test_a_wrong_initial_pose_does_not_hold_the_ransac(query):
     """The initial pose is only RANSAC's first model: half a metre off, it agrees with few of the stop's
     cells, and the pose found is the one found without it."""
@@ -263,7 +264,8 @@ def test_a_wrong_initial_pose_does_not_hold_the_ransac(query):
     off[:3, 3] += [0.5, 0.0, 0.0]
     seeded = solve_pnp(pix, pts, p.pyr.intrinsics, conf.pnp_threshold_px, conf.pnp_solver,
                        min_inliers=conf.min_inliers, initial_pose=off)
-    assert seeded.ok and (reprojection_errors(off, pix, pts, p.pyr.intrinsics) < conf.pnp_threshold_px).sum() < 0.2 * plain.inliers.sum()
+    agree = reprojection_errors(off, pix, pts, p.pyr.intrinsics) < conf.pnp_threshold_px
+    assert seeded.ok and agree.sum() < 0.2 * plain.inliers.sum()
     t, deg = pose_errors(seeded.pose_c2w, plain.pose_c2w)
     assert t < 2e-3 and deg < 0.1, (t, deg)
     assert abs(int(seeded.inliers.sum()) - int(plain.inliers.sum())) <= 0.02 * plain.inliers.sum()
