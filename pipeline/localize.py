@@ -146,7 +146,7 @@ class MethodConfig:
     keypoints_min_iterations: int = 20
     # The cells' RANSACs that follow a pose score it as their first model (pnp.solve_pnp's initial_pose):
     # the stop's the first estimate's pose, which chose its cells (stop_from_first), and the finest
-    # level's, where the dense stage goes on, the stop's. The hypotheses are the same; poselib's local
+    # level's, where the dense stage goes on, the stop's. The hypotheses are about the same; poselib's local
     # optimisation, run on each new best model, mostly no longer runs for samples that only come near
     # that pose: on 53 recorded kitchen calls the stop's 7.6 -> 4.1 ms; TUM cabinet's PnP stage `dsm`
     # 30.1 -> 24.7 ms, `top1` 96.1 -> 86.3. Tuning sets: every share the same (docs/benchmarks.md). The
