@@ -242,10 +242,11 @@ def test_the_cells_ransacs_score_the_pose_before_them_and_the_keypoints_do_not(q
     calls.clear()
     short = replace(conf, keypoints_alone_from=alone.extra["refine_matches"]["guided"] + 1)
     on = estimate(p, short, rt.models, "dsm", coordinate_map=False)
-    assert on.dense.finest and len(calls) == 2
-    (stop_seed, stop_pose), (finest_seed, _) = calls
-    np.testing.assert_array_equal(stop_seed, p.first_pose)
+    assert on.dense.finest and len(calls) >= 2
+    (stop_seed, stop_pose), (finest_seed, _), *keypoints = calls    # the keypoints' RANSACs, where the
+    np.testing.assert_array_equal(stop_seed, p.first_pose)          # finest pose matches enough of them
     np.testing.assert_array_equal(finest_seed, stop_pose)
+    assert all(initial is None for initial, _ in keypoints)
     for seeded_result, config in ((alone, conf), (on, short)):
         calls.clear()
         plain = estimate(p, replace(config, cells_ransac_seeded=False), rt.models, "dsm", coordinate_map=False)
