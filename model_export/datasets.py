@@ -4,7 +4,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-SHARED_DATA = Path(os.environ.get("DSMLOC_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+SHARED_DATA = Path(os.environ.get("DSMLOC_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
+"""``../shared/data`` beside the clone; ``DSMLOC_SHARED_DATA`` (when set and not empty) points elsewhere, e.g.
+an empty folder, to see what a clone without the data runs. The one definition: training, the tuning
+protocol and the tests read it from here."""
 TRAINABLE = ("tum_fr3_cabinet", "icl_livingroom1")   # shared/data/README.md: train / tune = yes
 EVALUATION_ONLY = ("7scenes_redkitchen",)
 

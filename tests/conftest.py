@@ -13,9 +13,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-SHARED_DATA = Path(os.environ.get("DSMLOC_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
-"""``../shared/data`` beside the clone; ``DSMLOC_SHARED_DATA`` points elsewhere (an empty folder shows what a
-clone without the data runs)."""
+from model_export.datasets import SHARED_DATA   # ../shared/data, or DSMLOC_SHARED_DATA
+
 SHARED_SCENES = ("7scenes_redkitchen", "tum_fr3_cabinet", "icl_livingroom1")
 
 
