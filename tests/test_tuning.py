@@ -2,6 +2,7 @@
 real run on a small generated room compared with itself and with a worse copy."""
 import copy
 import json
+import os
 import subprocess
 import sys
 
@@ -23,7 +24,25 @@ def test_the_sets_are_the_trainable_scenes_and_never_the_kitchen():
             assert (tuning.SPLITS / s.split).is_file(), s
     with pytest.raises(ValueError, match="7scenes_redkitchen is not a trainable scene"):
         tuning.prepare(tuning.TuningSet("k", "7scenes_redkitchen", "x.json"), REPO)
-    assert tuning.SHARED_DATA.resolve() == SHARED_DATA.resolve()
+
+
+def test_the_shared_data_folder_is_the_variables_unless_it_is_empty(tmp_path):
+    """The one definition (``model_export.datasets``), which the tuning protocol, training and the tests
+    read: ``DSMLOC_SHARED_DATA`` where set, ``../shared/data`` beside the clone where unset or empty."""
+    def folder(value: str | None) -> str:
+        env = {k: v for k, v in os.environ.items() if k != "DSMLOC_SHARED_DATA"}
+        if value is not None:
+            env["DSMLOC_SHARED_DATA"] = value
+        code = ("from evaluation import tuning; from model_export import datasets; "
+                "assert tuning.SHARED_DATA is datasets.SHARED_DATA; print(datasets.SHARED_DATA)")
+        out = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True,
+                             timeout=60)
+        assert out.returncode == 0, out.stderr
+        return out.stdout.strip()
+
+    beside = str(REPO.resolve().parent / "shared" / "data")
+    assert folder(str(tmp_path)) == str(tmp_path)
+    assert folder("") == folder(None) == beside
 
 
 def test_a_missing_shared_scene_is_named_before_any_set_runs(tmp_path, monkeypatch):
