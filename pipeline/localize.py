@@ -144,6 +144,15 @@ class MethodConfig:
     # share the same, 3 of 227 queries moved (closer, by up to 0.9 mm); the kitchen, run once to accept
     # it: every share the same (docs/benchmarks.md, "Speed")
     keypoints_min_iterations: int = 20
+    # ... and drawing this many times the hypotheses that RANSAC's stopping rule asks for (poselib's
+    # dyn_num_trials_mult, 3 by default: a margin over a rule that already aims at a 0.9999 chance of
+    # one all-inlier sample). At the keypoints' 74 % inliers the rule asks for about 18, and the margin
+    # tripled it; most of a call's time is the local optimisation run on each new best of those
+    # samples. 2 on 110 recorded kitchen calls: 54 -> 36 hypotheses, 4.6 -> 4.0 ms a call; the kitchen
+    # query -1.9 ms paired (106 queries, 3 poses moved by up to 1.3 mm; no truth read). Tuning sets:
+    # every share the same, 3 poses moved (by up to 0.9 mm). 1 (21 hypotheses, -2.5 ms) cost ICL revisit
+    # a query within (1 cm, 1°) (0.94 -> 1.05 cm), so 2 (docs/history/speed.md)
+    keypoints_trials_mult: float = 2.0
     # The cells' RANSACs that follow a pose score it as their first model (pnp.solve_pnp's initial_pose):
     # the stop's the first estimate's pose, which chose its cells (stop_from_first), and the finest
     # level's, where the dense stage goes on, the stop's. The hypotheses are about the same; poselib's local
@@ -615,7 +624,7 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
     scored = guided if alone and conf.keypoints_own_noise else (pix[pnp.inliers], pts[pnp.inliers])
     noise, threshold = _loss_threshold(conf, pnp.pose_c2w, scored, k)
     own = (solve_pnp(guided[0], guided[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers,
-                     min_iterations=conf.keypoints_min_iterations)
+                     min_iterations=conf.keypoints_min_iterations, trials_mult=conf.keypoints_trials_mult)
            if alone and conf.keypoints_ransac else None)
     for _ in range(conf.keypoints_rounds - 1 if own is not None else 0):   # matched again from their own pose
         if not own.ok:
@@ -623,7 +632,7 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
         again = sparse.matches_by_projection(p.query_keypoints(), p.views, own.pose_c2w, k, conf.guided_radius_px)
         noise, threshold = _loss_threshold(conf, own.pose_c2w, again, k)
         own = solve_pnp(again[0], again[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers,
-                        min_iterations=conf.keypoints_min_iterations)
+                        min_iterations=conf.keypoints_min_iterations, trials_mult=conf.keypoints_trials_mult)
     if own is not None and own.ok:
         pose = own.pose_c2w
     else:

@@ -53,7 +53,8 @@ def no_correspondences() -> tuple[np.ndarray, np.ndarray]:
 
 def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px: float = 6.0,
               solver: str = "poselib", max_iterations: int = 2000, min_inliers: int = 12,
-              seed: int = 0, min_iterations: int = MIN_ITERATIONS, initial_pose: np.ndarray | None = None) -> PnPResult:
+              seed: int = 0, min_iterations: int = MIN_ITERATIONS, initial_pose: np.ndarray | None = None,
+              trials_mult: float = 3.0) -> PnPResult:
     """Camera-to-world pose from 2D pixels (OpenCV pixel centres) and their world points (metres);
     ``min_iterations``: poselib's floor of hypotheses (OpenCV's USAC has none).
 
@@ -61,7 +62,10 @@ def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px:
     answer, scored as RANSAC's first model, which any better hypothesis replaces. What it saves is
     poselib's local optimisation, run on every new best model: a sample that only comes near that
     pose is no longer a new best (the stop's RANSAC on 53 recorded kitchen calls: a median 8 local
-    optimisations -> 3, 215 hypotheses -> 204, 7.6 -> 4.1 ms)."""
+    optimisations -> 3, 215 hypotheses -> 204, 7.6 -> 4.1 ms).
+
+    ``trials_mult`` (poselib only): how many times the hypotheses its stopping rule asks for are drawn
+    (poselib's ``dyn_num_trials_mult``; 3, poselib's default, for every call but the keypoints')."""
     n = len(pts2d)
     none = np.zeros(n, bool)
     if n < max(min_inliers, 6):
@@ -75,7 +79,8 @@ def solve_pnp(pts2d: np.ndarray, pts3d: np.ndarray, k: Intrinsics, threshold_px:
         pose, info = poselib.estimate_absolute_pose(
             pts2d, pts3d, _camera(k),
             {"max_reproj_error": threshold_px, "max_iterations": max_iterations,
-             "min_iterations": min_iterations, "seed": seed}, {}, **initial)
+             "min_iterations": min_iterations, "seed": seed,
+             "dyn_num_trials_mult": trials_mult}, {}, **initial)
         inliers = np.asarray(info["inliers"], bool)
         w2c = np.eye(4)
         w2c[:3, :4] = pose.Rt

@@ -193,26 +193,29 @@ def test_the_stops_ransac_runs_on_the_cells_the_first_pose_agrees_with(query):
     np.testing.assert_array_equal(fallback.inliers, full.inliers)
 
 
-def test_the_keypoints_ransacs_take_their_own_floor_of_hypotheses(query, monkeypatch):
-    """``keypoints_min_iterations`` reaches the keypoints' RANSACs, and only theirs (the cells' keep
-    pnp.MIN_ITERATIONS); on keypoints that are mostly inliers the floor changes the work, not the pose."""
+def test_the_keypoints_ransacs_take_their_own_floor_and_margin_of_hypotheses(query, monkeypatch):
+    """``keypoints_min_iterations`` and ``keypoints_trials_mult`` reach the keypoints' RANSACs, and only
+    theirs (the cells' keep pnp.MIN_ITERATIONS and poselib's margin of 3); on keypoints that are mostly
+    inliers both change the work, not the pose."""
     import pipeline.localize as localize_module
 
     rt, conf, p = query
-    floors = []
+    options = []
     real = localize_module.solve_pnp
 
-    def observed(*args, **kwargs):           # the real solver, its floor noted
-        floors.append(kwargs.get("min_iterations"))
+    def observed(*args, **kwargs):           # the real solver, its floor and margin noted
+        options.append((kwargs.get("min_iterations"), kwargs.get("trials_mult")))
         return real(*args, **kwargs)
 
     monkeypatch.setattr(localize_module, "solve_pnp", observed)
     low = estimate(p, conf, rt.models, "dsm", coordinate_map=False)
-    assert low.extra["refine_matches"]["keypoints_alone"] and conf.keypoints_min_iterations == 20
-    assert floors.count(20) >= conf.keypoints_rounds and set(floors) == {None, 20}, floors
-    floors.clear()
-    high = estimate(p, replace(conf, keypoints_min_iterations=100), rt.models, "dsm", coordinate_map=False)
-    assert floors.count(100) >= conf.keypoints_rounds and set(floors) == {None, 100}, floors
+    assert low.extra["refine_matches"]["keypoints_alone"]
+    assert (conf.keypoints_min_iterations, conf.keypoints_trials_mult) == (20, 2.0)
+    assert options.count((20, 2.0)) >= conf.keypoints_rounds and set(options) == {(None, None), (20, 2.0)}, options
+    options.clear()
+    high = estimate(p, replace(conf, keypoints_min_iterations=100, keypoints_trials_mult=3.0), rt.models, "dsm",
+                    coordinate_map=False)
+    assert options.count((100, 3.0)) >= conf.keypoints_rounds and set(options) == {(None, None), (100, 3.0)}, options
     t, deg = pose_errors(low.pose_c2w, high.pose_c2w)
     assert t < 1e-3 and deg < 0.05, (t, deg)
 
@@ -270,3 +273,37 @@ def test_a_wrong_initial_pose_does_not_hold_the_ransac(query):
     t, deg = pose_errors(seeded.pose_c2w, plain.pose_c2w)
     assert t < 2e-3 and deg < 0.1, (t, deg)
     assert abs(int(seeded.inliers.sum()) - int(plain.inliers.sum())) <= 0.02 * plain.inliers.sum()
+
+
+def test_a_smaller_margin_of_hypotheses_draws_fewer_and_finds_the_same_pose(monkeypatch):
+    """``solve_pnp(trials_mult=)`` is poselib's margin over its stopping rule: on 600 correspondences,
+    a quarter of them wrong, a margin of 1 draws fewer hypotheses than poselib's 3 and the pose is the
+    same within a tenth of a millimetre."""
+    import poselib
+
+    rng = np.random.default_rng(0)
+    k = Intrinsics(525.0, 525.0, 320.0, 240.0)
+    pose = np.eye(4)
+    pose[:3, 3] = [0.1, -0.05, 0.2]
+    cam = np.column_stack([rng.uniform(-1.5, 1.5, 600), rng.uniform(-1.0, 1.0, 600), rng.uniform(1.5, 4.0, 600)])
+    pix = np.column_stack([k.fx * cam[:, 0] / cam[:, 2] + k.cx, k.fy * cam[:, 1] / cam[:, 2] + k.cy])
+    pix += rng.normal(0, 0.5, pix.shape)
+    wrong = rng.random(600) < 0.25
+    pix[wrong] = rng.uniform([0, 0], [640, 480], (int(wrong.sum()), 2))
+    world = cam + pose[:3, 3]                 # camera-to-world: no rotation, this translation
+    drawn = []
+    real = poselib.estimate_absolute_pose
+
+    def counted(*args, **kwargs):
+        result = real(*args, **kwargs)
+        drawn.append(result[1]["iterations"])
+        return result
+
+    monkeypatch.setattr(poselib, "estimate_absolute_pose", counted)
+    default, small = (solve_pnp(pix, world, k, 3.0, min_iterations=20, trials_mult=m) for m in (3.0, 1.0))
+    assert default.ok and small.ok and drawn[1] < drawn[0], drawn
+    for result in (default, small):
+        t, deg = pose_errors(result.pose_c2w, pose)
+        assert t < 2e-3 and deg < 0.1, (t, deg)
+    t, deg = pose_errors(small.pose_c2w, default.pose_c2w)
+    assert t < 1e-4 and deg < 0.01, (t, deg)
