@@ -15,7 +15,8 @@ with ``git show``, imported under other names, its relative imports pointed at t
 packages), run with that revision's onnxruntime options (``--baseline-spinning``: worker threads
 spin between runs, the default before this branch) and its OpenBLAS and FAISS (OpenMP) threads
 (``--baseline-threads``; one each in the working tree's arm). ``--baseline-sparse`` adds that
-revision's disc matching (``pipeline/sparse.py``: ``disc_matches``, ``pairs_within``) and
+revision's disc matching (``pipeline/sparse.py``: ``disc_matches``, ``pairs_within`` and
+``ProjectionMatcher``, or for a revision without it each matching by its ``matches_by_projection``) and
 ``--baseline-store`` its SQLite connections (``scene_store/embedded.py``: ``SqliteMetadata._db``),
 ``--baseline-pose`` its order of the dense pose's steps (``pipeline/localize.py``: ``_dense_pose``, with
 the helpers it calls as of that revision). Everything else (backbone, retrieval, PnP, refinement) is this
@@ -71,12 +72,28 @@ def baseline_swaps(rev: str, sparse: bool, store: bool, pose_steps: bool = False
     swaps = [(pl, "regress", baseline_regress(rev))]      # the dense stage, first estimate included
     if sparse:
         old = baseline_module(rev, "pipeline/sparse.py")
-        swaps += [(ps, "disc_matches", old.disc_matches), (ps, "pairs_within", old.pairs_within)]
+        matcher = getattr(old, "ProjectionMatcher", None) or _matching_afresh(old.matches_by_projection)
+        swaps += [(ps, "disc_matches", old.disc_matches), (ps, "pairs_within", old.pairs_within),
+                  (ps, "ProjectionMatcher", matcher)]
     if store:
         swaps.append((SqliteMetadata, "_db", baseline_module(rev, "scene_store/embedded.py").SqliteMetadata._db))
     if pose_steps:
         swaps.append((pl, "_dense_pose", baseline_module(rev, "pipeline/localize.py")._dense_pose))
     return swaps
+
+
+def _matching_afresh(matches_by_projection):
+    """A baseline from before ``ProjectionMatcher`` behind its interface: every matching by projection
+    made afresh by the baseline's own function, as that revision made it."""
+    class Afresh:
+        def __init__(self, kp, views, k):
+            self.kp, self.views, self.k, self.reused = kp, views, k, 0
+
+        def match(self, pose_c2w, radius_px, ratio=0.9):
+            return matches_by_projection(self.kp, self.views, pose_c2w, self.k, radius_px, ratio)
+
+    Afresh.__module__ = matches_by_projection.__module__
+    return Afresh
 
 
 def _spinning_session(path, threads):

@@ -278,10 +278,19 @@ class Prepared:
     thread_cpu0: float = 0.0                # time.thread_time() then, of the calling thread
     store: SceneStore | None = None         # where more of the scene's frames can be opened
     first_pose: np.ndarray | None = None    # the co-visible retrieval's first estimate, where it made one
+    _matcher: sparse.ProjectionMatcher | None = field(default=None, init=False, repr=False, compare=False)
 
     def query_keypoints(self) -> sparse.Keypoints:
         return (self.keypoints.result() if self.keypoints is not None
                 else sparse.extract(self.rgb, self.intrinsics))[0]
+
+    def keypoint_matcher(self) -> sparse.ProjectionMatcher:
+        """The query's keypoints matched to its frames' from one pose after another: one matcher for the
+        query, so that each matching may reuse the candidates of the one before (a copy of ``self`` made
+        with ``dataclasses.replace`` gets its own)."""
+        if self._matcher is None:
+            self._matcher = sparse.ProjectionMatcher(self.query_keypoints(), self.views, self.pyr.intrinsics)
+        return self._matcher
 
 
 def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
@@ -491,8 +500,7 @@ def _guided(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings: dict) -> t
     if not (conf.guided and conf.refine and pnp.ok):
         return no_correspondences()
     t4 = time.perf_counter()
-    guided = sparse.matches_by_projection(p.query_keypoints(), p.views, pnp.pose_c2w, p.pyr.intrinsics,
-                                          conf.guided_radius_px)
+    guided = p.keypoint_matcher().match(pnp.pose_c2w, conf.guided_radius_px)
     timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
     return guided
 
@@ -539,7 +547,7 @@ def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings:
     extra["whole_image_check"] = "dense"
     rival = None
     if other.ok:
-        guided = sparse.matches_by_projection(p.query_keypoints(), p.views, other.pose_c2w, k, conf.guided_radius_px)
+        guided = p.keypoint_matcher().match(other.pose_c2w, conf.guided_radius_px)
         if len(guided[0]) >= conf.keypoints_alone_from:
             rival = Rival(replace(pnp, pose_c2w=other.pose_c2w), guided, (pix, pts))
     timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t)
@@ -629,7 +637,7 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
     for _ in range(conf.keypoints_rounds - 1 if own is not None else 0):   # matched again from their own pose
         if not own.ok:
             break
-        again = sparse.matches_by_projection(p.query_keypoints(), p.views, own.pose_c2w, k, conf.guided_radius_px)
+        again = p.keypoint_matcher().match(own.pose_c2w, conf.guided_radius_px)
         noise, threshold = _loss_threshold(conf, own.pose_c2w, again, k)
         own = solve_pnp(again[0], again[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers,
                         min_iterations=conf.keypoints_min_iterations, trials_mult=conf.keypoints_trials_mult)
@@ -639,7 +647,7 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
         pose = refine_pose(pnp.pose_c2w, np.concatenate([cells[0], guided[0]]),
                            np.concatenate([cells[1], guided[1]]), k, threshold, conf.refine_loss)
     if alone:
-        again = sparse.matches_by_projection(p.query_keypoints(), p.views, pose, k, conf.guided_last_radius_px)
+        again = p.keypoint_matcher().match(pose, conf.guided_last_radius_px)
         pose = refine_pose(pose, again[0], again[1], k, threshold, conf.refine_loss)
         counts["guided_last"] = len(again[0])
     return pose, noise, counts

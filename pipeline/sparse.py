@@ -168,16 +168,32 @@ def disc_matches(q_xy: np.ndarray, q_desc: np.ndarray, s_uv: np.ndarray, s_desc:
     (``ratio`` on the distances; a keypoint with a single candidate passes). ``s_group`` (one small
     int per scene keypoint, e.g. its frame) makes each group a separate scene: a query keypoint gets
     a best match in each, ordered by group, then query keypoint."""
+    qi, si, d = disc_candidates(q_xy, q_desc, s_uv, s_desc, radius_px)
+    return best_mutual(qi, si, d, len(q_xy), len(s_uv), ratio, s_group)
+
+
+def disc_candidates(q_xy: np.ndarray, q_desc: np.ndarray, s_uv: np.ndarray, s_desc: np.ndarray,
+                    radius_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pairs :func:`disc_matches` chooses among: (query keypoint, scene keypoint, RootSIFT distance)
+    of every pair within ``radius_px``."""
     qi, si = pairs_within(s_uv, q_xy, radius_px)[::-1]
     if len(qi) == 0:
-        return qi, si
+        return qi, si, np.zeros(0, np.float32)
     diff = np.subtract(q_desc[qi], s_desc[si], dtype=np.float32)
-    d = np.sqrt(np.einsum("ij,ij->i", diff, diff))     # 7x the speed of (diff ** 2).sum(axis=1), same values
+    return qi, si, np.sqrt(np.einsum("ij,ij->i", diff, diff))   # 7x (diff ** 2).sum(axis=1)'s speed, same values
+
+
+def best_mutual(qi: np.ndarray, si: np.ndarray, d: np.ndarray, n_query: int, n_scene: int, ratio: float,
+                s_group: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`disc_matches`' choice among candidate pairs (``disc_candidates``); its result does not
+    depend on the order of the pairs (a tie for a query keypoint's best fails the ratio test)."""
+    if len(qi) == 0:
+        return qi, si
     # Sorted on one int64 key, (group and) query keypoint above the distance's float32 bits (a
     # non-negative float's bits order as it does): lexsort's order to the pair, a third faster (the
     # kitchen queries' disc matchings 5.4 -> 4.0 ms a call, the same matches)
     bits = d.view(np.int32).astype(np.int64)
-    key = qi if s_group is None else s_group[si].astype(np.int64) * len(q_xy) + qi
+    key = qi if s_group is None else s_group[si].astype(np.int64) * n_query + qi
     order = np.argsort((key.astype(np.int64) << 31) | bits, kind="stable")
     qi, si, d, key, bits = qi[order], si[order], d[order], key[order], bits[order]
     first = np.r_[True, key[1:] != key[:-1]]
@@ -192,31 +208,74 @@ def disc_matches(q_xy: np.ndarray, q_desc: np.ndarray, s_uv: np.ndarray, s_desc:
     by_s = np.sort((si.astype(np.int64) << 31) | bits)
     s_of = by_s >> 31
     head = np.r_[True, s_of[1:] != s_of[:-1]]
-    nearest_for_s = np.full(len(s_uv), np.inf, np.float32)
+    nearest_for_s = np.full(n_scene, np.inf, np.float32)
     nearest_for_s[s_of[head]] = (by_s[head] & 0x7FFFFFFF).astype(np.int32).view(np.float32)
     good &= best_d <= nearest_for_s[best_s]
     return best_q[good], best_s[good]
 
 
-def matches_by_projection(kp: Keypoints, views, pose_c2w: np.ndarray, k: Intrinsics, radius_px: float,
-                          ratio: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
-    """Query keypoints matched to each retrieved frame's keypoints *near where a first pose puts them*:
-    every scene keypoint's world point is projected into the query with ``pose_c2w``, and a pair is
-    kept when the two are each other's best RootSIFT match among the keypoints within ``radius_px`` of
-    that projection (in that frame), and the query keypoint's best is clearly better than its second
-    best (``ratio``). All frames are matched in one pass (``disc_matches``'s groups).
+class ProjectionMatcher:
+    """The query's keypoints matched to the retrieved frames' keypoints *near where a pose puts them*,
+    for one query and its frames, from one pose after another (:meth:`match`).
 
     Why: matching the whole image (:func:`mutual_matches`) loses every keypoint whose descriptor has
     a twin elsewhere (tiles, cupboard doors); with the dense pose the candidates are a handful of
     keypoints in a small disc, so the same descriptors give more and cleaner correspondences, each at
-    SIFT's sub-pixel position. Returns (pixels (m, 2), world points (m, 3)) over all views."""
-    views = [v for v in views if v.kp_xyz is not None and len(v.kp_xyz)]
-    if not views or len(kp.xy) == 0:
-        return no_correspondences()
-    xyz = np.concatenate([np.asarray(v.kp_xyz, np.float64) for v in views])
-    desc = np.concatenate([np.asarray(v.kp_desc) for v in views])
-    group = np.repeat(np.arange(len(views), dtype=np.int64), [len(v.kp_xyz) for v in views])
-    u, vv, front = project_elementwise(xyz, invert_pose(pose_c2w), k)
-    uv = np.where(front[:, None], np.stack([u, vv], axis=1), np.nan)
-    qi, si = disc_matches(kp.xy, kp.desc, uv, desc, radius_px, ratio, group)
-    return kp.xy[qi].astype(np.float64), xyz[si]
+    SIFT's sub-pixel position.
+
+    Why one object: the frames' keypoints are concatenated once, and the last matching's candidate
+    pairs are kept. A matching in a disc of radius r from a pose that moves no scene keypoint's
+    projection by more than s, where r + s is under the last disc's radius, has all its candidates
+    among the last ones, so it only filters them: the same matches, without the pair search and the
+    descriptor distances (the keypoints' last 4 px disc after their 12 px one moves a median 0.2 px
+    on the kitchen)."""
+
+    def __init__(self, kp: Keypoints, views, k: Intrinsics):
+        self.kp, self.k = kp, k
+        views = [v for v in views if v.kp_xyz is not None and len(v.kp_xyz)]
+        self.empty = not views or len(kp.xy) == 0
+        if self.empty:
+            return
+        self.xyz = np.concatenate([np.asarray(v.kp_xyz, np.float64) for v in views])
+        self.desc = np.concatenate([np.asarray(v.kp_desc) for v in views])
+        self.group = np.repeat(np.arange(len(views), dtype=np.int64), [len(v.kp_xyz) for v in views])
+        self._kept = None            # (radius, projections, (qi, si, d)) of the last matching
+        self.reused = 0              # matchings that filtered the kept candidates (tests count them)
+
+    def match(self, pose_c2w: np.ndarray, radius_px: float, ratio: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+        """Pairs that are each other's best RootSIFT match among the keypoints within ``radius_px`` of
+        where ``pose_c2w`` projects each scene keypoint (in its own frame), the query keypoint's best
+        clearly better than its second best (``ratio``): (pixels (m, 2), world points (m, 3))."""
+        if self.empty:
+            return no_correspondences()
+        u, v, front = project_elementwise(self.xyz, invert_pose(pose_c2w), self.k)
+        uv = np.where(front[:, None], np.stack([u, v], axis=1), np.nan)
+        candidates = self._within_kept(uv, radius_px)
+        if candidates is None:
+            candidates = disc_candidates(self.kp.xy, self.kp.desc, uv, self.desc, radius_px)
+            self._kept = (radius_px, uv, candidates)
+        else:
+            self.reused += 1
+        qi, si = best_mutual(*candidates, len(self.kp.xy), len(uv), ratio, self.group)
+        return self.kp.xy[qi].astype(np.float64), self.xyz[si]
+
+    def _within_kept(self, uv: np.ndarray, radius_px: float):
+        """The kept candidates within ``radius_px`` of ``uv``, where they hold all of those; else None."""
+        if self._kept is None:
+            return None
+        kept_radius, kept_uv, (qi, si, d) = self._kept
+        now = np.isfinite(uv[:, 0])
+        if np.any(now & ~np.isfinite(kept_uv[:, 0])):
+            return None
+        shift = np.max(np.hypot(*(uv[now] - kept_uv[now]).T), initial=0.0)
+        if not radius_px + shift < kept_radius - 1e-6:
+            return None
+        dx, dy = uv[si, 0] - self.kp.xy[qi, 0], uv[si, 1] - self.kp.xy[qi, 1]
+        near = dx * dx + dy * dy < radius_px ** 2        # as pairs_within decides, to the bit
+        return qi[near], si[near], d[near]
+
+
+def matches_by_projection(kp: Keypoints, views, pose_c2w: np.ndarray, k: Intrinsics, radius_px: float,
+                          ratio: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+    """One matching of :class:`ProjectionMatcher`: (pixels (m, 2), world points (m, 3)) over all views."""
+    return ProjectionMatcher(kp, views, k).match(pose_c2w, radius_px, ratio)

@@ -35,8 +35,8 @@ def test_the_baseline_arm_can_take_the_disc_matching_and_the_store_connections_t
 
     swaps = baseline_swaps("HEAD", sparse=True, store=True, pose_steps=True)
     assert [(owner, attr) for owner, attr, _ in swaps] == [
-        (localize, "regress"), (sparse, "disc_matches"), (sparse, "pairs_within"), (SqliteMetadata, "_db"),
-        (localize, "_dense_pose")]
+        (localize, "regress"), (sparse, "disc_matches"), (sparse, "pairs_within"), (sparse, "ProjectionMatcher"),
+        (SqliteMetadata, "_db"), (localize, "_dense_pose")]
     assert all(value is not getattr(owner, attr) and value.__module__.startswith("baseline_")
                for owner, attr, value in swaps)
     rng = np.random.default_rng(3)
@@ -47,7 +47,7 @@ def test_the_baseline_arm_can_take_the_disc_matching_and_the_store_connections_t
         np.testing.assert_array_equal(a, b)
     meta = SqliteMetadata(tmp_path)
     meta.insert_scene("s1", "one", 1.0)
-    with swaps[3][2](meta) as db:          # the baseline's connection, on this tree's metadata
+    with swaps[4][2](meta) as db:          # the baseline's connection, on this tree's metadata
         assert db.execute("SELECT name FROM scenes").fetchone()["name"] == "one"
-    steps = swaps[4][2].__globals__
+    steps = swaps[5][2].__globals__
     assert steps["sparse"] is sparse and steps["regress"] is swaps[0][2]

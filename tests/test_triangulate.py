@@ -70,6 +70,50 @@ def test_disc_matches_agree_with_a_search_over_every_pair(groups):
     assert {(i, 90 * g + i) for i in range(30) for g in range(groups)} & set(want)   # the twins are found
 
 
+def test_a_matching_from_a_nearby_pose_in_a_smaller_disc_filters_the_last_ones_candidates():
+    """``ProjectionMatcher``: from a pose that moves no projection by more than the two discs' radii
+    differ, the kept candidates are reused and the matches are those of a matching afresh, to the
+    bit; from a pose further off, or in a disc no smaller, it matches afresh."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(4)
+    k = Intrinsics(525.0, 525.0, 320.0, 240.0)
+    cam = np.column_stack([rng.uniform(-1.2, 1.2, 900), rng.uniform(-0.9, 0.9, 900), rng.uniform(1.5, 4.0, 900)])
+    desc = rng.integers(0, 40, (900, 128)).astype(np.uint8)
+    views = [SimpleNamespace(kp_xyz=cam[i::3].astype(np.float32), kp_desc=desc[i::3]) for i in range(3)]
+    seen = rng.random(900) < 0.7                           # the query sees most of them, with noise
+    u, v, _ = project_elementwise(cam[seen], np.eye(4), k)
+    xy = np.column_stack([u, v]) + rng.normal(0, 0.7, (int(seen.sum()), 2))
+    q_desc = np.clip(desc[seen].astype(int) + rng.integers(-3, 4, (int(seen.sum()), 128)), 0, 255)
+    kp = sparse.Keypoints(xy.astype(np.float32), q_desc.astype(np.uint8))
+
+    def pose(dx: float) -> np.ndarray:                     # the camera moved sideways by dx metres
+        p = np.eye(4)
+        p[0, 3] = dx
+        return p
+
+    def afresh(p, radius):
+        return sparse.ProjectionMatcher(kp, views, k).match(p, radius)
+
+    matcher = sparse.ProjectionMatcher(kp, views, k)
+    first = matcher.match(pose(0.01), 12.0)                # up to 3.5 px off the query's keypoints
+    assert matcher.reused == 0 and len(first[0]) > 300
+    matcher.match(pose(0.01), 12.0)                        # the same disc from the same pose: afresh
+    assert matcher.reused == 0
+    near = matcher.match(pose(0.002), 4.0)                 # every projection moved < 3 px: 4 + 3 < 12
+    assert matcher.reused == 1 and len(near[0]) > 300
+    for a, b in zip(near, afresh(pose(0.002), 4.0)):
+        np.testing.assert_array_equal(a, b)
+    matcher.match(pose(0.003), 4.0)                        # the 12 px candidates stay the kept ones
+    assert matcher.reused == 2
+    far = sparse.ProjectionMatcher(kp, views, k)
+    far.match(pose(0.0), 12.0)
+    moved = far.match(pose(0.05), 4.0)                    # projections moved up to 17 px: afresh
+    assert far.reused == 0
+    for a, b in zip(moved, afresh(pose(0.05), 4.0)):
+        np.testing.assert_array_equal(a, b)
+
+
 @pytest.fixture(scope="module")
 def models():
     return load_models(threads=1)
