@@ -153,6 +153,12 @@ class MethodConfig:
     # every share the same, 3 poses moved (by up to 0.9 mm). 1 (21 hypotheses, -2.5 ms) cost ICL revisit
     # a query within (1 cm, 1°) (0.94 -> 1.05 cm), so 2 (docs/history/speed.md)
     keypoints_trials_mult: float = 2.0
+    # ... and each of their matchings from a pose filters the candidate pairs of the one before where
+    # that holds all of its own (sparse.ProjectionMatcher: the last 4 px disc after the 12 px one,
+    # whose projections moved a median 0.2 px on the kitchen): the same matches to the bit, without
+    # the pair search and the descriptor distances; false matches afresh every time (the previous
+    # release's work, for measuring)
+    keypoints_reuse: bool = True
     # The cells' RANSACs that follow a pose score it as their first model (pnp.solve_pnp's initial_pose):
     # the stop's the first estimate's pose, which chose its cells (stop_from_first), and the finest
     # level's, where the dense stage goes on, the stop's. The hypotheses are about the same; poselib's local
@@ -284,10 +290,13 @@ class Prepared:
         return (self.keypoints.result() if self.keypoints is not None
                 else sparse.extract(self.rgb, self.intrinsics))[0]
 
-    def keypoint_matcher(self) -> sparse.ProjectionMatcher:
+    def keypoint_matcher(self, reuse: bool = True) -> sparse.ProjectionMatcher:
         """The query's keypoints matched to its frames' from one pose after another: one matcher for the
         query, so that each matching may reuse the candidates of the one before (a copy of ``self`` made
-        with ``dataclasses.replace`` gets its own)."""
+        with ``dataclasses.replace`` gets its own); ``reuse=False``: a new one each time, every matching
+        afresh (``MethodConfig.keypoints_reuse``)."""
+        if not reuse:
+            return sparse.ProjectionMatcher(self.query_keypoints(), self.views, self.pyr.intrinsics)
         if self._matcher is None:
             self._matcher = sparse.ProjectionMatcher(self.query_keypoints(), self.views, self.pyr.intrinsics)
         return self._matcher
@@ -500,7 +509,7 @@ def _guided(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings: dict) -> t
     if not (conf.guided and conf.refine and pnp.ok):
         return no_correspondences()
     t4 = time.perf_counter()
-    guided = p.keypoint_matcher().match(pnp.pose_c2w, conf.guided_radius_px)
+    guided = p.keypoint_matcher(conf.keypoints_reuse).match(pnp.pose_c2w, conf.guided_radius_px)
     timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
     return guided
 
@@ -547,7 +556,7 @@ def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings:
     extra["whole_image_check"] = "dense"
     rival = None
     if other.ok:
-        guided = p.keypoint_matcher().match(other.pose_c2w, conf.guided_radius_px)
+        guided = p.keypoint_matcher(conf.keypoints_reuse).match(other.pose_c2w, conf.guided_radius_px)
         if len(guided[0]) >= conf.keypoints_alone_from:
             rival = Rival(replace(pnp, pose_c2w=other.pose_c2w), guided, (pix, pts))
     timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t)
@@ -637,7 +646,7 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
     for _ in range(conf.keypoints_rounds - 1 if own is not None else 0):   # matched again from their own pose
         if not own.ok:
             break
-        again = p.keypoint_matcher().match(own.pose_c2w, conf.guided_radius_px)
+        again = p.keypoint_matcher(conf.keypoints_reuse).match(own.pose_c2w, conf.guided_radius_px)
         noise, threshold = _loss_threshold(conf, own.pose_c2w, again, k)
         own = solve_pnp(again[0], again[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers,
                         min_iterations=conf.keypoints_min_iterations, trials_mult=conf.keypoints_trials_mult)
@@ -647,7 +656,7 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
         pose = refine_pose(pnp.pose_c2w, np.concatenate([cells[0], guided[0]]),
                            np.concatenate([cells[1], guided[1]]), k, threshold, conf.refine_loss)
     if alone:
-        again = p.keypoint_matcher().match(pose, conf.guided_last_radius_px)
+        again = p.keypoint_matcher(conf.keypoints_reuse).match(pose, conf.guided_last_radius_px)
         pose = refine_pose(pose, again[0], again[1], k, threshold, conf.refine_loss)
         counts["guided_last"] = len(again[0])
     return pose, noise, counts

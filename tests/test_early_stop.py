@@ -307,3 +307,18 @@ def test_a_smaller_margin_of_hypotheses_draws_fewer_and_finds_the_same_pose(monk
         assert t < 2e-3 and deg < 0.1, (t, deg)
     t, deg = pose_errors(small.pose_c2w, default.pose_c2w)
     assert t < 1e-4 and deg < 0.01, (t, deg)
+
+
+def test_the_keypoints_last_matching_reuses_the_candidates_before_it_and_matches_the_same(query):
+    """``keypoints_reuse``: the last 4 px matching filters the 12 px one's candidates (the pose moved
+    them little), and the pose is the one of every matching made afresh, to the bit."""
+    rt, conf, p = query
+    assert conf.keypoints_reuse
+    kept = replace(p)                        # a copy with a matcher of its own
+    reused = estimate(kept, conf, rt.models, "dsm", coordinate_map=False)
+    assert reused.extra["refine_matches"]["keypoints_alone"] and kept._matcher.reused >= 1
+    fresh = replace(p)
+    afresh = estimate(fresh, replace(conf, keypoints_reuse=False), rt.models, "dsm", coordinate_map=False)
+    assert fresh._matcher is None             # a new matcher for every matching
+    np.testing.assert_array_equal(reused.pose_c2w, afresh.pose_c2w)
+    assert reused.extra["refine_matches"] == afresh.extra["refine_matches"]
