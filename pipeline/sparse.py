@@ -232,6 +232,8 @@ class ProjectionMatcher:
 
     def __init__(self, kp: Keypoints, views, k: Intrinsics):
         self.kp, self.k = kp, k
+        self._kept = None            # (radius, projections, (qi, si, d)) of the last matching
+        self.reused = 0              # matchings that filtered the kept candidates (tests count them)
         views = [v for v in views if v.kp_xyz is not None and len(v.kp_xyz)]
         self.empty = not views or len(kp.xy) == 0
         if self.empty:
@@ -239,8 +241,6 @@ class ProjectionMatcher:
         self.xyz = np.concatenate([np.asarray(v.kp_xyz, np.float64) for v in views])
         self.desc = np.concatenate([np.asarray(v.kp_desc) for v in views])
         self.group = np.repeat(np.arange(len(views), dtype=np.int64), [len(v.kp_xyz) for v in views])
-        self._kept = None            # (radius, projections, (qi, si, d)) of the last matching
-        self.reused = 0              # matchings that filtered the kept candidates (tests count them)
 
     def match(self, pose_c2w: np.ndarray, radius_px: float, ratio: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
         """Pairs that are each other's best RootSIFT match among the keypoints within ``radius_px`` of

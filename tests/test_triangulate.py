@@ -112,6 +112,9 @@ def test_a_matching_from_a_nearby_pose_in_a_smaller_disc_filters_the_last_ones_c
     assert far.reused == 0
     for a, b in zip(moved, afresh(pose(0.05), 4.0)):
         np.testing.assert_array_equal(a, b)
+    no_keypoints = sparse.Keypoints(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8))
+    none = sparse.ProjectionMatcher(no_keypoints, views, k)
+    assert [len(x) for x in none.match(pose(0.0), 12.0)] == [0, 0] and none.reused == 0
 
 
 @pytest.fixture(scope="module")
