@@ -87,7 +87,7 @@ def _matching_afresh(matches_by_projection):
     made afresh by the baseline's own function, as that revision made it."""
     class Afresh:
         def __init__(self, kp, views, k):
-            self.kp, self.views, self.k, self.reused = kp, views, k, 0
+            self.kp, self.views, self.k = kp, views, k
 
         def match(self, pose_c2w, radius_px, ratio=0.9):
             return matches_by_projection(self.kp, self.views, pose_c2w, self.k, radius_px, ratio)

@@ -295,11 +295,12 @@ class Prepared:
         query, so that each matching may reuse the candidates of the one before (a copy of ``self`` made
         with ``dataclasses.replace`` gets its own); ``reuse=False``: a new one each time, every matching
         afresh (``MethodConfig.keypoints_reuse``)."""
-        if not reuse:
-            return sparse.ProjectionMatcher(self.query_keypoints(), self.views, self.pyr.intrinsics)
-        if self._matcher is None:
-            self._matcher = sparse.ProjectionMatcher(self.query_keypoints(), self.views, self.pyr.intrinsics)
-        return self._matcher
+        if reuse and self._matcher is not None:
+            return self._matcher
+        matcher = sparse.ProjectionMatcher(self.query_keypoints(), self.views, self.pyr.intrinsics)
+        if reuse:
+            self._matcher = matcher
+        return matcher
 
 
 def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,

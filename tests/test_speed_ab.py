@@ -51,3 +51,38 @@ def test_the_baseline_arm_can_take_the_disc_matching_and_the_store_connections_t
         assert db.execute("SELECT name FROM scenes").fetchone()["name"] == "one"
     steps = swaps[5][2].__globals__
     assert steps["sparse"] is sparse and steps["regress"] is swaps[0][2]
+
+
+def test_a_baseline_from_before_the_projection_matcher_matches_afresh_through_its_own_function(monkeypatch):
+    """``--baseline-sparse`` with a revision that has no ``ProjectionMatcher``: the baseline arm gets one
+    whose every matching is that revision's ``matches_by_projection`` call, never a reuse."""
+    from types import SimpleNamespace
+
+    from evaluation import speed_ab
+    from pipeline import sparse
+
+    calls = []
+
+    def old_matching(kp, views, pose, k, radius, ratio):
+        calls.append(radius)
+        return sparse.matches_by_projection(kp, views, pose, k, radius, ratio)
+
+    old = SimpleNamespace(disc_matches=sparse.disc_matches, pairs_within=sparse.pairs_within,
+                          matches_by_projection=old_matching)
+    monkeypatch.setattr(speed_ab, "baseline_module", lambda rev, path: old)
+    monkeypatch.setattr(speed_ab, "baseline_regress", lambda rev: None)
+    matcher_class = dict(((owner, attr), value) for owner, attr, value in
+                         speed_ab.baseline_swaps("any", sparse=True, store=False))[(sparse, "ProjectionMatcher")]
+    rng = np.random.default_rng(5)
+    xyz = np.column_stack([rng.uniform(-1, 1, 300), rng.uniform(-0.8, 0.8, 300), rng.uniform(1.5, 3.0, 300)])
+    desc = rng.integers(0, 40, (300, 128)).astype(np.uint8)
+    views = [SimpleNamespace(kp_xyz=xyz, kp_desc=desc)]
+    k = sparse.Intrinsics(525.0, 525.0, 320.0, 240.0)
+    u, v, _ = sparse.project_elementwise(xyz, np.eye(4), k)
+    kp = sparse.Keypoints(np.column_stack([u, v]).astype(np.float32), desc)
+    afresh = matcher_class(kp, views, k)
+    for radius in (12.0, 4.0):               # the second could reuse the first's candidates; it must not
+        fresh = sparse.ProjectionMatcher(kp, views, k).match(np.eye(4), radius)
+        for a, b in zip(afresh.match(np.eye(4), radius), fresh):
+            np.testing.assert_array_equal(a, b)
+    assert calls == [12.0, 4.0] and matcher_class.__module__ == old_matching.__module__
