@@ -33,6 +33,11 @@ from .features import STRIDES
 TOP_K = 16
 _PRESELECT = 3          # candidates kept before de-duplication, as a multiple of K
 THREADS = min(2, os.cpu_count() or 1)   # blocks of the finer levels' work run in parallel
+GATHER_CHUNK = 64
+"""Coarse cells whose scene windows a finer level gathers and correlates at a time: at 1/8, 600 cells'
+windows are 38 MB of float32 features, 64 cells' 4 MB. Gathered and multiplied chunk by chunk, they
+are read back from cache: TUM cabinet's 1/8 volume 43 -> 34 ms a call, the same volume to the bit
+(each chunk's products are the same batched matrix products)."""
 
 
 @dataclass
@@ -297,7 +302,11 @@ def fine_volume(query: np.ndarray, views: list[SceneView], world_to_ref: np.ndar
 
     def block(lo: int, hi: int):
         cb = cells[lo:hi]
-        corr = np.matmul(children[lo:hi], np.take(scene.feats, cb, axis=0).transpose(0, 2, 1))  # (b, 4, M)
+        corr = np.empty((hi - lo, 4, cb.shape[1]), np.float32)                  # (b, 4, M)
+        for a in range(lo, hi, GATHER_CHUNK):     # each chunk's windows gathered while they fit in cache
+            b = min(a + GATHER_CHUNK, hi)
+            np.matmul(children[a:b], np.take(scene.feats, cells[a:b], axis=0).transpose(0, 2, 1),
+                      out=corr[a - lo:b - lo])
         corr = np.where(scene.ok[cb][:, None, :], corr, -np.inf).reshape(4 * (hi - lo), -1)
         sel, valid = select_top_k(corr, scene.keys[cb], k, sort, group=4)
         parent = np.arange(4 * (hi - lo)) // 4

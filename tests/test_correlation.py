@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from pipeline import correlation
 from pipeline.camera import invert_pose
 from pipeline.correlation import coarse_volume, fine_volume, select_top_k, upsample
 
@@ -160,7 +161,7 @@ def _reference_volume(query, views, w2r, level, prev_ref, window, k):
 
 
 @pytest.mark.parametrize("window", [7, 5])
-def test_volumes_match_a_reference_one_cell_at_a_time(window):
+def test_volumes_match_a_reference_one_cell_at_a_time(window, monkeypatch):
     rng = np.random.default_rng(13)
     query, views = _random_scene(rng)
     w2r = invert_pose(views[0].pose)
@@ -172,12 +173,17 @@ def test_volumes_match_a_reference_one_cell_at_a_time(window):
     est = (a.norm.mean + a.norm.scale * a.coords[..., 0, :]).astype(np.float32)
     DROPPED.clear()
     corr, coords, valid = _reference_volume(query[1], views, w2r, 1, est, window, 16)
-    for threads in (1, 2):
+    first = None
+    # the windows gathered a chunk of coarse cells at a time: one cell, chunks that end mid-block, one chunk
+    for threads, chunk in [(1, correlation.GATHER_CHUNK), (2, correlation.GATHER_CHUNK), (1, 1), (2, 7), (1, 10 ** 6)]:
+        monkeypatch.setattr(correlation, "GATHER_CHUNK", chunk)
         b = fine_volume(query[1], views, w2r, 1, est, window=window, threads=threads)
         assert np.array_equal(b.valid, valid)
         assert np.allclose(b.corr, corr, atol=1e-6)
         assert np.allclose(b.coords[valid], coords[valid], atol=1e-5)
         assert not b.coords[~valid].any() and not b.corr[~valid].any()
+        first = b if first is None else first
+        assert np.array_equal(b.corr, first.corr) and np.array_equal(b.coords, first.coords)   # to the bit
     assert len(DROPPED) > 100               # the de-duplication was exercised
 
 
