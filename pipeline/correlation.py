@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import Intrinsics, invert_pose, project_elementwise, transform, transform_elementwise
-from .features import STRIDES
+from .features import STRIDES, as_float32
 
 TOP_K = 16
 _PRESELECT = 3          # candidates kept before de-duplication, as a multiple of K
@@ -229,7 +229,7 @@ def scene_level(views: list[SceneView], level: int, world_to_ref: np.ndarray) ->
     feats = np.zeros((n + 1, c), np.float32)
     xyz = np.full((n + 1, 3), np.nan, np.float32)
     for i, v in enumerate(views):
-        feats[i * hs * ws:(i + 1) * hs * ws] = np.asarray(v.feats[level]).reshape(-1, c)
+        feats[i * hs * ws:(i + 1) * hs * ws] = as_float32(np.asarray(v.feats[level]).reshape(-1, c))
         xyz[i * hs * ws:(i + 1) * hs * ws] = np.asarray(v.xyz[level]).reshape(-1, 3)
     ok = np.isfinite(xyz[:, 0])
     keys = _pixel_keys(xyz, world_to_ref, level_intrinsics(views[0].intrinsics, level))

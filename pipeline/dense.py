@@ -13,7 +13,7 @@ import numpy as np
 
 from .camera import invert_pose, transform
 from .correlation import TOP_K, CostVolume, SceneView, Temporal, coarse_volume, fine_volume, temporal_fusion, upsample
-from .features import Pyramid
+from .features import Pyramid, as_float32
 from .heads import Heads
 
 
@@ -98,7 +98,7 @@ def regress(pyr: Pyramid, views: list[SceneView], conf: DenseConfig, heads: Head
     # the views' features stay float16 (memory-mapped) here: each level's are converted to float32
     # once, as they are stacked (correlation.scene_level), far cheaper than converting gathered windows
     if temporal is not None:   # a video frame: the scene features, blended with the previous frame's
-        views = [replace(v, feats=[temporal_fusion(np.asarray(f, np.float32), x, temporal, lv)
+        views = [replace(v, feats=[temporal_fusion(as_float32(f), x, temporal, lv)
                                    if first <= lv < levels else f
                                    for lv, (f, x) in enumerate(zip(v.feats, v.xyz))]) for v in views]
     world_to_ref = invert_pose(views[0].pose)

@@ -43,6 +43,20 @@ def to_model_resolution(rgb: np.ndarray, k: Intrinsics) -> tuple[np.ndarray, Int
     return cv2.resize(rgb, (tw, th), interpolation=interp), k.scaled(tw / w, th / h)
 
 
+def as_float32(feats: np.ndarray) -> np.ndarray:
+    """Stored (float16) features as float32, the same values to the bit. Through OpenCV's conversion
+    (a multiplication by 1.0, which every float16 value but a NaN's payload survives exactly:
+    tests/test_correlation.py), since numpy converts float16 in software: 0.6-1.0 ms for a frame's
+    4 800 cells of 1/8, against 0.06. Any shape; a float32 array comes back as it is."""
+    feats = np.asarray(feats)
+    if feats.dtype == np.float32:
+        return feats
+    if feats.dtype != np.float16 or feats.size == 0:
+        return feats.astype(np.float32)
+    flat = np.ascontiguousarray(feats).reshape(-1, feats.shape[-1] if feats.ndim > 1 else 1)
+    return cv2.multiply(flat, 1.0, dtype=cv2.CV_32F).reshape(feats.shape)
+
+
 def l2_normalise(x: np.ndarray, axis: int = -1) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=axis, keepdims=True), 1e-8)
 

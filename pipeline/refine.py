@@ -25,7 +25,7 @@ import numpy as np
 
 from .camera import invert_pose
 from .correlation import SceneView, window_cells
-from .features import STRIDES
+from .features import STRIDES, as_float32
 from .pnp import no_correspondences
 
 CELL = STRIDES[-1]          # pixels per finest cell
@@ -99,11 +99,11 @@ def correspondences(coords_world: np.ndarray, query: np.ndarray, views: list[Sce
     for v in views:
         xyz = np.asarray(v.xyz[level])
         hs, ws = xyz.shape[:2]
-        feats = np.asarray(v.feats[level]).reshape(hs * ws, -1)
+        feats = as_float32(np.asarray(v.feats[level]).reshape(hs * ws, -1))   # once, not per gathered window
         w2c = invert_pose(v.pose)
         idx, inside = window_cells(x, v, level, window)                         # (P, d^2)
         inside &= np.isfinite(xyz.reshape(-1, 3)[idx, 0])
-        corr = np.einsum("pc,pmc->pm", q, feats[idx].astype(np.float32))
+        corr = np.einsum("pc,pmc->pm", q, feats[idx])
         corr = np.where(inside, corr, -np.inf)
         best = np.argmax(corr, axis=1)
         found = np.isfinite(corr[np.arange(len(best)), best])
@@ -111,7 +111,7 @@ def correspondences(coords_world: np.ndarray, query: np.ndarray, views: list[Sce
         if fine is None:
             pts, ok = xyz.reshape(-1, 3)[cell].astype(np.float64), np.ones(len(cell), bool)
         else:
-            at = fine(feats[cell].astype(np.float32), q[found])
+            at = fine(feats[cell], q[found])
             pts, ok = interpolate(xyz, w2c, np.stack([CELL * (cell % ws), CELL * (cell // ws)], axis=1) + at)
         out_pix.append(pix[found][ok])
         out_pts.append(pts[ok])

@@ -5,6 +5,7 @@ import pytest
 from pipeline import correlation
 from pipeline.camera import invert_pose
 from pipeline.correlation import coarse_volume, fine_volume, select_top_k, upsample
+from pipeline.features import as_float32
 
 
 def test_top_k_sorts_and_drops_duplicates():
@@ -203,3 +204,17 @@ def test_top_k_ties_go_to_the_lowest_column_and_dedup_keeps_the_best():
         for row in range(5):
             ref = _reference_pick(c[row], list(kk[row]), 4)
             assert sel[row, :len(ref)].tolist() == ref and valid[row].sum() == len(ref)
+
+
+@pytest.mark.parametrize("shape", [(1024, 64), (16, 64, 64), (65536,), (4, 16, 1024)])
+def test_stored_features_convert_to_float32_to_the_bit(shape):
+    every = np.arange(65536, dtype=np.uint16).view(np.float16).reshape(shape)   # every float16 value
+    out = as_float32(every)
+    assert out.dtype == np.float32 and out.shape == shape
+    ref = every.astype(np.float32)
+    value = ~np.isnan(ref)                  # -0, subnormals and infinities included
+    assert np.array_equal(out.view(np.uint32)[value], ref.view(np.uint32)[value])
+    assert np.isnan(out[~value]).all()      # a NaN stays one (a signalling NaN comes back quiet)
+    same = np.ones((3, 64), np.float32)
+    assert as_float32(same) is same
+    assert as_float32(np.zeros((0, 64), np.float16)).dtype == np.float32
