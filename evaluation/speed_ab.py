@@ -19,10 +19,11 @@ revision's disc matching (``pipeline/sparse.py``: ``disc_matches``, ``pairs_with
 ``ProjectionMatcher``, or for a revision without it each matching by its ``matches_by_projection``) and
 ``--baseline-store`` its SQLite connections (``scene_store/embedded.py``: ``SqliteMetadata._db``),
 ``--baseline-pose`` its order of the dense pose's steps (``pipeline/localize.py``: ``_dense_pose``, with
-the helpers it calls as of that revision). Everything else (backbone, retrieval, PnP, refinement) is this
-tree's code in both arms.
+the helpers it calls as of that revision), ``--baseline-refine`` its sub-cell refinement and
+coordinate-map rematch (``pipeline/refine.py``, ``pipeline/posed_map.py``). Everything else (backbone,
+retrieval, PnP, the keypoints) is this tree's code in both arms.
 ``--pose-only`` times what a request without ``return_coordinates`` waits for (the benchmark's p50),
-and the table then says how many queries got the same pose, to the bit, in both arms.
+and the table then says how many queries got the same pose in both arms, to the bit and within 1 nm.
 """
 from __future__ import annotations
 
@@ -63,7 +64,8 @@ def baseline_regress(rev: str):
     return baseline_module(rev, "pipeline/dense.py").regress
 
 
-def baseline_swaps(rev: str, sparse: bool, store: bool, pose_steps: bool = False) -> list[tuple[object, str, object]]:
+def baseline_swaps(rev: str, sparse: bool, store: bool, pose_steps: bool = False,
+                   refinement: bool = False) -> list[tuple[object, str, object]]:
     """(owner, attribute, the baseline's value) for everything the baseline arm takes from ``rev``."""
     from pipeline import localize as pl
     from pipeline import sparse as ps
@@ -79,6 +81,9 @@ def baseline_swaps(rev: str, sparse: bool, store: bool, pose_steps: bool = False
         swaps.append((SqliteMetadata, "_db", baseline_module(rev, "scene_store/embedded.py").SqliteMetadata._db))
     if pose_steps:
         swaps.append((pl, "_dense_pose", baseline_module(rev, "pipeline/localize.py")._dense_pose))
+    if refinement:      # localize calls them as refine.correspondences and posed_map.rematch
+        swaps += [(pl, "refine", baseline_module(rev, "pipeline/refine.py")),
+                  (pl, "posed_map", baseline_module(rev, "pipeline/posed_map.py"))]
     return swaps
 
 
@@ -108,7 +113,8 @@ def _spinning_session(path, threads):
 
 def run(data_dir: Path, store_dir: Path, rgb_k, rev: str, n_queries: int, methods: Sequence[str],
         spinning: bool, threads: int, rounds: int = 2, sparse: bool = False, store_connections: bool = False,
-        pose_only: bool = False, split: Path | None = None, pose_steps: bool = False) -> dict:
+        pose_only: bool = False, split: Path | None = None, pose_steps: bool = False,
+        refinement: bool = False) -> dict:
     import faiss
     from threadpoolctl import threadpool_limits
 
@@ -136,7 +142,7 @@ def run(data_dir: Path, store_dir: Path, rgb_k, rev: str, n_queries: int, method
             pm._session = own
     else:       # the same onnxruntime sessions in both arms: two loads of one model read 42 against 45 ms
         before = after
-    swaps = baseline_swaps(rev, sparse, store_connections, pose_steps)
+    swaps = baseline_swaps(rev, sparse, store_connections, pose_steps, refinement)
     own = [(owner, attr, getattr(owner, attr)) for owner, attr, _ in swaps]
     arms = {"before": (before, threads, swaps), "after": (after, 1, own)}
     rows: dict = {}
@@ -167,11 +173,18 @@ def run(data_dir: Path, store_dir: Path, rgb_k, rev: str, n_queries: int, method
     for m in methods:
         pairs = [v for (mm, _, _), v in poses.items() if mm == m]
         out[f"same|{m}"] = sum(_same(v["before"], v["after"]) for v in pairs) / len(pairs)
+        out[f"close|{m}"] = sum(_same(v["before"], v["after"], CLOSE) for v in pairs) / len(pairs)
     return out
 
 
-def _same(a, b) -> bool:
-    return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
+CLOSE = 1e-9
+"""Poses whose every entry agrees within this (metres; radians, near enough) count as "within 1 nm": a
+float64 rounding apart, which some queries are between two runs of the same code in one process."""
+
+
+def _same(a, b, tol: float = 0.0) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None
+                                         and (np.array_equal(a, b) if tol == 0 else np.abs(a - b).max() <= tol))
 
 
 def format_ab(medians: dict, methods: Sequence[str]) -> str:
@@ -185,7 +198,10 @@ def format_ab(medians: dict, methods: Sequence[str]) -> str:
         if any(c != "-" for c in cells):
             lines.append(f"| {s} | " + " | ".join(cells) + " |")
     if all(f"same|{m}" in medians for m in methods):
-        lines.append("same pose in both arms: " + ", ".join(f"{m} {100 * medians[f'same|{m}']:.0f} %" for m in methods))
+        lines.append("same pose in both arms, to the bit: " + ", ".join(f"{m} {100 * medians[f'same|{m}']:.0f} %"
+                                                                      for m in methods))
+    if all(f"close|{m}" in medians for m in methods):
+        lines.append("within 1 nm: " + ", ".join(f"{m} {100 * medians[f'close|{m}']:.0f} %" for m in methods))
     if "sparse" in methods:
         for arm in ("before", "after"):
             sp = medians[f"{arm}|sparse"]["query"]
@@ -211,6 +227,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="the baseline's SQLite connections too (scene_store/embedded.py)")
     p.add_argument("--baseline-pose", action="store_true",
                    help="the baseline's order of the dense pose's steps too (pipeline/localize.py: _dense_pose)")
+    p.add_argument("--baseline-refine", action="store_true",
+                   help="the baseline's sub-cell refinement and coordinate-map rematch too (pipeline/refine.py, "
+                        "pipeline/posed_map.py)")
     p.add_argument("--pose-only", action="store_true", help="no coordinate map: the pose's latency, as the benchmark's")
     args = p.parse_args(argv)
     from .bench import parse_intrinsics
@@ -218,7 +237,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     methods = [m for m in args.methods.split(",") if m]
     medians = run(args.data_dir, args.store, parse_intrinsics(args.rgb_intrinsics, "--rgb-intrinsics"), args.baseline,
                   args.queries, methods, args.baseline_spinning, args.baseline_threads, args.rounds,
-                  args.baseline_sparse, args.baseline_store, args.pose_only, args.split, args.baseline_pose)
+                  args.baseline_sparse, args.baseline_store, args.pose_only, args.split, args.baseline_pose,
+                  args.baseline_refine)
     print(format_ab(medians, methods))
     return 0
 

@@ -58,7 +58,7 @@ def extract(rgb: np.ndarray, k: Intrinsics) -> tuple[Keypoints, Intrinsics]:
         return Keypoints(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8)), k
     desc = desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-6)
     desc = np.clip(np.sqrt(desc) * 512, 0, 255).astype(np.uint8)
-    xy = np.array([p.pt for p in kps], np.float32)
+    xy = cv2.KeyPoint_convert(kps).reshape(-1, 2)     # the same float32 pixels, without a Python loop
     return Keypoints(xy, desc), k
 
 

@@ -23,22 +23,41 @@ def test_ab_table_rows_and_ratios():
     assert "| backbone | 60 | 30 | 2.00x | 60 | 30 | 2.00x |" in text
     assert "| correlation | - | - | - | 300 | 100 | 3.00x |" in text
     assert "before: dsm/sparse 2.00" in text and "after: dsm/sparse 0.80" in text
+    med.update({"same|sparse": 1.0, "same|dsm": 0.5, "close|sparse": 1.0, "close|dsm": 1.0})
+    text = format_ab(med, ["sparse", "dsm"])
+    assert "same pose in both arms, to the bit: sparse 100 %, dsm 50 %" in text
+    assert "within 1 nm: sparse 100 %, dsm 100 %" in text
+
+
+def test_poses_a_rounding_apart_count_as_close_not_the_same():
+    from evaluation.speed_ab import CLOSE, _same
+
+    a = np.eye(4)
+    b = a.copy()
+    b[0, 3] += 3e-15
+    assert not _same(a, b) and _same(a, b, CLOSE) and _same(a, a) and _same(None, None)
+    b[0, 3] += 1e-6
+    assert not _same(a, b, CLOSE) and not _same(a, None, CLOSE)
 
 
 def test_the_baseline_arm_can_take_the_disc_matching_and_the_store_connections_too(tmp_path):
-    """``--baseline-sparse`` / ``--baseline-store`` / ``--baseline-pose``: that revision's functions, working
+    """``--baseline-sparse`` / ``--baseline-store`` / ``--baseline-pose`` / ``--baseline-refine``: that revision's functions, working
     on this tree's objects (HEAD here, so the same matches and the same rows); the baseline's pose steps
     reach this tree's modules (``from . import``) and the baseline's dense stage."""
     from evaluation.speed_ab import baseline_swaps
     from pipeline import localize, sparse
     from scene_store.embedded import SqliteMetadata
 
-    swaps = baseline_swaps("HEAD", sparse=True, store=True, pose_steps=True)
+    swaps = baseline_swaps("HEAD", sparse=True, store=True, pose_steps=True, refinement=True)
     assert [(owner, attr) for owner, attr, _ in swaps] == [
         (localize, "regress"), (sparse, "disc_matches"), (sparse, "pairs_within"), (sparse, "ProjectionMatcher"),
-        (SqliteMetadata, "_db"), (localize, "_dense_pose")]
-    assert all(value is not getattr(owner, attr) and value.__module__.startswith("baseline_")
+        (SqliteMetadata, "_db"), (localize, "_dense_pose"), (localize, "refine"), (localize, "posed_map")]
+    assert all(value is not getattr(owner, attr)
+               and getattr(value, "__module__", getattr(value, "__name__", "")).startswith("baseline_")
                for owner, attr, value in swaps)
+    # the baseline's refinement and rematch, where localize calls them, on the baseline's correlation helpers
+    assert callable(swaps[6][2].correspondences) and callable(swaps[7][2].rematch)
+    assert swaps[6][2].window_cells.__module__ == "baseline_correlation"
     rng = np.random.default_rng(3)
     q_xy, s_uv = rng.uniform(0, 100, (200, 2)), rng.uniform(0, 100, (300, 2))
     q_desc, s_desc = (rng.integers(0, 60, (n, 128)).astype(np.uint8) for n in (200, 300))
