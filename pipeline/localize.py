@@ -431,7 +431,12 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
         # it, instead of after the wait (a query whose keypoints turn out too few then made it for nothing)
         sifting = p.keypoints is not None and not p.keypoints.done()
         stop = _cells_pnp(p, conf, dense, timings) if sifting else None
-        if _keypoints_may_stand_alone(p, conf):
+        if not _keypoints_may_stand_alone(p, conf):
+            # made for nothing, and dropped: the finest level's RANSAC is seeded by no stop here, as when
+            # SIFT's thread ended first (seeded by it only when SIFT was slower, a query's pose depended on
+            # which thread finished first: TUM cabinet's 14-keypoint query, 0.36 mm between two runs)
+            stop = None
+        else:
             if stop is None:
                 stop = _cells_pnp(p, conf, dense, timings)
             pnp, guided = stop[3], _guided(p, conf, stop[3], timings)

@@ -133,6 +133,32 @@ def test_the_stops_pnp_made_before_or_after_the_keypoints_gives_the_same_pose(qu
                 np.testing.assert_array_equal(x, y)
 
 
+def test_a_query_whose_keypoints_cannot_stand_alone_gets_one_pose_whichever_thread_ends_first(query, monkeypatch):
+    """Where the keypoints are too few to stand alone, the stop's PnP that ran while SIFT's thread was
+    at work is dropped: the finest level's RANSAC is seeded by nothing, as when SIFT ended first, and
+    gives the same pose to the bit (seeded by that PnP, it moved a TUM query's pose by 0.4 mm, run to
+    run)."""
+    import pipeline.localize as localize_module
+
+    rt, conf, p = query
+    seeds = []
+    real = localize_module.solve_pnp
+
+    def observed(*args, **kwargs):
+        seeds.append(kwargs.get("initial_pose"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(localize_module, "solve_pnp", observed)
+    never = replace(conf, keypoints_alone_from=len(p.query_keypoints().xy) * len(p.views) + 1)
+    ended = _dense_pose(p, never, rt.models, None, {}, {})
+    assert len(seeds) == 1 and seeds[-1] is None          # no stop's PnP: the finest RANSAC alone
+    running = _dense_pose(replace(p, keypoints=_StillRunning(p.keypoints)), never, rt.models, None, {}, {})
+    assert len(seeds) == 3 and seeds[-1] is None          # the stop's (made beside SIFT), then the finest, unseeded
+    assert ended[0].finest and running[0].finest and ended[4].ok
+    np.testing.assert_array_equal(ended[4].pose_c2w, running[4].pose_c2w)
+    np.testing.assert_array_equal(ended[4].inliers, running[4].inliers)
+
+
 def test_a_second_round_of_keypoints_makes_the_pose_independent_of_the_first_pose(api, icl):
     """The keypoints matched again from their own RANSAC pose (``keypoints_rounds=2``) give the same
     pose from the coarse stop (top-1's, ``stop_top1``) as from the finest level (Net_coords'), to a
