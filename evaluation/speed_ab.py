@@ -174,7 +174,16 @@ def run(data_dir: Path, store_dir: Path, rgb_k, rev: str, n_queries: int, method
         pairs = [v for (mm, _, _), v in poses.items() if mm == m]
         out[f"same|{m}"] = sum(_same(v["before"], v["after"]) for v in pairs) / len(pairs)
         out[f"close|{m}"] = sum(_same(v["before"], v["after"], CLOSE) for v in pairs) / len(pairs)
+        out[f"paired|{m}"] = paired_difference(rows[("before", m)], rows[("after", m)])
     return out
+
+
+def paired_difference(before: list[dict], after: list[dict]) -> float:
+    """The median over queries of after's query time less before's (ms), the two lists in the order the
+    queries ran (each query's two arms back to back). Why beside the arms' medians: those move with
+    the machine's state from one query to the next (the same `sparse` code 139 and 150 ms in one
+    run's two arms), while a query's two arms ran seconds apart."""
+    return float(np.median([a["query"] - b["query"] for b, a in zip(before, after, strict=True)]))
 
 
 CLOSE = 1e-9
@@ -202,6 +211,9 @@ def format_ab(medians: dict, methods: Sequence[str]) -> str:
                                                                       for m in methods))
     if all(f"close|{m}" in medians for m in methods):
         lines.append("within 1 nm: " + ", ".join(f"{m} {100 * medians[f'close|{m}']:.0f} %" for m in methods))
+    if all(f"paired|{m}" in medians for m in methods):
+        lines.append("query, after less before, the median of the paired differences: "
+                     + ", ".join(f"{m} {medians[f'paired|{m}']:+.1f} ms" for m in methods))
     if "sparse" in methods:
         for arm in ("before", "after"):
             sp = medians[f"{arm}|sparse"]["query"]

@@ -27,6 +27,16 @@ def test_ab_table_rows_and_ratios():
     text = format_ab(med, ["sparse", "dsm"])
     assert "same pose in both arms, to the bit: sparse 100 %, dsm 50 %" in text
     assert "within 1 nm: sparse 100 %, dsm 100 %" in text
+    med.update({"paired|sparse": 0.25, "paired|dsm": -10.0})
+    assert "the median of the paired differences: sparse +0.2 ms, dsm -10.0 ms" in format_ab(med, ["sparse", "dsm"])
+
+
+def test_the_paired_difference_is_the_median_of_each_querys_two_arms():
+    from evaluation.speed_ab import paired_difference
+
+    before = [{"query": q} for q in (100.0, 200.0, 150.0)]      # the machine slowed down mid-run
+    after = [{"query": q} for q in (95.0, 190.0, 149.0)]
+    assert paired_difference(before, after) == -5.0
 
 
 def test_poses_a_rounding_apart_count_as_close_not_the_same():
