@@ -188,7 +188,9 @@ def paired_difference(before: list[dict], after: list[dict]) -> float:
 
 CLOSE = 1e-9
 """Poses whose every entry agrees within this (metres; radians, near enough) count as "within 1 nm": a
-float64 rounding apart, which some queries are between two runs of the same code in one process."""
+float64 rounding apart. Two runs of the same code gave TUM queries poses that far apart, until a pose
+stopped depending on which thread finished first (docs/history/speed.md, "The dense path's release");
+a change that reorders a sum may still."""
 
 
 def _same(a, b, tol: float = 0.0) -> bool:
