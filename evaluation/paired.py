@@ -4,6 +4,9 @@ Two methods scored on the same queries differ only on the *discordant* ones: tho
 within the thresholds and the other does not. Under "no difference", each discordant query is a fair
 coin, so the exact two-sided sign test (McNemar's, exact) says how often a split at least this uneven
 comes from chance. A lead of a few queries out of 212 is usually noise; this says how much.
+The same pairing says how much faster one method is: the median over queries of its latency (and
+CPU until the pose) less the other's, which the machine's drift from one query to the next moves
+far less than the two medians.
 
     python -m evaluation.paired docs/results/kitchen-revisit.json dsm sparse
 """
@@ -14,6 +17,8 @@ import json
 import sys
 from math import comb
 from pathlib import Path
+
+import numpy as np
 
 from .metrics import POSE_THRESHOLDS, query_records
 
@@ -45,6 +50,21 @@ def paired(result: dict, a: str, b: str, thresholds=POSE_THRESHOLDS) -> list[dic
     return rows
 
 
+def median_difference(a: list[float], b: list[float]) -> float:
+    """The median of ``a[i] - b[i]``: two measures of the same items, paired."""
+    return float(np.median(np.subtract(a, b))) if len(a) else float("nan")
+
+
+def paired_times(result: dict, a: str, b: str) -> dict:
+    """``a``'s latency and CPU until the pose less ``b``'s, the median over the queries both timed (ms)."""
+    recs = [query_records(q, (a, b)) for q in result["queries"]]
+    out = {}
+    for key in ("latency_ms", "cpu_ms"):
+        pairs = [(ra[key], rb[key]) for ra, rb in recs if ra.get(key) is not None and rb.get(key) is not None]
+        out[key] = median_difference([x for x, _ in pairs], [y for _, y in pairs])
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("result", type=Path, help="a dsmloc bench --json file")
@@ -52,13 +72,16 @@ def main(argv=None) -> int:
     p.add_argument("b", help="another method of that run")
     args = p.parse_args(argv)
     try:
-        rows = paired(json.loads(args.result.read_text()), args.a, args.b)
+        result = json.loads(args.result.read_text())
+        rows, times = paired(result, args.a, args.b), paired_times(result, args.a, args.b)
     except (OSError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     for r in rows:
         print(f"within {r['t_cm']:g} cm, {r['r_deg']:g}°: only {args.a} {r['only_a']}, only {args.b} {r['only_b']}"
               f" -> sign test p = {r['p']:.2f}")
+    print(f"{args.a} less {args.b}, the median over queries: latency {times['latency_ms']:+.1f} ms, "
+          f"CPU until the pose {times['cpu_ms']:+.1f} ms")
     return 0
 
 

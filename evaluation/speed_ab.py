@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .paired import median_difference
+
 REPO = Path(__file__).resolve().parents[1]
 STAGES = ("backbone", "retrieval", "covisible_retrieval", "matching", "correlation", "heads", "pnp", "refine", "query")
 
@@ -183,7 +185,9 @@ def paired_difference(before: list[dict], after: list[dict]) -> float:
     queries ran (each query's two arms back to back). Why beside the arms' medians: those move with
     the machine's state from one query to the next (the same `sparse` code 139 and 150 ms in one
     run's two arms), while a query's two arms ran seconds apart."""
-    return float(np.median([a["query"] - b["query"] for b, a in zip(before, after, strict=True)]))
+    if len(before) != len(after):
+        raise ValueError(f"{len(before)} queries before against {len(after)} after: not paired")
+    return median_difference([a["query"] for a in after], [b["query"] for b in before])
 
 
 CLOSE = 1e-9

@@ -36,8 +36,10 @@ THREADS = min(2, os.cpu_count() or 1)   # blocks of the finer levels' work run i
 GATHER_CHUNK = 64
 """Coarse cells whose scene windows a finer level gathers and correlates at a time: at 1/8, 600 cells'
 windows are 38 MB of float32 features, 64 cells' 4 MB. Gathered and multiplied chunk by chunk, they
-are read back from cache: TUM cabinet's 1/8 volume 43 -> 34 ms a call, the same volume to the bit
-(each chunk's products are the same batched matrix products)."""
+are read back from cache, the same volume to the bit (each chunk's products are the same batched
+matrix products): TUM cabinet's 1/8 volume 43 -> 34 ms a call on captured calls; with the float16
+conversion of ``features.as_float32``, TUM's correlation stage 68 -> 51 ms a query
+(``docs/results/speed-ab-dense-path-tum.txt``)."""
 
 
 @dataclass

@@ -46,8 +46,10 @@ def to_model_resolution(rgb: np.ndarray, k: Intrinsics) -> tuple[np.ndarray, Int
 def as_float32(feats: np.ndarray) -> np.ndarray:
     """Stored (float16) features as float32, the same values to the bit. Through OpenCV's conversion
     (a multiplication by 1.0, which every float16 value but a NaN's payload survives exactly:
-    tests/test_correlation.py), since numpy converts float16 in software: 0.6-1.0 ms for a frame's
-    4 800 cells of 1/8, against 0.06. Any shape; a float32 array comes back as it is."""
+    tests/test_correlation.py), since numpy converts float16 in software. A frame's 4 800 cells of
+    1/8: 0.6-1.0 ms against 0.06 converted again and again in a loop; 0.7-1.5 against 0.2-0.7 where
+    each conversion is of another frame, into fresh memory, as in a query (the coordinate map's ten
+    frames, captured kitchen calls). Any shape; a float32 array comes back as it is."""
     feats = np.asarray(feats)
     if feats.dtype == np.float32:
         return feats

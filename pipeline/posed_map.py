@@ -47,7 +47,10 @@ def accepted(coords_world: np.ndarray, pose_c2w: np.ndarray, intrinsics: Intrins
 def _gather(views: list[SceneView], level: int, sizes: np.ndarray, at: np.ndarray, c: int) -> np.ndarray:
     """(len(at), C) float32 features of the stacked views' cells ``at`` (row ``sizes[n] + i`` is cell i
     of view n), read from each view's (memory-mapped, float16) array, converted whole by OpenCV
-    (``as_float32``: cheaper than numpy's conversion of the rows asked for, 12.5 -> 11.5 ms a call)."""
+    (``as_float32``: cheaper than numpy's conversion of the rows asked for, 12.5 -> 11.5 ms a
+    :func:`rematch` call on captured kitchen calls). Each of rematch's two passes converts again: every
+    frame converted once and held for both took longer (9.4-11.4 against 8.7-8.9 ms a call), as ten
+    frames' float32 features need fresh memory where one frame's at a time reuses the last's."""
     out = np.empty((len(at), c), np.float32)
     n = np.searchsorted(sizes, at, side="right") - 1
     for i, v in enumerate(views):

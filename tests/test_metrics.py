@@ -132,6 +132,21 @@ def test_paired_comparison_counts_discordant_queries_and_tests_them():
         paired(result, "a", "c")
 
 
+def test_paired_times_are_the_median_of_each_querys_difference():
+    from evaluation.paired import paired_times
+
+    def rec(latency, cpu):
+        return {"localized": True, "t_m": 0.01, "r_deg": 0.1, "latency_ms": latency, "cpu_ms": cpu}
+
+    result = {"queries": [   # the machine slowed down mid-run: the medians of each method would say less
+        {"name": "q1", "methods": {"a": rec(90.0, 180.0), "b": rec(100.0, 200.0)}},
+        {"name": "q2", "methods": {"a": rec(190.0, 380.0), "b": rec(200.0, 400.0)}},
+        {"name": "q3", "methods": {"a": rec(149.0, 300.0), "b": rec(150.0, 300.0)}},
+        {"name": "untimed", "methods": {"a": rec(None, None), "b": rec(1.0, 1.0)}},
+    ]}
+    assert paired_times(result, "a", "b") == {"latency_ms": -10.0, "cpu_ms": -20.0}
+
+
 def test_drift_finds_one_rigid_motion_between_the_worlds_and_nothing_where_there_is_none(tmp_path):
     from evaluation.drift import drift, fit_rigid
 
