@@ -33,7 +33,7 @@ import subprocess
 import sys
 import time
 import types
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -66,26 +66,51 @@ def baseline_regress(rev: str):
     return baseline_module(rev, "pipeline/dense.py").regress
 
 
-def baseline_swaps(rev: str, sparse: bool, store: bool, pose_steps: bool = False,
-                   refinement: bool = False) -> list[tuple[object, str, object]]:
-    """(owner, attribute, the baseline's value) for everything the baseline arm takes from ``rev``."""
-    from pipeline import localize as pl
-    from pipeline import sparse as ps
+def _sparse_swaps(rev: str, pl, ps) -> list:
+    old = baseline_module(rev, "pipeline/sparse.py")
+    matcher = getattr(old, "ProjectionMatcher", None) or _matching_afresh(old.matches_by_projection)
+    return [(ps, "disc_matches", old.disc_matches), (ps, "pairs_within", old.pairs_within),
+            (ps, "ProjectionMatcher", matcher)]
+
+
+def _store_swaps(rev: str, pl, ps) -> list:
     from scene_store.embedded import SqliteMetadata
 
+    return [(SqliteMetadata, "_db", baseline_module(rev, "scene_store/embedded.py").SqliteMetadata._db)]
+
+
+def _pose_swaps(rev: str, pl, ps) -> list:
+    return [(pl, "_dense_pose", baseline_module(rev, "pipeline/localize.py")._dense_pose)]
+
+
+def _refine_swaps(rev: str, pl, ps) -> list:      # localize calls them as refine.correspondences and posed_map.rematch
+    return [(pl, "refine", baseline_module(rev, "pipeline/refine.py")),
+            (pl, "posed_map", baseline_module(rev, "pipeline/posed_map.py"))]
+
+
+PARTS = {
+    "sparse": _sparse_swaps,    # pipeline/sparse.py: disc_matches, pairs_within, ProjectionMatcher
+    "store": _store_swaps,      # scene_store/embedded.py: SqliteMetadata._db, its SQLite connections
+    "pose": _pose_swaps,        # pipeline/localize.py: _dense_pose, the order of the dense pose's steps
+    "refine": _refine_swaps,    # pipeline/refine.py and pipeline/posed_map.py
+}
+"""What the baseline arm may take from its revision besides the dense stage, by name, in the order
+they are swapped in (``--baseline-sparse``, ``--baseline-store``, ``--baseline-pose``, ``--baseline-refine``)."""
+
+
+def baseline_swaps(rev: str, parts: Collection[str] = ()) -> list[tuple[object, str, object]]:
+    """(owner, attribute, the baseline's value) for everything the baseline arm takes from ``rev``: the
+    dense stage always, and each of :data:`PARTS` named in ``parts``."""
+    from pipeline import localize as pl
+    from pipeline import sparse as ps
+
+    unknown = set(parts) - set(PARTS)
+    if unknown:
+        raise ValueError(f"unknown baseline parts {sorted(unknown)}; known: {', '.join(PARTS)}")
     swaps = [(pl, "regress", baseline_regress(rev))]      # the dense stage, first estimate included
-    if sparse:
-        old = baseline_module(rev, "pipeline/sparse.py")
-        matcher = getattr(old, "ProjectionMatcher", None) or _matching_afresh(old.matches_by_projection)
-        swaps += [(ps, "disc_matches", old.disc_matches), (ps, "pairs_within", old.pairs_within),
-                  (ps, "ProjectionMatcher", matcher)]
-    if store:
-        swaps.append((SqliteMetadata, "_db", baseline_module(rev, "scene_store/embedded.py").SqliteMetadata._db))
-    if pose_steps:
-        swaps.append((pl, "_dense_pose", baseline_module(rev, "pipeline/localize.py")._dense_pose))
-    if refinement:      # localize calls them as refine.correspondences and posed_map.rematch
-        swaps += [(pl, "refine", baseline_module(rev, "pipeline/refine.py")),
-                  (pl, "posed_map", baseline_module(rev, "pipeline/posed_map.py"))]
+    for name, make in PARTS.items():
+        if name in parts:
+            swaps += make(rev, pl, ps)
     return swaps
 
 
@@ -114,9 +139,8 @@ def _spinning_session(path, threads):
 
 
 def run(data_dir: Path, store_dir: Path, rgb_k, rev: str, n_queries: int, methods: Sequence[str],
-        spinning: bool, threads: int, rounds: int = 2, sparse: bool = False, store_connections: bool = False,
-        pose_only: bool = False, split: Path | None = None, pose_steps: bool = False,
-        refinement: bool = False) -> dict:
+        spinning: bool, threads: int, rounds: int = 2, parts: Collection[str] = (),
+        pose_only: bool = False, split: Path | None = None) -> dict:
     import faiss
     from threadpoolctl import threadpool_limits
 
@@ -144,7 +168,7 @@ def run(data_dir: Path, store_dir: Path, rgb_k, rev: str, n_queries: int, method
             pm._session = own
     else:       # the same onnxruntime sessions in both arms: two loads of one model read 42 against 45 ms
         before = after
-    swaps = baseline_swaps(rev, sparse, store_connections, pose_steps, refinement)
+    swaps = baseline_swaps(rev, parts)
     own = [(owner, attr, getattr(owner, attr)) for owner, attr, _ in swaps]
     arms = {"before": (before, threads, swaps), "after": (after, 1, own)}
     rows: dict = {}
@@ -253,10 +277,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .bench import parse_intrinsics
 
     methods = [m for m in args.methods.split(",") if m]
+    parts = {name for name in PARTS if getattr(args, f"baseline_{name}")}
     medians = run(args.data_dir, args.store, parse_intrinsics(args.rgb_intrinsics, "--rgb-intrinsics"), args.baseline,
-                  args.queries, methods, args.baseline_spinning, args.baseline_threads, args.rounds,
-                  args.baseline_sparse, args.baseline_store, args.pose_only, args.split, args.baseline_pose,
-                  args.baseline_refine)
+                  args.queries, methods, args.baseline_spinning, args.baseline_threads, args.rounds, parts,
+                  args.pose_only, args.split)
     print(format_ab(medians, methods))
     return 0
 

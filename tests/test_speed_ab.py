@@ -1,5 +1,6 @@
 """evaluation.speed_ab: the baseline revision's dense stage loads beside this tree's, and the table."""
 import numpy as np
+import pytest
 
 from evaluation.speed_ab import baseline_regress, format_ab
 from pipeline.dense import DenseConfig, regress
@@ -58,7 +59,7 @@ def test_the_baseline_arm_can_take_the_disc_matching_and_the_store_connections_t
     from pipeline import localize, sparse
     from scene_store.embedded import SqliteMetadata
 
-    swaps = baseline_swaps("HEAD", sparse=True, store=True, pose_steps=True, refinement=True)
+    swaps = baseline_swaps("HEAD", {"sparse", "store", "pose", "refine"})
     assert [(owner, attr) for owner, attr, _ in swaps] == [
         (localize, "regress"), (sparse, "disc_matches"), (sparse, "pairs_within"), (sparse, "ProjectionMatcher"),
         (SqliteMetadata, "_db"), (localize, "_dense_pose"), (localize, "refine"), (localize, "posed_map")]
@@ -80,6 +81,8 @@ def test_the_baseline_arm_can_take_the_disc_matching_and_the_store_connections_t
         assert db.execute("SELECT name FROM scenes").fetchone()["name"] == "one"
     steps = swaps[5][2].__globals__
     assert steps["sparse"] is sparse and steps["regress"] is swaps[0][2]
+    with pytest.raises(ValueError, match=r"unknown baseline parts \['sprase'\]"):
+        baseline_swaps("HEAD", {"sprase"})
 
 
 def test_a_baseline_from_before_the_projection_matcher_matches_afresh_through_its_own_function(monkeypatch):
@@ -101,7 +104,7 @@ def test_a_baseline_from_before_the_projection_matcher_matches_afresh_through_it
     monkeypatch.setattr(speed_ab, "baseline_module", lambda rev, path: old)
     monkeypatch.setattr(speed_ab, "baseline_regress", lambda rev: None)
     matcher_class = dict(((owner, attr), value) for owner, attr, value in
-                         speed_ab.baseline_swaps("any", sparse=True, store=False))[(sparse, "ProjectionMatcher")]
+                         speed_ab.baseline_swaps("any", {"sparse"}))[(sparse, "ProjectionMatcher")]
     rng = np.random.default_rng(5)
     xyz = np.column_stack([rng.uniform(-1, 1, 300), rng.uniform(-0.8, 0.8, 300), rng.uniform(1.5, 3.0, 300)])
     desc = rng.integers(0, 40, (300, 128)).astype(np.uint8)
