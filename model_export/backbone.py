@@ -27,16 +27,21 @@ def pretrained_xfeat():
 
 
 class XFeatDense(torch.nn.Module):
-    """Grayscale image in [0, 1] (1, 1, H, W) -> L2-normalised descriptors (1, 64, H/8, W/8)
-    and the keypoint reliability heatmap (1, 1, H/8, W/8)."""
+    """Grayscale image in [0, 1] (1, 1, H, W) -> L2-normalised descriptors (1, 64, H/8, W/8).
+
+    XFeat's keypoint logits and reliability heatmap are left out of the graph: nothing in the service
+    reads them (SIFT gives the keypoints), and onnxruntime runs every node of a graph whichever outputs
+    are asked for, so the heatmap's head cost about 1 ms on each query and registered frame (kitchen
+    frames, 200 runs alternating: -1.0 ms of wall time and -1.1 to -1.7 of CPU paired, on one thread
+    and on two; the same descriptors to the bit)."""
 
     def __init__(self):
         super().__init__()
         self.net = pretrained_xfeat()
 
     def forward(self, gray: torch.Tensor):
-        feats, _keypoints, heatmap = self.net(gray)
-        return F.normalize(feats, dim=1), heatmap
+        feats, _keypoints, _heatmap = self.net(gray)
+        return F.normalize(feats, dim=1)
 
 
 # XFeat's raw 1/8 descriptors have a nearly constant norm (tests/test_model_export.py measures it on
@@ -68,7 +73,7 @@ class XFeatFine(torch.nn.Module):
 def export(path, opset: int = 17) -> None:
     model = XFeatDense().eval()
     dummy = torch.rand(1, 1, *INPUT_HW)
-    torch.onnx.export(model, (dummy,), str(path), input_names=["gray"], output_names=["descriptors", "heatmap"],
+    torch.onnx.export(model, (dummy,), str(path), input_names=["gray"], output_names=["descriptors"],
                       opset_version=opset, dynamo=False)
 
 

@@ -71,9 +71,10 @@ def test_backbone_onnx_matches_torch(models, request, source):
 
     rgb = (request.getfixturevalue("icl_frames")[0] if source == "icl" else request.getfixturevalue("demo_room").frames[0]).rgb
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)[None, None] / 255.0
+    assert [o.name for o in models.backbone.session.get_outputs()] == ["descriptors"]   # no unused head to run
     onnx = models.backbone.session.run(None, {"gray": gray})[0]
     with torch.no_grad():
-        ref = XFeatDense().eval()(torch.from_numpy(gray))[0].numpy()
+        ref = XFeatDense().eval()(torch.from_numpy(gray)).numpy()
     # unit descriptors; onnxruntime fuses conv + batch-norm, so agreement is to float32 rounding
     assert np.abs(onnx - ref).max() < 1e-3 and np.abs(onnx - ref).mean() < 1e-5
 
