@@ -5,8 +5,9 @@ within the thresholds and the other does not. Under "no difference", each discor
 coin, so the exact two-sided sign test (McNemar's, exact) says how often a split at least this uneven
 comes from chance. A lead of a few queries out of 212 is usually noise; this says how much.
 The same pairing says how much faster one method is: the median over queries of its latency (and
-CPU until the pose) less the other's, which the machine's drift from one query to the next moves
-far less than the two medians.
+CPU until the pose) less the other's, and of its latency over the other's, which the machine's drift
+from one query to the next moves far less than the two medians and their ratio (two kitchen runs of
+the same poses: 0.707x and 0.716x as a ratio of medians, 0.707x and 0.708x paired).
 
     python -m evaluation.paired docs/results/kitchen-revisit.json dsm sparse
 """
@@ -56,12 +57,15 @@ def median_difference(a: list[float], b: list[float]) -> float:
 
 
 def paired_times(result: dict, a: str, b: str) -> dict:
-    """``a``'s latency and CPU until the pose less ``b``'s, the median over the queries both timed (ms)."""
+    """``a``'s latency and CPU until the pose less ``b``'s, the median over the queries both timed (ms),
+    and ``latency_ratio``: the median over those queries of ``a``'s latency over ``b``'s."""
     recs = [query_records(q, (a, b)) for q in result["queries"]]
     out = {}
     for key in ("latency_ms", "cpu_ms"):
         pairs = [(ra[key], rb[key]) for ra, rb in recs if ra.get(key) is not None and rb.get(key) is not None]
         out[key] = median_difference([x for x, _ in pairs], [y for _, y in pairs])
+        if key == "latency_ms":
+            out["latency_ratio"] = float(np.median([x / y for x, y in pairs])) if pairs else float("nan")
     return out
 
 
@@ -82,6 +86,7 @@ def main(argv=None) -> int:
               f" -> sign test p = {r['p']:.2f}")
     print(f"{args.a} less {args.b}, the median over queries: latency {times['latency_ms']:+.1f} ms, "
           f"CPU until the pose {times['cpu_ms']:+.1f} ms")
+    print(f"{args.a} over {args.b}, the median over queries: latency {times['latency_ratio']:.3f}x")
     return 0
 
 

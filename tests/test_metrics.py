@@ -144,7 +144,7 @@ def test_paired_times_are_the_median_of_each_querys_difference():
         {"name": "q3", "methods": {"a": rec(149.0, 300.0), "b": rec(150.0, 300.0)}},
         {"name": "untimed", "methods": {"a": rec(None, None), "b": rec(1.0, 1.0)}},
     ]}
-    assert paired_times(result, "a", "b") == {"latency_ms": -10.0, "cpu_ms": -20.0}
+    assert paired_times(result, "a", "b") == {"latency_ms": -10.0, "cpu_ms": -20.0, "latency_ratio": 0.95}
 
 
 def test_drift_finds_one_rigid_motion_between_the_worlds_and_nothing_where_there_is_none(tmp_path):
