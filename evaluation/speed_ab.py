@@ -66,26 +66,32 @@ def baseline_regress(rev: str):
     return baseline_module(rev, "pipeline/dense.py").regress
 
 
-def _sparse_swaps(rev: str, pl, ps) -> list:
+def _sparse_swaps(rev: str) -> list:
+    from pipeline import sparse
+
     old = baseline_module(rev, "pipeline/sparse.py")
     matcher = getattr(old, "ProjectionMatcher", None) or _matching_afresh(old.matches_by_projection)
-    return [(ps, "disc_matches", old.disc_matches), (ps, "pairs_within", old.pairs_within),
-            (ps, "ProjectionMatcher", matcher)]
+    return [(sparse, "disc_matches", old.disc_matches), (sparse, "pairs_within", old.pairs_within),
+            (sparse, "ProjectionMatcher", matcher)]
 
 
-def _store_swaps(rev: str, pl, ps) -> list:
+def _store_swaps(rev: str) -> list:
     from scene_store.embedded import SqliteMetadata
 
     return [(SqliteMetadata, "_db", baseline_module(rev, "scene_store/embedded.py").SqliteMetadata._db)]
 
 
-def _pose_swaps(rev: str, pl, ps) -> list:
-    return [(pl, "_dense_pose", baseline_module(rev, "pipeline/localize.py")._dense_pose)]
+def _pose_swaps(rev: str) -> list:
+    from pipeline import localize
+
+    return [(localize, "_dense_pose", baseline_module(rev, "pipeline/localize.py")._dense_pose)]
 
 
-def _refine_swaps(rev: str, pl, ps) -> list:      # localize calls them as refine.correspondences and posed_map.rematch
-    return [(pl, "refine", baseline_module(rev, "pipeline/refine.py")),
-            (pl, "posed_map", baseline_module(rev, "pipeline/posed_map.py"))]
+def _refine_swaps(rev: str) -> list:       # localize calls them as refine.correspondences and posed_map.rematch
+    from pipeline import localize
+
+    return [(localize, "refine", baseline_module(rev, "pipeline/refine.py")),
+            (localize, "posed_map", baseline_module(rev, "pipeline/posed_map.py"))]
 
 
 PARTS = {
@@ -101,16 +107,15 @@ they are swapped in (``--baseline-sparse``, ``--baseline-store``, ``--baseline-p
 def baseline_swaps(rev: str, parts: Collection[str] = ()) -> list[tuple[object, str, object]]:
     """(owner, attribute, the baseline's value) for everything the baseline arm takes from ``rev``: the
     dense stage always, and each of :data:`PARTS` named in ``parts``."""
-    from pipeline import localize as pl
-    from pipeline import sparse as ps
+    from pipeline import localize
 
     unknown = set(parts) - set(PARTS)
     if unknown:
         raise ValueError(f"unknown baseline parts {sorted(unknown)}; known: {', '.join(PARTS)}")
-    swaps = [(pl, "regress", baseline_regress(rev))]      # the dense stage, first estimate included
+    swaps = [(localize, "regress", baseline_regress(rev))]      # the dense stage, first estimate included
     for name, make in PARTS.items():
         if name in parts:
-            swaps += make(rev, pl, ps)
+            swaps += make(rev)
     return swaps
 
 
