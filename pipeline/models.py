@@ -57,12 +57,19 @@ def single_threaded_libraries() -> None:
     faiss.omp_set_num_threads(1)
 
 
+def load_backbone(artifacts: Path = ARTIFACTS, threads: int = 2) -> Backbone:
+    """The backbone alone, leaving the process's BLAS and FAISS threads as they are: what training needs
+    (``model_export.train``), which runs no retrieval and wants its cores for torch."""
+    artifacts = Path(artifacts)
+    return Backbone(_session(artifacts / "xfeat.onnx", threads), np.load(artifacts / "vlad_codebook.npy"))
+
+
 def load_models(artifacts: Path = ARTIFACTS, threads: int = 2) -> Models:
     single_threaded_libraries()
     artifacts = Path(artifacts)
     manifest_path = artifacts / "manifest.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
-    backbone = Backbone(_session(artifacts / "xfeat.onnx", threads), np.load(artifacts / "vlad_codebook.npy"))
+    backbone = load_backbone(artifacts, threads)
     coord_files = [artifacts / f"coords_l{level}.onnx" for level in range(len(STRIDES))]
     heads = None
     if all(p.exists() for p in coord_files) and (artifacts / "conf.onnx").exists():
