@@ -60,13 +60,14 @@ def paired_times(result: dict, a: str, b: str) -> dict:
     """``a``'s latency and CPU until the pose less ``b``'s, the median over the queries both timed (ms),
     and ``latency_ratio``: the median over those queries of ``a``'s latency over ``b``'s."""
     recs = [query_records(q, (a, b)) for q in result["queries"]]
-    out = {}
-    for key in ("latency_ms", "cpu_ms"):
+
+    def timed(key: str) -> tuple[list[float], list[float]]:
         pairs = [(ra[key], rb[key]) for ra, rb in recs if ra.get(key) is not None and rb.get(key) is not None]
-        out[key] = median_difference([x for x, _ in pairs], [y for _, y in pairs])
-        if key == "latency_ms":
-            out["latency_ratio"] = float(np.median([x / y for x, y in pairs])) if pairs else float("nan")
-    return out
+        return [x for x, _ in pairs], [y for _, y in pairs]
+
+    lat_a, lat_b = timed("latency_ms")
+    return {"latency_ms": median_difference(lat_a, lat_b), "cpu_ms": median_difference(*timed("cpu_ms")),
+            "latency_ratio": float(np.median(np.divide(lat_a, lat_b))) if lat_a else float("nan")}
 
 
 def main(argv=None) -> int:

@@ -58,8 +58,8 @@ VAL_SEEDS = (100_001, 100_002, 100_003)
 VAL_PHOTO_SEEDS = (100_004, 100_005, 100_006)
 
 
-def nchw(a) -> torch.Tensor:
-    return torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32).permute(2, 0, 1)[None]
+def nchw(a, device="cpu") -> torch.Tensor:
+    return torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32, device=device).permute(2, 0, 1)[None]
 
 
 def load_scenes(cache: Path, names_and_sources, backbone) -> list[EncodedScene]:
@@ -104,8 +104,8 @@ def forward_sample(heads: Heads, sample, window: int = 7, train: bool = True, so
             target = (gt_ref - prev_up) / norm.rel_scale
             prev_abs = (prev_up - norm.mean) / norm.scale
         volume = torch.cat([corr, coords.reshape(h, w, -1)], -1).permute(2, 0, 1)[None].to(dev)
-        pred, first = heads.coords[level](volume, nchw(feats).to(dev), nchw(prev_abs).to(dev))
-        tgt = nchw(target).to(dev)
+        pred, first = heads.coords[level](volume, nchw(feats, dev), nchw(prev_abs, dev))
+        tgt = nchw(target, dev)
         losses.append(LEVEL_WEIGHTS[level] * (masked_l1(pred, tgt, L1_CAP) + 0.5 * masked_l1(first, tgt, L1_CAP)))
         p = pred.detach()[0].permute(1, 2, 0).cpu().numpy()
         est = (norm.mean + norm.scale * p if prev_up is None else prev_up + norm.rel_scale * p).astype(np.float32)
@@ -113,7 +113,7 @@ def forward_sample(heads: Heads, sample, window: int = 7, train: bool = True, so
         top1_ref = norm.mean + norm.scale * top1 if prev_up is None else prev_up + norm.rel_scale * top1
     # confidence on the finest level: label = reprojects within one cell under the true pose
     coords_abs = (est - norm.mean) / norm.scale
-    conf = heads.conf(nchw(coords_abs).to(dev), nchw(pixel_grid(h, w)).to(dev), corr.permute(2, 0, 1)[None].to(dev))
+    conf = heads.conf(nchw(coords_abs, dev), nchw(pixel_grid(h, w), dev), corr.permute(2, 0, 1)[None].to(dev))
     est_world = transform(est, invert_pose(w2r))
     cam = transform(est_world, invert_pose(q.view.pose))
     k = q.intrinsics

@@ -19,8 +19,9 @@ ARGS = ["--synthetic-scenes", "1", "--frames-per-scene", "12", "--val-every", "1
         "--minutes", "30", "--seed", "3"]
 
 
-def _run(*args: str) -> subprocess.CompletedProcess:
-    r = subprocess.run([sys.executable, "-m", *args], cwd=REPO, capture_output=True, text=True, timeout=900)
+def _run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    r = subprocess.run([sys.executable, "-m", *args], cwd=REPO, capture_output=True, text=True, timeout=900,
+                       env=None if env is None else {**os.environ, **env})
     assert r.returncode == 0, r.stderr[-3000:]
     return r
 
@@ -63,17 +64,14 @@ def test_training_validates_is_deterministic_resumes_and_exports(tmp_path, share
     # the real scenes neither copied nor read
     c = tmp_path / "c"
     (c / "cache").mkdir(parents=True)
-    for f in (a / "cache").glob("*.pkl"):
-        if f.stem.startswith(("synth_", "val_")):
-            shutil.copy(f, c / "cache")
+    rooms = sorted(f for f in (a / "cache").glob("*.pkl") if f.stem.startswith(("synth_", "val_")))
+    for f in rooms:
+        shutil.copy(f, c / "cache")
     empty = tmp_path / "no-shared-data"
     empty.mkdir()
-    r = subprocess.run([sys.executable, "-m", "model_export.train", "--out", str(c), "--steps", "2", "--no-real-scenes",
-                        *ARGS], cwd=REPO, capture_output=True, text=True, timeout=900,
-                       env={**os.environ, "DSMLOC_SHARED_DATA": str(empty)})
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert sorted(f.stem for f in (c / "cache").glob("*.pkl")) == sorted(
-        f.stem for f in (a / "cache").glob("*.pkl") if f.stem.startswith(("synth_", "val_")))
+    _run("model_export.train", "--out", str(c), "--steps", "2", "--no-real-scenes", "--device", "cpu", *ARGS,
+         env={"DSMLOC_SHARED_DATA": str(empty)})
+    assert sorted(f.name for f in (c / "cache").glob("*.pkl")) == [f.name for f in rooms]
     assert _log(c)[-1]["final"] and _log(c)[-1]["step"] == 2
 
     export = tmp_path / "export"
