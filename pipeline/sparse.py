@@ -23,10 +23,18 @@ from .pnp import no_correspondences
 MAX_KEYPOINTS = 2000
 
 
+KEYPOINT_KINDS = {"sift": 128, "aliked": 64}
+"""A scene's keypoint layer, chosen when it is created, and its descriptors' length. ``sift`` (the
+default): OpenCV's RootSIFT, the fast one. ``aliked``: ALIKED-t16's learned keypoints
+(:mod:`pipeline.aliked`), more precise across viewpoint gaps, at about twice SIFT's CPU. A scene's
+frames and its queries use the same layer: their descriptors match only each other's."""
+DEFAULT_KEYPOINTS = "sift"
+
+
 @dataclass
 class Keypoints:
     xy: np.ndarray          # (n, 2) float32 pixels at the backbone resolution
-    desc: np.ndarray        # (n, 128) uint8 RootSIFT
+    desc: np.ndarray        # (n, D) uint8: RootSIFT (D = 128) or ALIKED's unit descriptors (D = 64)
 
 
 _local = threading.local()
@@ -50,8 +58,14 @@ def in_background(fn, *args) -> Future:
     return _BACKGROUND.submit(fn, *args)
 
 
-def extract(rgb: np.ndarray, k: Intrinsics) -> tuple[Keypoints, Intrinsics]:
+def extract(rgb: np.ndarray, k: Intrinsics, kind: str = DEFAULT_KEYPOINTS) -> tuple[Keypoints, Intrinsics]:
+    """The image's keypoints of the layer ``kind`` (:data:`KEYPOINT_KINDS`), at the backbone resolution."""
     rgb, k = to_model_resolution(rgb, k)
+    if kind == "aliked":
+        from . import aliked
+        return aliked.extract(rgb), k
+    if kind != "sift":
+        raise ValueError(f"unknown keypoint layer {kind!r}")
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     kps, desc = _detector().detectAndCompute(gray, None)
     if desc is None or not kps:
