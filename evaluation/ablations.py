@@ -87,7 +87,7 @@ def markdown(result: dict, base: str, command: str) -> str:
              "Reproduce (from the repository root):", "", "```", command, "```", "",
              f"- {cfg['n_map']} map frames, {cfg['n_queries']} queries (every {cfg['every']}"
              + (f", first {cfg['limit_queries']}" if cfg.get("limit_queries") else "") + "); one run, one "
-             "registered scene, every variant on every query.",
+             f"registered scene ({cfg.get('keypoints', 'sift')} keypoints), every variant on every query.",
              f"- git commit `{cfg.get('git_commit') or 'unknown'}`, run {datetime.now(timezone.utc):%Y-%m-%d %H:%M} "
              f"UTC, {cfg['threads']} onnxruntime threads; latency = wall time of one `localize` call "
              "(it depends on the machine and its load).",

@@ -50,6 +50,7 @@ from pipeline.sequences import Sequences
 from pipeline.models import Models, load_models
 from pipeline.register import IMPORT_WORKERS, register_frames, retriangulate
 from pipeline.scene_coords import coordinate_pyramid
+from pipeline.sparse import DEFAULT_KEYPOINTS, KEYPOINT_KINDS
 from scene_store.layouts import read_layout
 from scene_store.store import SceneStore
 
@@ -131,7 +132,8 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
                   poses: Path | str | None = None,
                   limit_queries: int | None = None, every: int = 1, store_dir: Path | str | None = None,
                   models: Models | None = None, threads: int = 2, keep_maps: bool | str = False,
-                  log: Callable[[str], None] | None = None, map_points: str = "triangulated") -> dict:
+                  log: Callable[[str], None] | None = None, map_points: str = "triangulated",
+                  keypoints: str = DEFAULT_KEYPOINTS) -> dict:
     """Register ``data_dir``'s map frames, localize its queries with every method, return all numbers.
 
     ``methods``: names from :data:`pipeline.localize.METHODS`; one the installation cannot run (``dsm``
@@ -142,9 +144,11 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
     the layout's poses for every frame used (a ``ValueError`` names the first one missing or malformed).
     Queries are subsampled with stride ``every``, then cut to
     the first ``limit_queries``. ``models``: preloaded models (else ``load_models(threads=threads)``).
-    ``log``: progress lines (e.g. ``print``), or None for silence. ``keep_maps``: also keep the predicted
-    finest coordinate maps and the true ones (for :mod:`evaluation.plots`): True = of every query, a
-    query name = of that query only (a ``ValueError`` if it is not among the queries used).
+    ``log``: progress lines (e.g. ``print``), or None for silence. ``keypoints``: the scene's keypoint
+    layer (:data:`pipeline.sparse.KEYPOINT_KINDS`), its map frames' and its queries'. ``keep_maps``:
+    also keep the predicted finest coordinate maps and the true ones (for :mod:`evaluation.plots`):
+    True = of every query, a query name = of that query only (a ``ValueError`` if it is not among the
+    queries used).
 
     Returns ``{"config", "registration", "summary": {method: summarize(...) | {"skipped": why}},
     "queries": [per-query dicts], "_arrays": {...}}``; translation in metres inside ``queries`` (``t_m``),
@@ -156,6 +160,8 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
     say = log or (lambda _msg: None)
     data_dir = Path(data_dir)
     check_methods(methods)
+    if keypoints not in KEYPOINT_KINDS:
+        raise ValueError(f"unknown keypoint layer {keypoints!r}; choose from {', '.join(KEYPOINT_KINDS)}")
     if every < 1:
         raise ValueError("every must be >= 1")
     layout = read_layout(data_dir)
@@ -188,7 +194,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
 
     with tempfile.TemporaryDirectory(prefix="dsmloc-bench-") as tmp:
         store = SceneStore(Path(store_dir) if store_dir is not None else Path(tmp))
-        scene = store.create_scene(f"bench {data_dir.name}")
+        scene = store.create_scene(f"bench {data_dir.name}", keypoints)
         registration = _register(store, scene.id, layout, map_names, index, image_k, depth_intrinsics, scale,
                                  models, say, truth, map_points)
         per_query = []
@@ -222,7 +228,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
                                acc[m]["before"] if dense else None)
     summary = {m: summary[m] for m in methods}  # the order asked for
     config = {"data_dir": str(data_dir), "split": str(split_path), "methods": list(methods),
-              "map_points": map_points,
+              "keypoints": keypoints, "map_points": map_points,
               "rgb_intrinsics": image_k.as_dict(),
               "depth_intrinsics": depth_intrinsics.as_dict() if depth_intrinsics else None,
               "depth_scale": scale, "poses": str(poses) if poses is not None else None, "every": every,
@@ -367,7 +373,8 @@ def _localize_one(rgb, image_k, store, scene_id, models, method, true_pose, true
 def report(result: dict) -> str:
     """The printed summary: the method table and the registration rate."""
     reg, cfg = result["registration"], result["config"]
-    lines = [f"{cfg['data_dir']}: {cfg['n_map']} map frames, {cfg['n_queries']} queries", "",
+    lines = [f"{cfg['data_dir']}: {cfg['n_map']} map frames, {cfg['n_queries']} queries, "
+             f"{cfg.get('keypoints', DEFAULT_KEYPOINTS)} keypoints", "",
              format_table(result["summary"]), ""]
     if reg.get("frames"):
         ms = reg["mean_ms"]
@@ -413,6 +420,8 @@ def build_parser(prog: str = "python -m evaluation.bench", description: str | No
                    help="the map's keypoints triangulated across its frames (the service's registration, "
                         "default), only by the import's last step against both sides (two-sided), or all "
                         "lifted from depth (the ablation)")
+    p.add_argument("--keypoints", choices=tuple(KEYPOINT_KINDS), default=DEFAULT_KEYPOINTS,
+                   help="the scene's keypoint layer, its map frames' and its queries' (default: %(default)s)")
     p.add_argument("--store-dir", type=Path, help="register into this store instead of a temporary one")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: %(default)s)")
     p.add_argument("--artifacts", type=Path, help="models folder (default: model_export/artifacts), e.g. an "
@@ -451,6 +460,7 @@ def run_from_args(args: argparse.Namespace, methods: Sequence[str]) -> dict:
         args.data_dir, methods, rgb_intrinsics=rgb_k, depth_intrinsics=depth_k, depth_scale=args.depth_scale,
         split=args.split, poses=args.poses, limit_queries=args.limit_queries, every=args.every, store_dir=args.store_dir,
         threads=args.threads, keep_maps=keep_maps, models=models, map_points=args.map_points,
+        keypoints=args.keypoints,
         log=None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
 
 

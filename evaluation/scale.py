@@ -208,7 +208,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     for size in sorted(int(s) for s in args.sizes.split(",")):
         name = f"scale {size} of {scene_id} ({args.index_spec})"   # one scene per size: a rerun measures it as it is
-        grown = next((s for s in work.list_scenes() if s.name == name), None) or work.create_scene(name)
+        grown = (next((s for s in work.list_scenes() if s.name == name), None)
+                 or work.create_scene(name, source.keypoints_of(scene_id)))   # its frames' keypoint layer
         n = grow(work, grown.id, base, size)
         row = child([grown.id])                  # alone in a fresh process: its memory
         rows.append(row | {"size": n})

@@ -19,6 +19,7 @@ Usage::
 
     python -m evaluation.tuning --methods sparse,top1,dsm --out DIR           # every set
     python -m evaluation.tuning --methods dsm,dsm+covisible_keep=0 --sets tum,icl-far --out DIR
+    python -m evaluation.tuning --methods sparse,dsm --keypoints aliked --out DIR2   # the scenes' keypoint layer
     python -m evaluation.tuning --compare OLD_DIR NEW_DIR                     # two runs, set by set
 
 Each set's full result is ``DIR/<set>.json`` (``dsmloc bench --json``'s format) and the summary
@@ -39,6 +40,7 @@ from pathlib import Path
 
 from model_export.datasets import SHARED_DATA, TRAINABLE
 from pipeline.errors import DsmlocError
+from pipeline.sparse import DEFAULT_KEYPOINTS, KEYPOINT_KINDS
 
 from .bench import check_methods, json_ready, run_benchmark
 from .metrics import POSE_THRESHOLDS, pose_key
@@ -102,10 +104,11 @@ def prepare(ts: TuningSet, rooms: Path) -> Path:
 
 
 def run(methods: list[str], sets: list[TuningSet], out: Path, rooms: Path | None = None,
-        limit_queries: int | None = None, log=None) -> dict[str, dict]:
+        limit_queries: int | None = None, log=None, keypoints: str = DEFAULT_KEYPOINTS) -> dict[str, dict]:
     """Benchmark ``methods`` on every set; each result written to ``out/<set>.json`` as it finishes,
     the summary to ``out/summary.md``. Returns ``{set: result}``. ``limit_queries``: the first N of
-    each set's queries, a smoke run (a setting is chosen on all of them)."""
+    each set's queries, a smoke run (a setting is chosen on all of them). ``keypoints``: every set's
+    scene's keypoint layer (``run_benchmark``'s)."""
     from pipeline.models import load_models
 
     say = log or (lambda _m: None)
@@ -121,7 +124,7 @@ def run(methods: list[str], sets: list[TuningSet], out: Path, rooms: Path | None
         say(f"{ts.name}: {data[ts.name]}")
         split = SPLITS / ts.split if ts.split else None
         result = json_ready(run_benchmark(data[ts.name], methods, split=split, limit_queries=limit_queries,
-                                          models=models))
+                                          models=models, keypoints=keypoints))
         (out / f"{ts.name}.json").write_text(json.dumps(result, indent=1, allow_nan=False))
         results[ts.name] = result
     (out / "summary.md").write_text(summary_table(results) + "\n")
@@ -133,7 +136,8 @@ def _pct(x) -> str:
 
 
 def summary_table(results: dict[str, dict]) -> str:
-    """One row per set and method: median error, the shares within the first three thresholds, p50."""
+    """One row per set and method: median error, the shares within the first three thresholds, p50;
+    above it, the keypoint layer the sets' scenes were registered with."""
     head = (["set", "method", "queries", "median cm / °"]
             + [f"({100 * t:g} cm, {r:g}°)" for t, r in POSE_THRESHOLDS[:3]] + ["p50 ms"])
     rows = [head, ["---"] * len(head)]
@@ -146,7 +150,8 @@ def summary_table(results: dict[str, dict]) -> str:
             rows.append([name, m, str(s["n_queries"]), med]
                         + [_pct(s[pose_key(t, r)]) for t, r in POSE_THRESHOLDS[:3]]
                         + ["-" if s["latency_p50_ms"] is None else f"{s['latency_p50_ms']:.0f}"])
-    return "\n".join("| " + " | ".join(r) + " |" for r in rows)
+    kinds = sorted({r["config"].get("keypoints", DEFAULT_KEYPOINTS) for r in results.values()})
+    return "\n".join([f"Keypoints: {', '.join(kinds)}", ""] + ["| " + " | ".join(r) + " |" for r in rows])
 
 
 def load_run(folder: Path) -> dict[str, dict]:
@@ -207,6 +212,8 @@ def main(argv=None) -> int:
     ap.add_argument("--compare", nargs=2, type=Path, metavar=("OLD", "NEW"), help="pair two runs' folders")
     ap.add_argument("--limit-queries", type=int, metavar="N",
                     help="the first N queries of each set: a smoke run (settings are chosen on all of them)")
+    ap.add_argument("--keypoints", choices=tuple(KEYPOINT_KINDS), default=DEFAULT_KEYPOINTS,
+                    help="every set's scene's keypoint layer (default: %(default)s)")
     ap.add_argument("--quiet", action="store_true", help="no progress on stderr")
     args = ap.parse_args(argv)
     try:
@@ -217,7 +224,7 @@ def main(argv=None) -> int:
             ap.error("--out DIR is needed (or --compare OLD NEW)")
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
         results = run(methods, select(args.sets), args.out, args.rooms, args.limit_queries,
-                      None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
+                      None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True)), args.keypoints)
     except (ValueError, OSError, DsmlocError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -279,7 +279,8 @@ class Prepared:
     timings: dict
     t0: float
     extra: dict = field(default_factory=dict)
-    keypoints: Future | None = None         # the query's SIFT keypoints, extracted beside the backbone
+    keypoints: Future | None = None         # the query's keypoints, extracted beside the backbone
+    keypoint_kind: str = sparse.DEFAULT_KEYPOINTS   # their layer: the scene's (SceneStore.keypoints_of)
     cpu0: float = 0.0                       # time.process_time() when the query began
     thread_cpu0: float = 0.0                # time.thread_time() then, of the calling thread
     store: SceneStore | None = None         # where more of the scene's frames can be opened
@@ -288,7 +289,7 @@ class Prepared:
 
     def query_keypoints(self) -> sparse.Keypoints:
         return (self.keypoints.result() if self.keypoints is not None
-                else sparse.extract(self.rgb, self.intrinsics))[0]
+                else sparse.extract(self.rgb, self.intrinsics, self.keypoint_kind))[0]
 
     def keypoint_matcher(self, reuse: bool = True) -> sparse.ProjectionMatcher:
         """The query's keypoints matched to its frames' from one pose after another: one matcher for the
@@ -307,21 +308,28 @@ def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id
             conf: MethodConfig) -> Prepared:
     """Backbone and retrieval. With ``conf.covisible`` the appearance-retrieved frames only serve a
     first, coarse estimate, and the frames matched in the end are the ones that see its points. A lens's
-    distortion is undone first, as it was for the scene's frames (:mod:`pipeline.lens`)."""
+    distortion is undone first, as it was for the scene's frames (:mod:`pipeline.lens`). The query's
+    keypoints are its scene's layer; without ``scene_id`` they start as the default layer's, and are
+    extracted again where the scene retrieval finds is of another."""
     t0, cpu0, thread_cpu0 = time.perf_counter(), time.process_time(), time.thread_time()
     rgb, intrinsics = lens.undistort(rgb, intrinsics), intrinsics.pinhole()
-    keypoints = (sparse.in_background(sparse.extract, rgb, intrinsics)   # beside the backbone
-                 if conf.matcher == "sparse" or conf.guided else None)
+    wanted = conf.matcher == "sparse" or conf.guided
+    start = lambda kind: sparse.in_background(sparse.extract, rgb, intrinsics, kind) if wanted else None
+    kind = sparse.DEFAULT_KEYPOINTS if scene_id is None else store.keypoints_of(scene_id)
+    keypoints = start(kind)                     # beside the backbone
     pyr = models.backbone(rgb, intrinsics)
     t1 = time.perf_counter()
     if scene_id is None:
         scene_id, retrieved = retrieval.best_scene(store, pyr.descriptor, conf.retrieve)
+        if store.keypoints_of(scene_id) != kind:     # another layer's keypoints match none of the scene's
+            kind = store.keypoints_of(scene_id)
+            keypoints = start(kind)
     else:
         retrieved = store.search(scene_id, pyr.descriptor, conf.retrieve)   # appearance: FAISS over VLAD
     views = store.load_views(scene_id, [fid for fid, _ in retrieved])
     timings = {"backbone": 1e3 * (t1 - t0), "retrieval": 1e3 * (time.perf_counter() - t1)}
-    p = Prepared(rgb, intrinsics, pyr, scene_id, retrieved, views, timings, t0, keypoints=keypoints, store=store,
-                 cpu0=cpu0, thread_cpu0=thread_cpu0)
+    p = Prepared(rgb, intrinsics, pyr, scene_id, retrieved, views, timings, t0, keypoints=keypoints,
+                 keypoint_kind=kind, store=store, cpu0=cpu0, thread_cpu0=thread_cpu0)
     if conf.covisible:
         t2 = time.perf_counter()
         _retrieve_covisible(p, store, conf)

@@ -21,18 +21,19 @@ from .frames import RGBDFrame, make_frame
 from .scene_coords import coordinate_pyramid
 
 
-def _keypoints(frame: RGBDFrame):
-    kp, k_model = sparse.extract(frame.rgb, frame.intrinsics)
+def _keypoints(frame: RGBDFrame, kind: str):
+    kp, k_model = sparse.extract(frame.rgb, frame.intrinsics, kind)
     return sparse.lift(kp, frame.depth_m, k_model, frame.pose)
 
 
-def frame_record(frame: RGBDFrame, backbone: Backbone) -> FrameRecord:
-    """SIFT, two thirds of a frame's CPU time, runs in a worker thread beside the backbone and the
-    coordinate pyramid (OpenCV and onnxruntime release the GIL)."""
-    keypoints = sparse.in_background(_keypoints, frame)
+def frame_record(frame: RGBDFrame, backbone: Backbone, keypoints: str = sparse.DEFAULT_KEYPOINTS) -> FrameRecord:
+    """The frame's keypoints of the layer ``keypoints`` (its scene's: :meth:`SceneStore.keypoints_of`),
+    two thirds of a frame's CPU time with SIFT, are extracted in a worker thread beside the backbone
+    and the coordinate pyramid (OpenCV and onnxruntime release the GIL)."""
+    lifted = sparse.in_background(_keypoints, frame, keypoints)
     pyr = backbone(frame.rgb, frame.intrinsics)
     xyz = coordinate_pyramid(frame.depth_m, frame.intrinsics, frame.pose)
-    kp_xyz, kp_desc, kp_uv = keypoints.result()
+    kp_xyz, kp_desc, kp_uv = lifted.result()
     h, w = frame.rgb.shape[:2]
     return FrameRecord(pyr.feats, xyz, pyr.descriptor, frame.pose, pyr.intrinsics, w, h, frame.name,
                        kp_xyz, kp_desc, kp_uv)
@@ -116,7 +117,7 @@ def register(store: SceneStore, backbone: Backbone, scene_id: str, frame: RGBDFr
     """Persist one frame; returns its id and the time spent per step (ms). ``triangulated=False``
     keeps every keypoint depth-lifted (the benchmark's ``--map-points depth`` ablation)."""
     t0 = time.perf_counter()
-    rec = frame_record(frame, backbone)
+    rec = frame_record(frame, backbone, store.keypoints_of(scene_id))
     features_ms = 1e3 * (time.perf_counter() - t0)
     frame_id, ms = _persist(store, scene_id, rec, triangulated)
     return frame_id, {"features": features_ms, **ms}
@@ -138,14 +139,15 @@ def register_frames(store: SceneStore, backbone: Backbone, scene_id: str, makers
     callables that read and validate each frame (``make_frame``; a DsmlocError refuses it). The
     next frame is read, validated and its features computed in a worker thread while this one is
     triangulated against the frames before it and written (fsynced): the two overlap as far as two
-    cores allow. Yields, per frame in order, its id or the DsmlocError that refused it, and the
-    time of each step (ms: make_frame, features, triangulate, store)."""
+    cores allow. Keypoints are the scene's layer. Yields, per frame in order, its id or the DsmlocError
+    that refused it (a scene deleted meanwhile: NotFoundError), and the time of each step (ms:
+    make_frame, features, triangulate, store)."""
     def features(make):
         t0 = time.perf_counter()
         try:
             frame = make()
             t1 = time.perf_counter()
-            rec = frame_record(frame, backbone)
+            rec = frame_record(frame, backbone, store.keypoints_of(scene_id))
         except DsmlocError as e:
             return e, {}
         return rec, {"make_frame": 1e3 * (t1 - t0), "features": 1e3 * (time.perf_counter() - t1)}

@@ -23,7 +23,7 @@ from .index import load_index, save_index
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS scenes (
     id TEXT PRIMARY KEY, name TEXT NOT NULL, created_at REAL NOT NULL,
-    version INTEGER NOT NULL DEFAULT 0);
+    version INTEGER NOT NULL DEFAULT 0, keypoints TEXT NOT NULL DEFAULT 'sift');
 CREATE TABLE IF NOT EXISTS frames (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
     scene_id TEXT NOT NULL REFERENCES scenes(id) ON DELETE CASCADE,
@@ -46,6 +46,10 @@ _FRAME_COLUMNS = ("scene_id", "uid", "name", "created_at", "pose", "intrinsics",
 _SCENES = "SELECT s.*, (SELECT COUNT(*) FROM frames f WHERE f.scene_id = s.id) AS n FROM scenes s"
 
 
+def _has_keypoints(db) -> bool:
+    return any(r["name"] == "keypoints" for r in db.execute("PRAGMA table_info(scenes)"))
+
+
 def job_row(r):
     from .store import JobInfo
 
@@ -59,6 +63,19 @@ class SqliteMetadata:
         self._local = threading.local()
         with self._db() as db:
             db.executescript(_SCHEMA)
+        self._upgrade()
+
+    def _upgrade(self) -> None:
+        """A database an earlier release made brought up to :data:`_SCHEMA` in place (``CREATE TABLE IF
+        NOT EXISTS`` leaves an existing table as it was): the scenes' keypoint layer, SIFT for every
+        scene made before there was a choice. Checked again inside a writer's transaction, so that
+        workers opening the data dir together add the column once."""
+        with self._db() as db:
+            if _has_keypoints(db):
+                return
+        with self._tx() as db:
+            if not _has_keypoints(db):
+                db.execute("ALTER TABLE scenes ADD COLUMN keypoints TEXT NOT NULL DEFAULT 'sift'")
 
     @contextmanager
     def _db(self):
@@ -91,9 +108,10 @@ class SqliteMetadata:
                 raise
 
     # -- scenes -----------------------------------------------------------------------------
-    def insert_scene(self, scene_id, name, now):
+    def insert_scene(self, scene_id, name, now, keypoints="sift"):
         with self._tx() as db:
-            db.execute("INSERT INTO scenes (id, name, created_at) VALUES (?, ?, ?)", (scene_id, name, now))
+            db.execute("INSERT INTO scenes (id, name, created_at, keypoints) VALUES (?, ?, ?, ?)",
+                       (scene_id, name, now, keypoints))
 
     def scenes(self, scene_id=None):
         with self._db() as db:

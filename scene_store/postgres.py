@@ -87,9 +87,10 @@ class PostgresMetadata:
         return current
 
     # -- scenes -----------------------------------------------------------------------------
-    def insert_scene(self, scene_id, name, now):
+    def insert_scene(self, scene_id, name, now, keypoints="sift"):
         with self._tx() as cur:
-            cur.execute("INSERT INTO scenes (id, name, created_at) VALUES (%s, %s, %s)", (scene_id, name, now))
+            cur.execute("INSERT INTO scenes (id, name, created_at, keypoints) VALUES (%s, %s, %s, %s)",
+                        (scene_id, name, now, keypoints))
 
     def scenes(self, scene_id=None):
         with self._tx() as cur:

@@ -39,6 +39,7 @@ import numpy as np
 from pipeline.camera import Intrinsics
 from pipeline.correlation import SceneView
 from pipeline.errors import ConflictError, DamagedSceneError, InputError, NotFoundError
+from pipeline.sparse import DEFAULT_KEYPOINTS, KEYPOINT_KINDS
 
 from .backends import Blobs, Metadata, StoreUnavailable, load_npy
 from .index import build_index, index_ids, search
@@ -53,6 +54,7 @@ class SceneInfo:
     created_at: float
     frames: int
     damaged: str | None = None   # why the scene cannot serve, if it cannot
+    keypoints: str = DEFAULT_KEYPOINTS   # its keypoint layer (pipeline.sparse.KEYPOINT_KINDS), fixed at creation
 
 
 @dataclass
@@ -80,7 +82,7 @@ class FrameRecord:
     height: int
     name: str | None = None
     kp_xyz: np.ndarray | None = None   # (n, 3) float32 world points of sparse keypoints
-    kp_desc: np.ndarray | None = None  # (n, 128) uint8
+    kp_desc: np.ndarray | None = None  # (n, D) uint8, D the scene's keypoint layer's (KEYPOINT_KINDS)
     kp_uv: np.ndarray | None = None    # (n, 2) float32 their pixels at the backbone resolution
 
 
@@ -124,17 +126,32 @@ memory maps (file descriptors), not memory of its own."""
 
 
 
-def frame_arrays(rec: FrameRecord) -> tuple[list, dict[str, np.ndarray]]:
-    """A frame's levels stacked into the arrays that are stored: (shapes, {file name: array})."""
+def frame_arrays(rec: FrameRecord, keypoints: str = DEFAULT_KEYPOINTS) -> tuple[list, dict[str, np.ndarray]]:
+    """A frame's levels stacked into the arrays that are stored: (shapes, {file name: array});
+    ``keypoints``: its scene's layer, which its descriptors must be of (:func:`keypoint_descriptors`)."""
     shapes = [list(f.shape) for f in rec.feats]
     arrays = {"feats.npy": np.concatenate([f.reshape(-1, f.shape[-1]) for f in rec.feats]).astype(np.float16),
               "xyz.npy": np.concatenate([x.reshape(-1, 3) for x in rec.xyz]).astype(np.float32)}
     if rec.kp_xyz is not None:
         arrays["kp_xyz.npy"] = np.asarray(rec.kp_xyz, np.float32).reshape(-1, 3)
-        arrays["kp_desc.npy"] = np.asarray(rec.kp_desc, np.uint8).reshape(-1, 128)
+        arrays["kp_desc.npy"] = keypoint_descriptors(rec.kp_desc, len(arrays["kp_xyz.npy"]), keypoints)
         if rec.kp_uv is not None:
             arrays["kp_uv.npy"] = np.asarray(rec.kp_uv, np.float32).reshape(-1, 2)
     return shapes, arrays
+
+
+def keypoint_descriptors(desc, n: int, keypoints: str) -> np.ndarray:
+    """``n`` keypoints' descriptors as a scene of the layer ``keypoints`` stores them: (n, D) uint8, D its
+    length (:data:`KEYPOINT_KINDS`). A ValueError otherwise: a frame whose descriptors are another
+    layer's would be stored whole, and no query of its scene could match them."""
+    desc = np.asarray(desc, np.uint8)
+    length = KEYPOINT_KINDS[keypoints]
+    if desc.shape != (n, length):
+        raise ValueError(f"keypoint descriptors of shape {desc.shape}: a {keypoints!r} scene stores ({n}, {length})")
+    return desc
+
+
+_DESCRIPTOR_LENGTHS = frozenset(KEYPOINT_KINDS.values())   # what a stored frame's may be, whatever its scene
 
 
 def _levels(scene_id: str, fdir: Path, row) -> tuple[list, list]:
@@ -166,7 +183,8 @@ def read_view(scene_id: str, fdir: Path, row, keypoints_only: bool = False) -> S
         try:
             kp_xyz = load_npy(fdir / "kp_xyz.npy", "r")
             kp_desc = load_npy(fdir / "kp_desc.npy", "r")
-            if kp_xyz.shape[1:] != (3,) or kp_desc.shape != (len(kp_xyz), 128):
+            if (kp_xyz.shape[1:] != (3,) or kp_desc.ndim != 2 or len(kp_desc) != len(kp_xyz)
+                    or kp_desc.shape[1] not in _DESCRIPTOR_LENGTHS):
                 raise ValueError("keypoint arrays do not match")
             if (fdir / "kp_uv.npy").exists():      # frames stored before triangulated keypoints have none
                 kp_uv = load_npy(fdir / "kp_uv.npy", "r")
@@ -200,6 +218,7 @@ class SceneStore:
         self._lock = threading.Lock()
         self._index_lock = threading.Lock()        # an index object's in-place add, against its searches
         self._index_saved: dict[str, int] = {}     # scene -> frames in its persisted index, as last written
+        self._keypoints: dict[str, str] = {}       # scene -> its keypoint layer (fixed: never stale)
         self.sweep()
 
     def sweep(self) -> None:
@@ -215,17 +234,36 @@ class SceneStore:
             yield
 
     # -- scenes -----------------------------------------------------------------------------
-    def create_scene(self, name: str) -> SceneInfo:
+    def create_scene(self, name: str, keypoints: str = DEFAULT_KEYPOINTS) -> SceneInfo:
+        """A new, empty scene; ``keypoints``: its keypoint layer (:data:`KEYPOINT_KINDS`), which its
+        frames and its queries are extracted with, fixed for the scene's life (their descriptors match
+        only each other's)."""
         if not isinstance(name, str) or not name.strip() or len(name) > 200:
             raise InputError("name", "must be a non-empty string of at most 200 characters")
+        if not isinstance(keypoints, str) or keypoints not in KEYPOINT_KINDS:
+            raise InputError("keypoints", f"must be one of {', '.join(KEYPOINT_KINDS)}")
         scene_id = uuid.uuid4().hex[:12]
         now = time.time()
-        self.meta.insert_scene(scene_id, name.strip(), now)
+        self.meta.insert_scene(scene_id, name.strip(), now, keypoints)
         self.blobs.create_scene(scene_id)
-        return SceneInfo(scene_id, name.strip(), now, 0)
+        self._keypoints[scene_id] = keypoints
+        return SceneInfo(scene_id, name.strip(), now, 0, keypoints=keypoints)
+
+    def keypoints_of(self, scene_id: str) -> str:
+        """The scene's keypoint layer, for registration and queries: read once per process, since it
+        never changes (and scene ids are never reused), so a query pays no round trip for it."""
+        kind = self._keypoints.get(scene_id)
+        if kind is None:
+            rows = self.meta.scenes(check_id(scene_id))
+            if not rows:
+                raise NotFoundError(f"unknown scene id {scene_id!r}")
+            kind = self._keypoints[scene_id] = rows[0]["keypoints"]
+        return kind
 
     def _scene_info(self, row) -> SceneInfo:
-        return SceneInfo(row["id"], row["name"], row["created_at"], row["n"], self._damage_of(row["id"], row["version"]))
+        self._keypoints[row["id"]] = row["keypoints"]
+        return SceneInfo(row["id"], row["name"], row["created_at"], row["n"],
+                         self._damage_of(row["id"], row["version"]), row["keypoints"])
 
     def _damage_of(self, scene_id: str, version: int) -> str | None:
         """:meth:`damage`, checked again when the scene's frames change and at least every
@@ -256,6 +294,7 @@ class SceneStore:
         self._indexes.pop(scene_id, None)
         self._cameras.pop(scene_id, None)
         self._damage.pop(scene_id, None)
+        self._keypoints.pop(scene_id, None)
         self._forget_views(scene_id)
         self.blobs.delete_scene(scene_id)
 
@@ -280,7 +319,7 @@ class SceneStore:
         frame exist commits, so a kill at any point leaves the whole frame or none of it."""
         self._require_scene(scene_id)
         uid = uuid.uuid4().hex
-        shapes, arrays = frame_arrays(rec)
+        shapes, arrays = frame_arrays(rec, self.keypoints_of(scene_id))
         try:
             self.blobs.put_frame(scene_id, uid, arrays)
         except OSError:   # the scene's folder vanished under us: it was deleted meanwhile

@@ -97,9 +97,10 @@ def scenes_cmd(args) -> None:
     if args.json:
         print(json.dumps([s.model_dump() for s in scenes], indent=1))
         return
-    print(f"{'id':<34} {'frames':>6}  name")
+    print(f"{'id':<34} {'frames':>6}  {'keypoints':<9}  name")
     for s in scenes:
-        print(f"{s.id:<34} {s.frames:>6}  {s.name}{'  (damaged: ' + s.damaged + ')' if s.damaged else ''}")
+        print(f"{s.id:<34} {s.frames:>6}  {s.keypoints:<9}  {s.name}"
+              f"{'  (damaged: ' + s.damaged + ')' if s.damaged else ''}")
 
 
 def localize_cmd(args) -> int:
@@ -138,8 +139,11 @@ def import_cmd(args) -> int:
     with _client(args) as c:
         scene = c.find_scene(args.scene)
         if scene is None:
-            scene = c.create_scene(args.scene)
-            print(f"created scene {scene.name!r} ({scene.id})", file=err)
+            scene = c.create_scene(args.scene, args.keypoints or "sift")
+            print(f"created scene {scene.name!r} ({scene.id}, {scene.keypoints} keypoints)", file=err)
+        elif args.keypoints not in (None, scene.keypoints):   # fixed at creation: say so before uploading
+            _fail(f"--keypoints {args.keypoints}: scene {scene.id} already exists with {scene.keypoints} keypoints "
+                  "(a scene's layer is fixed when it is created; import into a new scene name)")
 
         def uploaded(sent, total):
             err.write(f"\rupload {_bar(sent, total)} {sent / 1e6:.1f}/{total / 1e6:.1f} MB")
@@ -230,6 +234,10 @@ def main(argv=None) -> None:
     c.add_argument("--intrinsics", metavar="FX,FY,CX,CY", help="image camera, overrides the data's")
     c.add_argument("--depth-intrinsics", metavar="FX,FY,CX,CY", help="depth camera, when depth is not registered")
     c.add_argument("--depth-scale", type=float, help="depth units per metre (default: the layout's)")
+    c.add_argument("--keypoints", choices=("sift", "aliked"),
+                   help="a new scene's keypoint layer, fixed once it is created: sift (default, the fast one) "
+                        "or aliked (more precise across viewpoint gaps, about twice the CPU per frame and "
+                        "per query); an existing scene must already have it")
     _client_args(c)
     c.set_defaults(func=import_cmd, client=True)
     b = sub.add_parser("bench", help="run the evaluation protocol on a 7-Scenes-layout folder (see --help)",

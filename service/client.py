@@ -178,8 +178,11 @@ class Client:
     def scene(self, scene_id: str) -> Scene:
         return Scene.model_validate(self._call("GET", f"/v1/scenes/{scene_id}").json())
 
-    def create_scene(self, name: str) -> Scene:
-        return Scene.model_validate(self._call("POST", "/v1/scenes", json={"name": name}).json())
+    def create_scene(self, name: str, keypoints: str = "sift") -> Scene:
+        """A new scene; ``keypoints``: its keypoint layer, "sift" or "aliked", fixed for its life
+        (``SceneCreate`` in ``/docs`` says what each costs)."""
+        body = {"name": name, "keypoints": keypoints}
+        return Scene.model_validate(self._call("POST", "/v1/scenes", json=body).json())
 
     def delete_scene(self, scene_id: str) -> None:
         self._call("DELETE", f"/v1/scenes/{scene_id}")

@@ -3,17 +3,28 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
+
+KEYPOINTS_FIELD = ("the scene's keypoint layer, fixed when it is created: its frames and its queries are "
+                   "extracted with it (their descriptors match only each other's). 'sift' (default): "
+                   "RootSIFT, the fast one. 'aliked': learned ALIKED-t16 keypoints, more precise across "
+                   "viewpoint gaps and on exact data, at about twice the CPU per registered frame and per query")
 
 
 class SceneCreate(BaseModel):
+    # an unknown key is a 422, as in intrinsics: a misspelt field ("keypoint") silently ignored would
+    # create a SIFT scene its owner cannot change afterwards
+    model_config = ConfigDict(extra="forbid")
+
     name: str = Field(min_length=1, max_length=200, examples=["office-2nd-floor"])
+    keypoints: Literal["sift", "aliked"] = Field("sift", description=KEYPOINTS_FIELD)
 
 
 class Scene(BaseModel):
     id: str
     name: str
     frames: int
+    keypoints: str = Field("sift", description=KEYPOINTS_FIELD)   # a str: a client reads a later layer too
     created_at: float = Field(description="Unix time, seconds")
     damaged: str | None = Field(None, description="why the scene cannot serve, when its files are damaged")
     refining: bool = Field(False, description="frames uploaded one by one are being triangulated against "

@@ -91,6 +91,24 @@ def test_bench_scores_every_method_side_by_side(tmp_path):
                                    (world @ np.loadtxt(room / f"{q0['name']}.pose.txt"))[:3, 3], atol=1e-9)
 
 
+def test_bench_registers_and_queries_the_scene_with_the_keypoint_layer_asked_for(tmp_path):
+    """``--keypoints aliked``: the benchmark's scene is an ALIKED one (its queries found by those keypoints
+    alone), and the layer is in the JSON's config and the report's first line."""
+    room = tmp_path / "room"
+    run = lambda *a: subprocess.run([sys.executable, "-m", *a], cwd=REPO, capture_output=True, text=True,
+                                    timeout=600)
+    assert run("evaluation.synthetic", "--seed", "200003", "--frames", "24", "--out", str(room)).returncode == 0
+    out = tmp_path / "r.json"
+    r = run("evaluation.bench", str(room), "--methods", "sparse", "--limit-queries", "2", "--keypoints", "aliked",
+            "--json", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines()[0].endswith("12 map frames, 2 queries, aliked keypoints"), r.stdout
+    result = json.loads(out.read_text())
+    assert result["config"]["keypoints"] == "aliked" and result["summary"]["sparse"]["median_t_cm"] < 2
+    bad = run("evaluation.bench", str(room), "--keypoints", "orb")
+    assert bad.returncode == 2 and "invalid choice: 'orb'" in bad.stderr
+
+
 def test_bench_poses_and_lens_options(tmp_path):
     """``--distortion`` belongs to the camera it follows, ``--poses`` replaces every frame's pose and
     names a missing file; both are refused with the option's name before any work."""

@@ -130,3 +130,24 @@ def test_api_errors_are_the_clients_exceptions_and_one_line_on_stderr(server, tm
     bad.write_bytes(b"PK\x03\x04 broken")
     p = dsmloc("import", str(bad), "--url", server.url, "--scene", sid, key="adm")
     assert p.returncode == 2 and "422: archive:" in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+def test_the_client_and_the_cli_create_scenes_of_a_keypoint_layer(server, tmp_path):
+    """``Client.create_scene(name, keypoints)``, the layer listed by ``dsmloc scenes``, and ``dsmloc import
+    --keypoints`` refusing, before any upload, a scene that exists with another layer."""
+    with api.Client(server.url, "adm") as c:
+        learned = c.create_scene("learned", keypoints="aliked")
+        assert learned.keypoints == "aliked" and c.scene(learned.id).keypoints == "aliked"
+        assert c.create_scene("plain").keypoints == "sift"
+        with pytest.raises(api.InvalidInput) as e:
+            c.create_scene("x", keypoints="orb")
+        assert e.value.status == 422 and e.value.field == "keypoints"
+    p = dsmloc("scenes", "--url", server.url, key="rd")
+    assert p.returncode == 0 and f"{learned.id:<34} {0:>6}  aliked" in p.stdout, p.stdout
+    folder = tmp_path / "scan"
+    folder.mkdir()
+    p = dsmloc("import", str(folder), "--url", server.url, "--scene", "plain", "--keypoints", "aliked", key="adm")
+    assert p.returncode == 2 and "already exists with sift keypoints" in p.stderr, p.stderr
+    assert "upload" not in p.stderr
+    p = dsmloc("import", str(folder), "--url", server.url, "--scene", "x", "--keypoints", "orb", key="adm")
+    assert p.returncode == 2 and "invalid choice: 'orb'" in p.stderr

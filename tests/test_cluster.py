@@ -401,7 +401,7 @@ def test_an_older_schema_is_upgraded_in_place(postgres, seaweed, tmp_path, monke
         c.execute("INSERT INTO schema_version VALUES (%s, %s, 0)", (number, name))
         c.execute("INSERT INTO scenes (id, name, created_at) VALUES ('old', 'from release 1', 0)")
     store = open_store(tmp_path / "s", database_url=url, object_store="s3://dsmloc-test/upgrade")
-    assert [s.name for s in store.list_scenes()] == ["from release 1"]
+    assert [(s.name, s.keypoints) for s in store.list_scenes()] == [("from release 1", "sift")]   # schema 4
     with psycopg.connect(url) as c:
         assert [r[0] for r in c.execute("SELECT version FROM schema_version ORDER BY version")] == \
             [n for n, _, _ in migrations()]
@@ -523,6 +523,22 @@ def test_replaced_keypoints_reach_the_object_store(cluster_env, tmp_path):
     b = store_for(tmp_path, cluster_env, "b")
     assert np.array_equal(np.asarray(b.load_views(sid, [fid])[0].kp_xyz), new)
     a.close(), b.close()
+
+
+def test_a_scenes_keypoint_layer_is_kept_in_the_database(cluster_env, tmp_path):
+    """The store suite's contract (test_store.check_keypoint_layers) on PostgreSQL + S3: the layer is
+    a column of schema 4, read back by another replica."""
+    from test_store import check_keypoint_layers
+
+    stores = [store_for(tmp_path, cluster_env, "a")]
+
+    def another_replica():
+        stores.append(store_for(tmp_path, cluster_env, f"replica-{len(stores)}"))
+        return stores[-1]
+
+    check_keypoint_layers(stores[0], another_replica, np.random.default_rng(9))
+    for s in stores:
+        s.close()
 
 
 def test_refinement_queue_is_shared_by_replicas(postgres, seaweed, tmp_path, monkeypatch):

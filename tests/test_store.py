@@ -133,11 +133,79 @@ def test_deleting_a_frame_twice_is_not_found(tmp_path):
         store.get_frame(scene.id, 2 ** 70)
 
 
-def with_keypoints(rec, rng, n=50):
+def with_keypoints(rec, rng, n=50, length=128):
     rec.kp_xyz = rng.standard_normal((n, 3)).astype(np.float32)
-    rec.kp_desc = rng.integers(0, 255, (n, 128)).astype(np.uint8)
+    rec.kp_desc = rng.integers(0, 255, (n, length)).astype(np.uint8)
     rec.kp_uv = rng.uniform(0, 640, (n, 2)).astype(np.float32)
     return rec
+
+
+def check_keypoint_layers(store, reopen, rng):
+    """What both backends must do: a scene keeps the keypoint layer it was created with (listed, read
+    back by a restarted process); a frame's descriptors must be its scene's layer's length, else it
+    is refused and nothing is stored; an unknown layer creates no scene. Returns the two scenes' ids."""
+    from pipeline.errors import InputError
+
+    learned, default = store.create_scene("learned", "aliked"), store.create_scene("default")
+    assert (learned.keypoints, default.keypoints) == ("aliked", "sift")
+    fid = store.add_frame(learned.id, with_keypoints(record(rng, "f"), rng, length=64))
+    assert np.asarray(store.load_views(learned.id, [fid])[0].kp_desc).shape == (50, 64)
+    for sid, length in ((learned.id, 128), (default.id, 64), (default.id, 100)):
+        with pytest.raises(ValueError, match="keypoint descriptors of shape"):
+            store.add_frame(sid, with_keypoints(record(rng, "wrong"), rng, length=length))
+    before = len(store.list_scenes())
+    with pytest.raises(InputError, match="must be one of sift, aliked") as e:
+        store.create_scene("unknown", "orb")
+    assert e.value.field == "keypoints" and len(store.list_scenes()) == before
+    again = reopen()
+    ours = {s.id: (s.keypoints, s.frames) for s in again.list_scenes() if s.id in (learned.id, default.id)}
+    assert ours == {learned.id: ("aliked", 1), default.id: ("sift", 0)}
+    assert again.keypoints_of(learned.id) == "aliked" and again.get_scene(default.id).keypoints == "sift"
+    return learned.id, default.id
+
+
+def test_a_scene_keeps_its_keypoint_layer_and_its_frames_must_match_it(tmp_path):
+    from pipeline.errors import DamagedSceneError
+
+    store = SceneStore(tmp_path)
+    learned, default = check_keypoint_layers(store, lambda: SceneStore(tmp_path), np.random.default_rng(8))
+    assert list((tmp_path / "scenes" / default / "frames").iterdir()) == []     # the refused frames left nothing
+    # a stored frame whose descriptors are no layer's length is damaged, not served
+    (frame,) = (tmp_path / "scenes" / learned / "frames").iterdir()
+    np.save(frame / "kp_desc.npy", np.zeros((50, 100), np.uint8))
+    with pytest.raises(DamagedSceneError, match="keypoints are unreadable"):
+        SceneStore(tmp_path).load_views(learned, [store.list_frames(learned)[0].id])
+
+
+def old_database(data_dir) -> str:
+    """A data dir whose database an earlier release made: the scenes table without a keypoints column,
+    holding one scene; returns its id."""
+    import sqlite3
+    from contextlib import closing
+
+    data_dir.mkdir(parents=True, exist_ok=True)
+    with closing(sqlite3.connect(data_dir / "dsmloc.sqlite")) as db, db:
+        db.execute("CREATE TABLE scenes (id TEXT PRIMARY KEY, name TEXT NOT NULL, created_at REAL NOT NULL, "
+                   "version INTEGER NOT NULL DEFAULT 0)")
+        db.execute("INSERT INTO scenes (id, name, created_at) VALUES ('old0scene', 'from before', 1.0)")
+    return "old0scene"
+
+
+def test_a_database_made_before_keypoint_layers_is_upgraded_in_place(tmp_path):
+    """Its scenes table has no keypoints column: opening the store adds it, every old scene reads as
+    SIFT (what they were registered with), and a new scene may choose."""
+    import sqlite3
+    from contextlib import closing
+
+    old_database(tmp_path)
+    store = SceneStore(tmp_path)
+    assert [(s.id, s.keypoints) for s in store.list_scenes()] == [("old0scene", "sift")]
+    assert store.keypoints_of("old0scene") == "sift"
+    assert store.create_scene("new", "aliked").keypoints == "aliked"
+    again = SceneStore(tmp_path)                      # the column is there now: nothing to add twice
+    assert [s.keypoints for s in again.list_scenes()] == ["sift", "aliked"]
+    with closing(sqlite3.connect(tmp_path / "dsmloc.sqlite")) as db:
+        assert [r[1] for r in db.execute("PRAGMA table_info(scenes)")].count("keypoints") == 1
 
 
 def check_replace_keypoints(store, rng):

@@ -62,6 +62,16 @@ def test_the_shared_sets_are_where_the_protocol_says():
             assert tuning.prepare(s, REPO) == SHARED_DATA / s.scene
 
 
+def test_a_run_with_another_keypoint_layer_says_so(tmp_path):
+    """``--keypoints``: every set's scene is registered with that layer, which each set's JSON and the
+    summary's first line record."""
+    small = tuning.TuningSet("room-tiny", room={"seed": 200003, "frames": 24})
+    results = tuning.run(["sparse"], [small], tmp_path / "out", limit_queries=2, keypoints="aliked")
+    assert results["room-tiny"]["config"]["keypoints"] == "aliked"
+    summary = (tmp_path / "out" / "summary.md").read_text()
+    assert summary.startswith("Keypoints: aliked\n\n| set |") and "| room-tiny | sparse | 2 |" in summary
+
+
 @pytest.mark.slow
 def test_a_run_writes_each_set_and_compares_query_by_query(tmp_path):
     """A small generated room as the one set: the run's JSON and summary, then ``--compare`` against

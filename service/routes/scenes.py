@@ -19,7 +19,8 @@ router = APIRouter(prefix="/v1", tags=["scenes"])
 
 
 def scene_out(s: SceneInfo, refining: bool = False) -> Scene:
-    return Scene(id=s.id, name=s.name, frames=s.frames, created_at=s.created_at, damaged=s.damaged, refining=refining)
+    return Scene(id=s.id, name=s.name, frames=s.frames, keypoints=s.keypoints, created_at=s.created_at,
+                 damaged=s.damaged, refining=refining)
 
 
 def frame_out(f: FrameInfo) -> Frame:
@@ -35,7 +36,7 @@ def job_out(j: JobInfo) -> Job:
 @router.post("/scenes", response_model=Scene, status_code=201, summary="Create an empty scene",
              dependencies=[Depends(require_admin)])
 def create_scene(body: SceneCreate, rt: Runtime = Depends(runtime)):
-    return scene_out(rt.store.create_scene(body.name))
+    return scene_out(rt.store.create_scene(body.name, body.keypoints))
 
 
 @router.get("/scenes", response_model=list[Scene], summary="List scenes", dependencies=[Depends(require_read)])
