@@ -3,8 +3,8 @@
     python -m evaluation.floors ../shared/data/7scenes_redkitchen --store STORE \\
         --rgb-intrinsics 525,525,320,240 --images 20 --frames 80
 
-- *The feature extractors alone*, per query image: SIFT on the keypoint thread it runs on in the
-  service, and the backbone; median CPU and wall ms. Registration computes both for every frame, so
+- *The feature extractors alone*, per query image: each keypoint layer (SIFT, ALIKED) on the keypoint
+  thread it runs on in the service, and the backbone; median CPU and wall ms. Registration computes both for every frame, so
   20 frames/s on two cores (100 ms of CPU a frame) is out of reach once they add up to more.
 - *An import's last step*, the two-sided triangulation of ``--frames`` frames, on one thread against
   ``register.IMPORT_WORKERS``, alternating on fresh copies of ``STORE`` (a ``dsmloc bench --store-dir``
@@ -27,8 +27,9 @@ import numpy as np
 
 
 def extractor_cpu(images: list[np.ndarray], k, backbone) -> dict[str, dict[str, float]]:
-    """``{"sift": {"cpu_ms", "wall_ms"}, "backbone": {...}}``, medians over the images. SIFT's CPU is its
-    thread's together with OpenCV's own pool (the process's CPU while it runs alone)."""
+    """``{"sift": {"cpu_ms", "wall_ms"}, "aliked": {...}, "backbone": {...}}``, medians over the images. A
+    keypoint layer's CPU is its thread's together with OpenCV's or onnxruntime's own pool (the
+    process's CPU while it runs alone)."""
     from pipeline import sparse
 
     def timed(fn) -> dict[str, float]:
@@ -41,8 +42,9 @@ def extractor_cpu(images: list[np.ndarray], k, backbone) -> dict[str, dict[str, 
         return {"cpu_ms": 1e3 * float(np.median(cpu)), "wall_ms": 1e3 * float(np.median(wall))}
 
     timed(lambda rgb: backbone(rgb, k))                           # warm-up: sessions, pools, caches
-    return {"sift": timed(lambda rgb: sparse.in_background(sparse.extract, rgb, k).result()),
-            "backbone": timed(lambda rgb: backbone(rgb, k))}
+    layer = lambda kind: timed(lambda rgb: sparse.in_background(sparse.extract, rgb, k, kind).result())
+    sparse.extract(images[0], k, "aliked")
+    return {**{kind: layer(kind) for kind in sparse.KEYPOINT_KINDS}, "backbone": timed(lambda rgb: backbone(rgb, k))}
 
 
 def retriangulation_ab(store_dir: Path, n_frames: int, workers: int, rounds: int = 2) -> dict:
@@ -82,6 +84,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pipeline.frames import decode_image
     from pipeline.models import load_models
     from pipeline.register import IMPORT_WORKERS
+    from pipeline.sparse import KEYPOINT_KINDS
     from scene_store.layouts import read_layout
 
     from .bench import load_split, parse_intrinsics
@@ -95,8 +98,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ext = extractor_cpu(images, k, load_models().backbone)
     for name, row in ext.items():
         print(f"{name}: {row['cpu_ms']:.0f} ms of CPU, {row['wall_ms']:.0f} ms wall (median of {len(images)} images)")
-    both = ext["sift"]["cpu_ms"] + ext["backbone"]["cpu_ms"]
-    print(f"both extractors: {both:.0f} ms of CPU a frame; 20 frames/s on 2 cores allows 100")
+    for kind in KEYPOINT_KINDS:
+        both = ext[kind]["cpu_ms"] + ext["backbone"]["cpu_ms"]
+        print(f"{kind} and the backbone: {both:.0f} ms of CPU a frame; 20 frames/s on 2 cores allows 100")
     ab = retriangulation_ab(args.store, args.frames, IMPORT_WORKERS)
     for n in (1, IMPORT_WORKERS):
         print(f"re-triangulation of {args.frames} frames on {n} thread(s): "

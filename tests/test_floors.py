@@ -14,7 +14,7 @@ def test_extractors_and_the_threaded_last_step_of_an_import(tmp_path, demo_room)
     models = load_models(threads=1)
     k = Intrinsics(*demo_room.intrinsics)
     ext = extractor_cpu([f.rgb for f in demo_room.frames[:2]], k, models.backbone)
-    assert set(ext) == {"sift", "backbone"}
+    assert set(ext) == {"sift", "aliked", "backbone"}
     assert all(row["cpu_ms"] > 0 and row["wall_ms"] > 0 for row in ext.values())
     store = SceneStore(tmp_path / "store")
     sid = store.create_scene("walk").id
