@@ -21,7 +21,7 @@ import numpy as np
 
 from model_export import ARTIFACTS   # importing model_export does not import torch
 
-from .sparse import MAX_KEYPOINTS, Keypoints
+from .sparse import KEYPOINT_KINDS, MAX_KEYPOINTS, Keypoints
 
 ONNX_FILE = "aliked_t16.onnx"
 HEAD_FILE = "aliked_t16_head.npz"   # the descriptor head's weights, as matrices (model_export.aliked.head_matrices)
@@ -30,6 +30,7 @@ SCORE_THRESHOLD = 0.2
 TEMPERATURE = 0.1       # of the soft-argmax that places each keypoint inside its 5x5 scores
 PATCH = 3               # the descriptor head's offsets are predicted from the 3x3 features at a keypoint
 POSITIONS = 16          # ... and it samples the features at that many offsets
+FEATURES = 64           # channels of the full-resolution feature map (four branches of 16)
 _SELU_ALPHA, _SELU_SCALE = 1.6732632423543772, 1.0507009873554805
 
 _lock = threading.Lock()
@@ -56,7 +57,7 @@ def extract(rgb: np.ndarray) -> Keypoints:
     scores, *branches = m["session"].run(None, {"image": image})
     xy = detect(scores[0, 0])
     if not len(xy):
-        return Keypoints(np.zeros((0, 2), np.float32), np.zeros((0, 64), np.uint8))
+        return Keypoints(np.zeros((0, 2), np.float32), np.zeros((0, KEYPOINT_KINDS["aliked"]), np.uint8))
     desc = describe(xy, [b[0] for b in branches], m)
     return Keypoints(xy.astype(np.float32), np.clip(np.rint(desc * 127.5 + 127.5), 0, 255).astype(np.uint8))
 
@@ -143,7 +144,7 @@ def describe(xy: np.ndarray, branches: list[np.ndarray], w: dict) -> np.ndarray:
     px = (corner_x[:, None, None] + d[None, None, :]).repeat(PATCH, axis=1)
     # every pixel the head reads, made once: the patches', then the four neighbours of each sample
     coarse = [np.ascontiguousarray(b.transpose(1, 2, 0)) for b in branches[1:]]
-    patch = _features([branches[0], *coarse], (py * wd + px).reshape(-1)).reshape(n, PATCH * PATCH * 64)
+    patch = _features([branches[0], *coarse], (py * wd + px).reshape(-1)).reshape(n, PATCH * PATCH * FEATURES)
     hidden = _selu(patch @ w["offset0"] + w["offset0_bias"])
     offset = np.clip(hidden @ w["offset1"] + w["offset1_bias"], -max(h, wd) / 4, max(h, wd) / 4)
     pos = xy[:, None, :] + offset.reshape(n, 2, POSITIONS).transpose(0, 2, 1)         # (n, M, 2)
