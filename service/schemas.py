@@ -17,7 +17,8 @@ class SceneCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     name: str = Field(min_length=1, max_length=200, examples=["office-2nd-floor"])
-    keypoints: Literal["sift", "aliked"] = Field("sift", description=KEYPOINTS_FIELD)
+    keypoints: Literal["sift", "aliked"] = Field("sift", description=KEYPOINTS_FIELD + ". Left out: the server's "
+                                                 "DSMLOC_DEFAULT_KEYPOINTS (sift unless set)")
 
 
 class Scene(BaseModel):

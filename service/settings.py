@@ -5,6 +5,7 @@ step)."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -35,6 +36,9 @@ class Settings(BaseSettings):
     max_frames_per_scene: int = MAX_FRAMES_PER_SCENE
     onnx_threads: int = 2
     index_spec: str = "Flat"
+    # the keypoint layer of a scene created without one (SceneCreate.keypoints): an operator whose
+    # clients do not choose can make every new scene precise (aliked) or fast (sift, the default)
+    default_keypoints: Literal["sift", "aliked"] = "sift"
     localize_concurrency: int = 2
     localize_queue: int = 8
     localize_wait_s: float = 30.0

@@ -34,6 +34,21 @@ def test_a_scene_is_created_with_its_layer_and_shows_it(tmp_path):
     assert listed == {learned["id"]: "aliked", default["id"]: "sift"}
 
 
+def test_the_server_default_applies_where_a_scene_is_created_without_a_layer(tmp_path):
+    """DSMLOC_DEFAULT_KEYPOINTS: an operator makes every new scene aliked; a client that names a layer
+    still gets it. A value that is no layer stops the server from starting, rather than later."""
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    client, _ = make_client(tmp_path / "store", default_keypoints="aliked")
+    with client:
+        assert client.post("/v1/scenes", json={"name": "plain"}).json()["keypoints"] == "aliked"
+        assert client.post("/v1/scenes", json={"name": "fast", "keypoints": "sift"}).json()["keypoints"] == "sift"
+    with pytest.raises(ValidationError, match="default_keypoints"):
+        Settings(data_dir=tmp_path / "other", default_keypoints="orb")
+
+
 @pytest.mark.parametrize("body, field", [
     ({"name": "x", "keypoints": "orb"}, "keypoints"),
     ({"name": "x", "keypoints": "SIFT"}, "keypoints"),

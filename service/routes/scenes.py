@@ -36,7 +36,8 @@ def job_out(j: JobInfo) -> Job:
 @router.post("/scenes", response_model=Scene, status_code=201, summary="Create an empty scene",
              dependencies=[Depends(require_admin)])
 def create_scene(body: SceneCreate, rt: Runtime = Depends(runtime)):
-    return scene_out(rt.store.create_scene(body.name, body.keypoints))
+    keypoints = body.keypoints if "keypoints" in body.model_fields_set else rt.settings.default_keypoints
+    return scene_out(rt.store.create_scene(body.name, keypoints))
 
 
 @router.get("/scenes", response_model=list[Scene], summary="List scenes", dependencies=[Depends(require_read)])
