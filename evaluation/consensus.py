@@ -10,13 +10,13 @@ all the methods at once. Counting those queries bounds what any localizer can sc
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from .metrics import query_records
+from .results import read_result
 
 AGREE_M = 0.02      # the methods' camera centres all within this of each other
 OFF_M = 0.05        # ... and their mean this far from the truth
@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     p.add_argument("--off-cm", type=float, default=100 * OFF_M)
     args = p.parse_args(argv)
     try:
-        result = json.loads(args.result.read_text())
+        result = read_result(args.result)
         c = consensus(result, [m for m in args.methods.split(",") if m], args.agree_cm / 100, args.off_cm / 100)
     except (OSError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -15,7 +15,6 @@ correction a localizer could apply.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from pipeline.camera import nearest_rotation, rotation_angle_deg, rotation_from_
 from pipeline.errors import DsmlocError
 
 from .metrics import query_records
+from .results import read_result
 
 MAX_M = 0.25        # queries further off than this are gross failures, left out of the fit
 WITHIN_M = 0.05
@@ -88,7 +88,7 @@ def main(argv=None) -> int:
                                                  "result's own data_dir, if it exists here)")
     args = p.parse_args(argv)
     try:
-        result = json.loads(args.result.read_text())
+        result = read_result(args.result)
         recorded = result.get("config", {}).get("data_dir")
         data_dir = args.data_dir or (Path(recorded) if recorded else None)
         true_poses = None

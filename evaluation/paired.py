@@ -14,7 +14,6 @@ the same poses: 0.707x and 0.716x as a ratio of medians, 0.707x and 0.708x paire
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from math import comb
 from pathlib import Path
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .metrics import POSE_THRESHOLDS, query_records
+from .results import read_result
 
 
 def sign_test(k: int, n: int) -> float:
@@ -77,7 +77,7 @@ def main(argv=None) -> int:
     p.add_argument("b", help="another method of that run")
     args = p.parse_args(argv)
     try:
-        result = json.loads(args.result.read_text())
+        result = read_result(args.result)
         rows, times = paired(result, args.a, args.b), paired_times(result, args.a, args.b)
     except (OSError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)

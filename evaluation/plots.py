@@ -19,7 +19,6 @@ here and only when drawing (Agg canvas, no pyplot state); without it :class:`Plo
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import textwrap
@@ -27,6 +26,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
+from .results import read_result
 
 CDF_MAX_CM = 30.0
 COLOR_PERCENTILES = (1.0, 99.0)
@@ -347,7 +348,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     try:
         require_matplotlib()
-        result = json.loads(args.result.read_text())
+        result = read_result(args.result)
         methods = [m for m in args.methods.split(",") if m] if args.methods else None
         print(f"wrote {plot_trajectories(result, args.out, methods)}")
     except (OSError, ValueError, KeyError, PlotsUnavailable) as e:

@@ -17,7 +17,6 @@ Absolute milliseconds depend on the machine's load; the ratios within one run ar
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import sys
 from collections.abc import Sequence
@@ -26,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .metrics import format_cell
+from .results import read_result
 
 BASELINE = "sparse"
 QUERY = "query"         # the row of the pose's localize call (wall time, as the benchmark's latency: without the
@@ -117,7 +117,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("result", type=Path, help="a `dsmloc bench --json` result")
     args = p.parse_args(argv)
     try:
-        result = json.loads(args.result.read_text())
+        result = read_result(args.result)
         text = format_profile(result)
     except (OSError, ValueError, KeyError) as e:
         print(f"error: {args.result}: {e!r}", file=sys.stderr)

@@ -12,7 +12,6 @@ second pass was found matched to frames a metre behind it (docs/history/accuracy
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -22,6 +21,7 @@ from pipeline.camera import pose_errors
 
 from .bench import load_split, read_poses
 from .protocols import REVISIT_DEG
+from .results import read_result
 
 
 def gaps(query_pose: np.ndarray, map_poses: np.ndarray, retrieved: list[int]) -> tuple[np.ndarray, float]:
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     ap.add_argument("--beyond-cm", type=float, default=2.0, help="list the queries with a larger error")
     args = ap.parse_args(argv)
     try:
-        rows = report(json.loads(args.run.read_text()), args.method, args.poses, args.data)
+        rows = report(read_result(args.run), args.method, args.poses, args.data)
     except (OSError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
