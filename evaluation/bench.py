@@ -160,8 +160,6 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
     say = log or (lambda _msg: None)
     data_dir = Path(data_dir)
     check_methods(methods)
-    if keypoints not in KEYPOINT_KINDS:
-        raise ValueError(f"unknown keypoint layer {keypoints!r}; choose from {', '.join(KEYPOINT_KINDS)}")
     if every < 1:
         raise ValueError("every must be >= 1")
     layout = read_layout(data_dir)

@@ -4,8 +4,9 @@
         --rgb-intrinsics 525,525,320,240 --images 20 --frames 80
 
 - *The feature extractors alone*, per query image: each keypoint layer (SIFT, ALIKED) on the keypoint
-  thread it runs on in the service, and the backbone; median CPU and wall ms. Registration computes both for every frame, so
-  20 frames/s on two cores (100 ms of CPU a frame) is out of reach once they add up to more.
+  thread it runs on in the service, and the backbone; median CPU and wall ms. Registration computes a
+  layer and the backbone for every frame, so 20 frames/s on two cores (100 ms of CPU a frame) is out
+  of reach once they add up to more.
 - *An import's last step*, the two-sided triangulation of ``--frames`` frames, on one thread against
   ``register.IMPORT_WORKERS``, alternating on fresh copies of ``STORE`` (a ``dsmloc bench --store-dir``
   store), and whether the two maps are the same to the bit, as :func:`pipeline.register.retriangulate`
@@ -41,10 +42,11 @@ def extractor_cpu(images: list[np.ndarray], k, backbone) -> dict[str, dict[str, 
             wall.append(time.perf_counter() - w)
         return {"cpu_ms": 1e3 * float(np.median(cpu)), "wall_ms": 1e3 * float(np.median(wall))}
 
+    layer = lambda kind: lambda rgb: sparse.in_background(sparse.extract, rgb, k, kind).result()
     timed(lambda rgb: backbone(rgb, k))                           # warm-up: sessions, pools, caches
-    layer = lambda kind: timed(lambda rgb: sparse.in_background(sparse.extract, rgb, k, kind).result())
-    sparse.extract(images[0], k, "aliked")
-    return {**{kind: layer(kind) for kind in sparse.KEYPOINT_KINDS}, "backbone": timed(lambda rgb: backbone(rgb, k))}
+    for kind in sparse.KEYPOINT_KINDS:                            # ... and each layer's (ALIKED's session)
+        layer(kind)(images[0])
+    return {**{kind: timed(layer(kind)) for kind in sparse.KEYPOINT_KINDS}, "backbone": timed(lambda rgb: backbone(rgb, k))}
 
 
 def retriangulation_ab(store_dir: Path, n_frames: int, workers: int, rounds: int = 2) -> dict:

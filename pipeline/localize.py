@@ -321,9 +321,9 @@ def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id
     t1 = time.perf_counter()
     if scene_id is None:
         scene_id, retrieved = retrieval.best_scene(store, pyr.descriptor, conf.retrieve)
-        if store.keypoints_of(scene_id) != kind:     # another layer's keypoints match none of the scene's
-            kind = store.keypoints_of(scene_id)
-            keypoints = start(kind)
+        found = store.keypoints_of(scene_id)
+        if found != kind:                            # another layer's keypoints match none of the scene's
+            kind, keypoints = found, start(found)
     else:
         retrieved = store.search(scene_id, pyr.descriptor, conf.retrieve)   # appearance: FAISS over VLAD
     views = store.load_views(scene_id, [fid for fid, _ in retrieved])

@@ -9,6 +9,9 @@ import shutil
 import sys
 import tempfile
 from pathlib import Path
+from typing import get_args
+
+from .schemas import KeypointLayer
 
 
 def serve(args) -> None:
@@ -139,7 +142,7 @@ def import_cmd(args) -> int:
     with _client(args) as c:
         scene = c.find_scene(args.scene)
         if scene is None:
-            scene = c.create_scene(args.scene, args.keypoints or "sift")
+            scene = c.create_scene(args.scene, args.keypoints)     # None: the server's default layer
             print(f"created scene {scene.name!r} ({scene.id}, {scene.keypoints} keypoints)", file=err)
         elif args.keypoints not in (None, scene.keypoints):   # fixed at creation: say so before uploading
             _fail(f"--keypoints {args.keypoints}: scene {scene.id} already exists with {scene.keypoints} keypoints "
@@ -234,7 +237,7 @@ def main(argv=None) -> None:
     c.add_argument("--intrinsics", metavar="FX,FY,CX,CY", help="image camera, overrides the data's")
     c.add_argument("--depth-intrinsics", metavar="FX,FY,CX,CY", help="depth camera, when depth is not registered")
     c.add_argument("--depth-scale", type=float, help="depth units per metre (default: the layout's)")
-    c.add_argument("--keypoints", choices=("sift", "aliked"),
+    c.add_argument("--keypoints", choices=get_args(KeypointLayer),
                    help="a new scene's keypoint layer, fixed once it is created: sift (default, the fast one) "
                         "or aliked (more precise across viewpoint gaps, about twice the CPU per frame and "
                         "per query); an existing scene must already have it")

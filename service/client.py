@@ -178,10 +178,10 @@ class Client:
     def scene(self, scene_id: str) -> Scene:
         return Scene.model_validate(self._call("GET", f"/v1/scenes/{scene_id}").json())
 
-    def create_scene(self, name: str, keypoints: str = "sift") -> Scene:
+    def create_scene(self, name: str, keypoints: str | None = None) -> Scene:
         """A new scene; ``keypoints``: its keypoint layer, "sift" or "aliked", fixed for its life
-        (``SceneCreate`` in ``/docs`` says what each costs)."""
-        body = {"name": name, "keypoints": keypoints}
+        (``SceneCreate`` in ``/docs`` says what each costs); None: the server's default layer."""
+        body = {"name": name} if keypoints is None else {"name": name, "keypoints": keypoints}
         return Scene.model_validate(self._call("POST", "/v1/scenes", json=body).json())
 
     def delete_scene(self, scene_id: str) -> None:

@@ -5,6 +5,10 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+KeypointLayer = Literal["sift", "aliked"]
+"""The keypoint layers a scene may be created with: pipeline.sparse.KEYPOINT_KINDS' names (a test keeps
+the two in step), spelt out here so that the client needs no pipeline."""
+
 KEYPOINTS_FIELD = ("the scene's keypoint layer, fixed when it is created: its frames and its queries are "
                    "extracted with it (their descriptors match only each other's). 'sift' (default): "
                    "RootSIFT, the fast one. 'aliked': learned ALIKED-t16 keypoints, more precise across "
@@ -17,7 +21,7 @@ class SceneCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     name: str = Field(min_length=1, max_length=200, examples=["office-2nd-floor"])
-    keypoints: Literal["sift", "aliked"] = Field("sift", description=KEYPOINTS_FIELD + ". Left out: the server's "
+    keypoints: KeypointLayer = Field("sift", description=KEYPOINTS_FIELD + ". Left out: the server's "
                                                  "DSMLOC_DEFAULT_KEYPOINTS (sift unless set)")
 
 

@@ -5,7 +5,6 @@ step)."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -13,6 +12,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from scene_store.layouts import DEFAULT_MAX_MEMBERS, DEFAULT_MAX_TOTAL_BYTES
 from scene_store.objects import CACHE_BYTES, ORPHAN_AGE_S
 from scene_store.store import MAX_FRAMES_PER_SCENE
+
+from .schemas import KeypointLayer
 
 
 def default_data_dir() -> Path:
@@ -38,7 +39,7 @@ class Settings(BaseSettings):
     index_spec: str = "Flat"
     # the keypoint layer of a scene created without one (SceneCreate.keypoints): an operator whose
     # clients do not choose can make every new scene precise (aliked) or fast (sift, the default)
-    default_keypoints: Literal["sift", "aliked"] = "sift"
+    default_keypoints: KeypointLayer = "sift"
     localize_concurrency: int = 2
     localize_queue: int = 8
     localize_wait_s: float = 30.0

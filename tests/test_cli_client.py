@@ -151,3 +151,13 @@ def test_the_client_and_the_cli_create_scenes_of_a_keypoint_layer(server, tmp_pa
     assert "upload" not in p.stderr
     p = dsmloc("import", str(folder), "--url", server.url, "--scene", "x", "--keypoints", "orb", key="adm")
     assert p.returncode == 2 and "invalid choice: 'orb'" in p.stderr
+
+
+def test_a_scene_created_without_a_layer_gets_the_servers_default(server_factory, tmp_path, monkeypatch):
+    """The client sends no layer unless asked (``create_scene(name)``), so DSMLOC_DEFAULT_KEYPOINTS decides."""
+    monkeypatch.setenv("DSMLOC_ADMIN_KEYS", "adm")
+    monkeypatch.setenv("DSMLOC_DEFAULT_KEYPOINTS", "aliked")
+    served = server_factory(tmp_path / "store")
+    with api.Client(served.url, "adm") as c:
+        assert c.create_scene("plain").keypoints == "aliked"
+        assert c.create_scene("fast", keypoints="sift").keypoints == "sift"

@@ -34,6 +34,15 @@ def test_a_scene_is_created_with_its_layer_and_shows_it(tmp_path):
     assert listed == {learned["id"]: "aliked", default["id"]: "sift"}
 
 
+def test_the_api_names_the_layers_the_pipeline_has():
+    """service.schemas spells the layers out (the client imports no pipeline); they must be these."""
+    from typing import get_args
+
+    from service.schemas import KeypointLayer
+
+    assert set(get_args(KeypointLayer)) == set(sparse.KEYPOINT_KINDS)
+
+
 def test_the_server_default_applies_where_a_scene_is_created_without_a_layer(tmp_path):
     """DSMLOC_DEFAULT_KEYPOINTS: an operator makes every new scene aliked; a client that names a layer
     still gets it. A value that is no layer stops the server from starting, rather than later."""
