@@ -186,6 +186,33 @@ def disc_matches(q_xy: np.ndarray, q_desc: np.ndarray, s_uv: np.ndarray, s_desc:
     return best_mutual(qi, si, d, len(q_xy), len(s_uv), ratio, s_group)
 
 
+def disc_matches_per_image(q_xy: np.ndarray, q_desc: np.ndarray, q_image: np.ndarray, s_uv: np.ndarray,
+                           s_desc: np.ndarray, s_image: np.ndarray, radius_px: float,
+                           ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`disc_matches` in many images at once: the query keypoints of image ``q_image[i]`` matched
+    only to the scene keypoints predicted in that image (``s_image``), the same pairs, to the bit, as
+    one call per image made in image order.
+
+    Why: triangulation matches a frame against up to 12 neighbours, and one call per neighbour was some
+    700 numpy calls on a few thousand elements a frame, each holding the GIL (the two-sided pass gained
+    nothing from a second thread). Here the images are stacked in bands of the plane, far enough apart
+    that no disc reaches the next band, so one pair search and one choice serve them all; whether a
+    pair is within ``radius_px`` is then decided on the unshifted pixels, as :func:`pairs_within`
+    decides it."""
+    if len(q_xy) == 0 or len(s_uv) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    lo, hi = q_xy.min(axis=0) - radius_px, q_xy.max(axis=0) + radius_px
+    pitch = hi[1] - lo[1] + 2 * radius_px
+    reach = np.isfinite(s_uv).all(axis=1) & (s_uv >= lo).all(axis=1) & (s_uv <= hi).all(axis=1)
+    banded = np.where(reach[:, None], s_uv + np.stack([np.zeros(len(s_uv)), pitch * s_image], axis=1), np.nan)
+    q_banded = q_xy + np.stack([np.zeros(len(q_xy)), pitch * q_image], axis=1)
+    si, qi = pairs_within(banded, q_banded, radius_px * (1 + 1e-6))
+    dx, dy = s_uv[si, 0] - q_xy[qi, 0], s_uv[si, 1] - q_xy[qi, 1]
+    near = dx * dx + dy * dy < radius_px ** 2
+    qi, si = qi[near], si[near]
+    return best_mutual(qi, si, descriptor_distances(q_desc, qi, s_desc, si), len(q_xy), len(s_uv), ratio)
+
+
 def disc_candidates(q_xy: np.ndarray, q_desc: np.ndarray, s_uv: np.ndarray, s_desc: np.ndarray,
                     radius_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The pairs :func:`disc_matches` chooses among: (query keypoint, scene keypoint, RootSIFT distance)
@@ -193,8 +220,39 @@ def disc_candidates(q_xy: np.ndarray, q_desc: np.ndarray, s_uv: np.ndarray, s_de
     qi, si = pairs_within(s_uv, q_xy, radius_px)[::-1]
     if len(qi) == 0:
         return qi, si, np.zeros(0, np.float32)
-    diff = np.subtract(q_desc[qi], s_desc[si], dtype=np.float32)
-    return qi, si, np.sqrt(np.einsum("ij,ij->i", diff, diff))   # 7x (diff ** 2).sum(axis=1)'s speed, same values
+    return qi, si, descriptor_distances(q_desc, qi, s_desc, si)
+
+
+DISTANCE_CHUNK = 4096
+"""Pairs per block of :func:`descriptor_distances`."""
+
+
+def _distance_buffers(width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """This thread's blocks for :func:`descriptor_distances` (two uint8 gathers, their float32 difference)."""
+    bufs = getattr(_local, "distance_buffers", {})
+    _local.distance_buffers = bufs
+    if width not in bufs:
+        bufs[width] = (np.empty((DISTANCE_CHUNK, width), np.uint8), np.empty((DISTANCE_CHUNK, width), np.uint8),
+                       np.empty((DISTANCE_CHUNK, width), np.float32))
+    return bufs[width]
+
+
+def descriptor_distances(q_desc: np.ndarray, qi: np.ndarray, s_desc: np.ndarray, si: np.ndarray) -> np.ndarray:
+    """L2 distances (float32) between the descriptors of the pairs (``qi``, ``si``), in blocks of
+    ``DISTANCE_CHUNK`` pairs gathered into this thread's buffers: the same values as one subtraction of
+    every pair's descriptors, without allocating them (50 000 pairs of a triangulation are 24 MB of
+    float32, which glibc maps and faults in afresh on a call unless an earlier one raised its
+    threshold: the same triangulation took 16 or 24 ms a frame depending on what ran before it)."""
+    d = np.empty(len(qi), np.float32)
+    gq, gs, diff = _distance_buffers(q_desc.shape[1])
+    for a in range(0, len(qi), DISTANCE_CHUNK):
+        m = min(DISTANCE_CHUNK, len(qi) - a)
+        np.take(q_desc, qi[a:a + m], axis=0, out=gq[:m])
+        np.take(s_desc, si[a:a + m], axis=0, out=gs[:m])
+        np.subtract(gq[:m], gs[:m], out=diff[:m], dtype=np.float32)
+        # einsum: 7x the speed of (diff ** 2).sum(axis=1), same values
+        np.sqrt(np.einsum("ij,ij->i", diff[:m], diff[:m]), out=d[a:a + m])
+    return d
 
 
 def best_mutual(qi: np.ndarray, si: np.ndarray, d: np.ndarray, n_query: int, n_scene: int, ratio: float,

@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import Intrinsics, invert_pose, project_elementwise
-from .sparse import disc_matches
+from .sparse import disc_matches_per_image
 
 NEIGHBOURS = 12
 MIN_BASELINE_M = 0.03
@@ -101,12 +101,16 @@ def triangulate(uv: np.ndarray, xyz: np.ndarray, desc: np.ndarray, pose_c2w: np.
     w2c[:, :, 3] += w2c[:, :, :3] @ centre         # world shifted to this camera: better conditioned
     obs = np.full((n, len(poses), 2), np.nan)
     obs[:, 0] = uv
-    for j, v in enumerate(views, start=1):
+    predicted = []
+    for j in range(1, len(poses)):
         u, vv, front = project_elementwise(xyz, invert_pose(poses[j]), ks[j])
-        predicted = np.where(front[:, None], np.stack([u, vv], axis=1), np.nan)
-        theirs, mine = disc_matches(view_pixels(v), np.asarray(v.kp_desc), predicted, desc,
-                                    MATCH_RADIUS_PX, MATCH_RATIO)
-        obs[mine, j] = view_pixels(v)[theirs]
+        predicted.append(np.where(front[:, None], np.stack([u, vv], axis=1), np.nan))
+    theirs_uv = [view_pixels(v) for v in views]
+    q_image = np.repeat(np.arange(len(views)), [len(t) for t in theirs_uv])
+    theirs, mine = disc_matches_per_image(np.concatenate(theirs_uv), np.concatenate([v.kp_desc for v in views]),
+                                          q_image, np.concatenate(predicted), np.tile(desc, (len(views), 1)),
+                                          np.repeat(np.arange(len(views)), n), MATCH_RADIUS_PX, MATCH_RATIO)
+    obs[mine % n, 1 + mine // n] = np.concatenate(theirs_uv)[theirs]   # every neighbour's matches at once
     seen = np.isfinite(obs[:, 1:, 0]).any(axis=1)
     if not seen.any():
         return xyz.astype(np.float32), 0

@@ -70,6 +70,55 @@ def test_disc_matches_agree_with_a_search_over_every_pair(groups):
     assert {(i, 90 * g + i) for i in range(30) for g in range(groups)} & set(want)   # the twins are found
 
 
+
+def test_matching_many_images_at_once_gives_each_images_own_matches():
+    """``disc_matches_per_image`` (triangulation's one call for all its neighbours) against one
+    ``disc_matches`` per image in image order: the same pairs, to the bit, with images of different
+    sizes and keypoint spreads, unpredicted and far-out-of-image predictions, an image with no
+    keypoints, and twins at distances exactly on the disc's rim."""
+    rng = np.random.default_rng(7)
+    n, images = 300, 5
+    s_desc = rng.integers(0, 40, (n, 128)).astype(np.uint8)
+    q_xy, q_desc, predicted = [], [], []
+    for i in range(images):
+        count = 0 if i == 2 else int(rng.integers(150, 260))
+        size = (640.0, 480.0) if i % 2 else (320.0, 900.0)
+        xy = rng.uniform(0, 1, (count, 2)) * size
+        desc = rng.integers(0, 40, (count, 128)).astype(np.uint8)
+        pred = rng.uniform(-30, 1, (n, 2)) * size
+        twins = rng.choice(n, min(count, 80), replace=False)
+        desc[:len(twins)] = s_desc[twins]                 # true matches, within 8 px ...
+        pred[twins] = xy[:len(twins)] + rng.normal(0, 3, (len(twins), 2))
+        rim = np.array([[8.0, 0.0], [0.0, -8.0], [6.0, 8.0], [0.0, 7.999]])[:len(twins)]
+        pred[twins[:len(rim)]] = xy[:len(rim)] + rim      # ... or on its rim
+        pred[::13] = np.nan                               # behind the camera
+        pred[5] = [1e7, -1e7]                             # wildly off the image
+        q_xy.append(xy), q_desc.append(desc), predicted.append(pred)
+    want_q, want_s = [], []
+    offset = 0
+    for i in range(images):
+        qi, si = sparse.disc_matches(q_xy[i], q_desc[i], predicted[i], s_desc, 8.0, 0.9)
+        want_q.append(qi + offset), want_s.append(si + n * i)
+        offset += len(q_xy[i])
+    q_image = np.repeat(np.arange(images), [len(x) for x in q_xy])
+    qi, si = sparse.disc_matches_per_image(np.concatenate(q_xy), np.concatenate(q_desc), q_image,
+                                           np.concatenate(predicted), np.tile(s_desc, (images, 1)),
+                                           np.repeat(np.arange(images), n), 8.0, 0.9)
+    np.testing.assert_array_equal(qi, np.concatenate(want_q))
+    np.testing.assert_array_equal(si, np.concatenate(want_s))
+    assert len(qi) > 200 and len(np.unique(si // n)) == images - 1
+
+
+def test_descriptor_distances_in_blocks_equal_the_whole_subtraction():
+    """More pairs than one block holds, and none: the blocked distances are the plain formula's."""
+    rng = np.random.default_rng(8)
+    q, s = rng.integers(0, 256, (900, 128)).astype(np.uint8), rng.integers(0, 256, (700, 128)).astype(np.uint8)
+    qi, si = rng.integers(0, 900, 2 * sparse.DISTANCE_CHUNK + 17), rng.integers(0, 700, 2 * sparse.DISTANCE_CHUNK + 17)
+    diff = np.subtract(q[qi], s[si], dtype=np.float32)
+    np.testing.assert_array_equal(sparse.descriptor_distances(q, qi, s, si),
+                                  np.sqrt(np.einsum("ij,ij->i", diff, diff)))
+    assert sparse.descriptor_distances(q, qi[:0], s, si[:0]).shape == (0,)
+
 def test_a_matching_from_a_nearby_pose_in_a_smaller_disc_filters_the_last_ones_candidates():
     """``ProjectionMatcher``: from a pose that moves no projection by more than the two discs' radii
     differ, the kept candidates are reused and the matches are those of a matching afresh, to the
