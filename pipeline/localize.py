@@ -76,6 +76,8 @@ class MethodConfig:
     refine_int8: bool = True
     guided: bool = False            # ... and/or SIFT keypoints matched near where the map's pose puts
     guided_radius_px: float = 12.0  # the scene's keypoints (sparse.matches_by_projection), in this disc
+    guided_ratio: float = 0.9       # ... each query keypoint's best match clearly better than its second
+    # (0.8 and 0.95 measured with the aliked layer: each loses on a tuning set; docs/history/accuracy.md)
     # With at least this many keypoints matched near the map's pose, they alone refine it (the cells'
     # sub-cell matches are not even computed), then once more matched from the refined pose in a disc
     # of guided_last_radius_px; 0 = never. Why: the sub-cell matches sit on points interpolated from
@@ -523,7 +525,7 @@ def _guided(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings: dict) -> t
     if not (conf.guided and conf.refine and pnp.ok):
         return no_correspondences()
     t4 = time.perf_counter()
-    guided = p.keypoint_matcher(conf.keypoints_reuse).match(pnp.pose_c2w, conf.guided_radius_px)
+    guided = p.keypoint_matcher(conf.keypoints_reuse).match(pnp.pose_c2w, conf.guided_radius_px, conf.guided_ratio)
     timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
     return guided
 
@@ -570,7 +572,8 @@ def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings:
     extra["whole_image_check"] = "dense"
     rival = None
     if other.ok:
-        guided = p.keypoint_matcher(conf.keypoints_reuse).match(other.pose_c2w, conf.guided_radius_px)
+        guided = p.keypoint_matcher(conf.keypoints_reuse).match(other.pose_c2w, conf.guided_radius_px,
+                                                                 conf.guided_ratio)
         if len(guided[0]) >= conf.keypoints_alone_from:
             rival = Rival(replace(pnp, pose_c2w=other.pose_c2w), guided, (pix, pts))
     timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t)
@@ -660,7 +663,7 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
     for _ in range(conf.keypoints_rounds - 1 if own is not None else 0):   # matched again from their own pose
         if not own.ok:
             break
-        again = p.keypoint_matcher(conf.keypoints_reuse).match(own.pose_c2w, conf.guided_radius_px)
+        again = p.keypoint_matcher(conf.keypoints_reuse).match(own.pose_c2w, conf.guided_radius_px, conf.guided_ratio)
         noise, threshold = _loss_threshold(conf, own.pose_c2w, again, k)
         own = solve_pnp(again[0], again[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers,
                         min_iterations=conf.keypoints_min_iterations, trials_mult=conf.keypoints_trials_mult)
@@ -670,7 +673,7 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
         pose = refine_pose(pnp.pose_c2w, np.concatenate([cells[0], guided[0]]),
                            np.concatenate([cells[1], guided[1]]), k, threshold, conf.refine_loss)
     if alone:
-        again = p.keypoint_matcher(conf.keypoints_reuse).match(pose, conf.guided_last_radius_px)
+        again = p.keypoint_matcher(conf.keypoints_reuse).match(pose, conf.guided_last_radius_px, conf.guided_ratio)
         pose = refine_pose(pose, again[0], again[1], k, threshold, conf.refine_loss)
         counts["guided_last"] = len(again[0])
     return pose, noise, counts
