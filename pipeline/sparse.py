@@ -195,10 +195,10 @@ def disc_matches_per_image(q_xy: np.ndarray, q_desc: np.ndarray, q_image: np.nda
 
     Why: triangulation matches a frame against up to 12 neighbours, and one call per neighbour was some
     700 numpy calls on a few thousand elements a frame, each holding the GIL (the two-sided pass gained
-    nothing from a second thread). Here the images are stacked in bands of the plane, far enough apart
-    that no disc reaches the next band, so one pair search and one choice serve them all; whether a
-    pair is within ``radius_px`` is then decided on the unshifted pixels, as :func:`pairs_within`
-    decides it."""
+    nothing from a second thread; now it does, docs/history/speed.md). Here the images are stacked in
+    bands of the plane, far enough apart that no disc reaches the next band, so one pair search and
+    one choice serve them all; whether a pair is within ``radius_px`` is then decided on the unshifted
+    pixels, as :func:`pairs_within` decides it."""
     if len(q_xy) == 0 or len(s_uv) == 0:
         return np.zeros(0, int), np.zeros(0, int)
     lo, hi = q_xy.min(axis=0) - radius_px, q_xy.max(axis=0) + radius_px
