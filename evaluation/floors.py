@@ -46,7 +46,8 @@ def extractor_cpu(images: list[np.ndarray], k, backbone) -> dict[str, dict[str, 
     timed(lambda rgb: backbone(rgb, k))                           # warm-up: sessions, pools, caches
     for kind in sparse.KEYPOINT_KINDS:                            # ... and each layer's (ALIKED's session)
         layer(kind)(images[0])
-    return {**{kind: timed(layer(kind)) for kind in sparse.KEYPOINT_KINDS}, "backbone": timed(lambda rgb: backbone(rgb, k))}
+    return {**{kind: timed(layer(kind)) for kind in sparse.KEYPOINT_KINDS},
+            "backbone": timed(lambda rgb: backbone(rgb, k))}
 
 
 def retriangulation_ab(store_dir: Path, n_frames: int, workers: int, rounds: int = 2) -> dict:

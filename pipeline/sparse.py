@@ -240,9 +240,10 @@ def _distance_buffers(width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def descriptor_distances(q_desc: np.ndarray, qi: np.ndarray, s_desc: np.ndarray, si: np.ndarray) -> np.ndarray:
     """L2 distances (float32) between the descriptors of the pairs (``qi``, ``si``), in blocks of
     ``DISTANCE_CHUNK`` pairs gathered into this thread's buffers: the same values as one subtraction of
-    every pair's descriptors, without allocating them (50 000 pairs of a triangulation are 24 MB of
-    float32, which glibc maps and faults in afresh on a call unless an earlier one raised its
-    threshold: the same triangulation took 16 or 24 ms a frame depending on what ran before it)."""
+    every pair's descriptors, without allocating them: a kitchen frame's triangulation has up to 55 000
+    pairs, 28 MB of float32, which glibc maps and faults in afresh on a call unless an earlier one
+    raised its threshold (a frame's triangulation 25.0 -> 23.3 ms at the median, 46.7 -> 40.1 at p90:
+    docs/results/registration-batched.txt)."""
     d = np.empty(len(qi), np.float32)
     gq, gs, diff = _distance_buffers(q_desc.shape[1])
     for a in range(0, len(qi), DISTANCE_CHUNK):

@@ -107,10 +107,11 @@ def triangulate(uv: np.ndarray, xyz: np.ndarray, desc: np.ndarray, pose_c2w: np.
         predicted.append(np.where(front[:, None], np.stack([u, vv], axis=1), np.nan))
     theirs_uv = [view_pixels(v) for v in views]
     q_image = np.repeat(np.arange(len(views)), [len(t) for t in theirs_uv])
-    theirs, mine = disc_matches_per_image(np.concatenate(theirs_uv), np.concatenate([v.kp_desc for v in views]),
+    theirs_uv = np.concatenate(theirs_uv)
+    theirs, mine = disc_matches_per_image(theirs_uv, np.concatenate([v.kp_desc for v in views]),
                                           q_image, np.concatenate(predicted), np.tile(desc, (len(views), 1)),
                                           np.repeat(np.arange(len(views)), n), MATCH_RADIUS_PX, MATCH_RATIO)
-    obs[mine % n, 1 + mine // n] = np.concatenate(theirs_uv)[theirs]   # every neighbour's matches at once
+    obs[mine % n, 1 + mine // n] = theirs_uv[theirs]   # every neighbour's matches at once
     seen = np.isfinite(obs[:, 1:, 0]).any(axis=1)
     if not seen.any():
         return xyz.astype(np.float32), 0

@@ -70,7 +70,6 @@ def test_disc_matches_agree_with_a_search_over_every_pair(groups):
     assert {(i, 90 * g + i) for i in range(30) for g in range(groups)} & set(want)   # the twins are found
 
 
-
 def test_matching_many_images_at_once_gives_each_images_own_matches():
     """``disc_matches_per_image`` (triangulation's one call for all its neighbours) against one
     ``disc_matches`` per image in image order: the same pairs, to the bit, with images of different
@@ -118,6 +117,7 @@ def test_descriptor_distances_in_blocks_equal_the_whole_subtraction():
     np.testing.assert_array_equal(sparse.descriptor_distances(q, qi, s, si),
                                   np.sqrt(np.einsum("ij,ij->i", diff, diff)))
     assert sparse.descriptor_distances(q, qi[:0], s, si[:0]).shape == (0,)
+
 
 def test_a_matching_from_a_nearby_pose_in_a_smaller_disc_filters_the_last_ones_candidates():
     """``ProjectionMatcher``: from a pose that moves no projection by more than the two discs' radii

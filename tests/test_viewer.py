@@ -115,7 +115,8 @@ def test_viewer_localizes_a_dropped_photo(served_demo, tmp_path):
         driver.find_element("css selector", "#key-form button").click()
         wait(driver, "document.body.dataset.map === 'loaded'")
         assert driver.execute_script("return document.getElementById('scene').value") == sid
-        picked = driver.execute_script("const s = document.getElementById('scene'); return s.options[s.selectedIndex].text")
+        picked = driver.execute_script("const s = document.getElementById('scene'); "
+                                       "return s.options[s.selectedIndex].text")
         assert f"({len(VIEWER_MAP)} frames, sift keypoints)" in picked     # the scene's layer, as the API says
         assert driver.execute_script("return document.body.dataset.drawn") == str(len(VIEWER_MAP))
         for name, value in k.as_dict().items():

@@ -43,7 +43,7 @@ async function loadScenes() {
     for (const s of scenes) {
       const o = document.createElement("option");
       o.value = s.id;
-      o.textContent = `${s.name} (${s.frames} frames, ${s.keypoints || "sift"} keypoints)${s.damaged ? " damaged" : ""}`;
+      o.textContent = `${s.name} (${s.frames} frames, ${s.keypoints} keypoints)${s.damaged ? " damaged" : ""}`;
       sel.appendChild(o);
     }
     $("key-form").hidden = true;
