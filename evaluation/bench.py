@@ -266,8 +266,8 @@ def _register(store: SceneStore, scene_id: str, layout, names: list[str], index:
               depth_k: Intrinsics | None, scale: float, models: Models, say, poses: dict | None = None,
               map_points: str = "triangulated") -> dict:
     """The service's import path (``register_frames``: the next frame read and its features computed
-    while this one is triangulated and stored, then the two-sided pass; ``map_points`` as the
-    ``--map-points`` option), timed per step and end to end; ``poses`` replaces
+    while this one is stored, then the pass that triangulates every frame against both sides;
+    ``map_points`` as the ``--map-points`` option), timed per step and end to end; ``poses`` replaces
     the layout's poses by name. Reading the files is outside the timing, as an import's archive is
     on disk before it starts."""
     raw = [layout.frames[index[name]] for name in names]
@@ -275,7 +275,7 @@ def _register(store: SceneStore, scene_id: str, layout, names: list[str], index:
                                                   depth_k, scale, name=name) for lf, name in zip(raw, names)]
     steps, ids = [], []
     t0, cpu0 = time.perf_counter(), time.process_time()
-    one_sided = map_points == "triangulated"     # each frame against the ones before it, as it is stored
+    one_sided = map_points == "both-passes"      # each frame also against the ones before it, as it is stored
     for i, (fid, ms) in enumerate(register_frames(store, models.backbone, scene_id, makers, one_sided)):
         if isinstance(fid, Exception):
             raise fid
@@ -414,10 +414,11 @@ def build_parser(prog: str = "python -m evaluation.bench", description: str | No
                         "kitchen-revisit-sfm)")
     p.add_argument("--limit-queries", type=int, metavar="N", help="use only the first N queries (after --every)")
     p.add_argument("--every", type=int, default=1, metavar="K", help="use every K-th query (default: all)")
-    p.add_argument("--map-points", choices=("triangulated", "two-sided", "depth"), default="triangulated",
-                   help="the map's keypoints triangulated across its frames (the service's registration, "
-                        "default), only by the import's last step against both sides (two-sided), or all "
-                        "lifted from depth (the ablation)")
+    p.add_argument("--map-points", choices=("triangulated", "both-passes", "depth"), default="triangulated",
+                   help="the map's keypoints triangulated across its frames by the import's last step, against "
+                        "both sides (the service's import, default), also against the frames before each one as "
+                        "it is stored (both-passes: imports before the one-pass release), or all lifted from "
+                        "depth (the ablation)")
     p.add_argument("--keypoints", choices=tuple(KEYPOINT_KINDS), default=DEFAULT_KEYPOINTS,
                    help="the scene's keypoint layer, its map frames' and its queries' (default: %(default)s)")
     p.add_argument("--store-dir", type=Path, help="register into this store instead of a temporary one")

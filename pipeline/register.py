@@ -66,10 +66,12 @@ IMPORT_WORKERS = max(1, min(4, os.cpu_count() or 1))
 
 def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None, workers: int = 1,
                   written=None) -> int:
-    """The given frames' keypoints triangulated again, now against the registered frames on both sides
-    of them: registration could only use the frames before each one, which leaves the first frames
-    of a walk mostly depth-lifted (kitchen map frames 0-49: 7 % triangulated against 44 % overall).
-    Run when an import has registered all its frames. Each frame's points are replaced whole
+    """The given frames' keypoints triangulated against the registered frames on both sides of them:
+    what an import ends with, once all its frames are stored (with depth-lifted points), and what the
+    refiner runs on frames uploaded one by one, which were triangulated against the frames before
+    them alone, leaving the first frames of a walk mostly depth-lifted (kitchen map frames 0-49: 7 %
+    triangulated against 44 % overall, with the neighbours of that release). A keypoint this pass
+    cannot triangulate keeps the point it has. Each frame's points are replaced whole
     (``SceneStore.replace_keypoints``), so a query meanwhile, or a crash, sees old or new points,
     both valid. Neighbours only lend their pixels and descriptors, so neither the order nor the
     ``workers`` threads the frames are spread over change a point (numpy and the store's files
@@ -124,7 +126,8 @@ def register(store: SceneStore, backbone: Backbone, scene_id: str, frame: RGBDFr
 
 
 def _persist(store: SceneStore, scene_id: str, rec: FrameRecord, triangulated: bool) -> tuple[int, dict]:
-    """A frame's keypoints placed against the frames stored before it, then the frame stored."""
+    """A frame's keypoints placed against the frames stored before it (``triangulated``), then the
+    frame stored."""
     t0 = time.perf_counter()
     if triangulated:
         place_keypoints(store, scene_id, rec)
@@ -134,14 +137,17 @@ def _persist(store: SceneStore, scene_id: str, rec: FrameRecord, triangulated: b
 
 
 def register_frames(store: SceneStore, backbone: Backbone, scene_id: str, makers: list,
-                    triangulated: bool = True) -> Iterator[tuple[int | DsmlocError, dict]]:
-    """Register many frames in order (an import, the benchmark, the demo scene): ``makers`` are
-    callables that read and validate each frame (``make_frame``; a DsmlocError refuses it). The
-    next frame is read, validated and its features computed in a worker thread while this one is
-    triangulated against the frames before it and written (fsynced): the two overlap as far as two
-    cores allow. Keypoints are the scene's layer. Yields, per frame in order, its id or the DsmlocError
-    that refused it (a scene deleted meanwhile: NotFoundError), and the time of each step (ms:
-    make_frame, features, triangulate, store)."""
+                    one_sided: bool = False) -> Iterator[tuple[int | DsmlocError, dict]]:
+    """Register many frames in order (an import, the benchmark, the demo scene), each stored with its
+    depth-lifted points, for :func:`retriangulate` to triangulate once all are in: ``makers`` are
+    callables that read and validate each frame (``make_frame``; a DsmlocError refuses it). The next
+    frame is read, validated and its features computed in a worker thread while this one is written
+    (fsynced). Keypoints are the scene's layer. ``one_sided``: each frame is also triangulated
+    against the frames before it as it is stored, as imports were until the final pass alone did as
+    well (the benchmark's ``--map-points both-passes``; that pass then redoes the work, which cost
+    registration 1.12x its rate: docs/history/speed.md). Yields, per frame in order, its id or the
+    DsmlocError that refused it (a scene deleted meanwhile: NotFoundError), and the time of each step
+    (ms: make_frame, features, triangulate, store)."""
     def features(make):
         t0 = time.perf_counter()
         try:
@@ -161,7 +167,7 @@ def register_frames(store: SceneStore, backbone: Backbone, scene_id: str, makers
                 yield rec, ms
                 continue
             try:
-                frame_id, stored = _persist(store, scene_id, rec, triangulated)
+                frame_id, stored = _persist(store, scene_id, rec, one_sided)
             except DsmlocError as e:
                 yield e, ms
                 continue

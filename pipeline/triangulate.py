@@ -7,19 +7,20 @@ triangulated across the map's frames at 81 % (docs/history/accuracy.md). The pos
 localizes against, so the points should agree with them, as a map triangulated from known poses
 (hloc, COLMAP) does; depth stays as the prior that finds the matches and as the fallback.
 
-How, at registration: the new frame's keypoints are matched to those of up to ``NEIGHBOURS``
-registered frames that see the same place (camera centres ``MIN_BASELINE_M`` to ``MAX_DISTANCE_M``
-apart, optical axes within ``MAX_AXIS_DEG``), each candidate sought near where the frame's depth and
-the two poses put it (:func:`pipeline.sparse.disc_matches`). A keypoint seen in at least one other
-frame is triangulated (linear, all its views); views that miss by more than ``DROP_PX`` are dropped
-and it is refitted; it is kept when every view agrees within ``MAX_PX``, its rays span at least
+How: a frame's keypoints are matched to those of up to ``NEIGHBOURS`` registered frames that see
+the same place (camera centres ``MIN_BASELINE_M`` to ``MAX_DISTANCE_M`` apart, optical axes within
+``MAX_AXIS_DEG``), each candidate sought near where the frame's points and the two poses put it
+(:func:`pipeline.sparse.disc_matches_per_image`). A keypoint seen in at least one other frame is
+triangulated (linear, all its views); views that miss by more than ``DROP_PX`` are dropped and it is
+refitted; it is kept when every view agrees within ``MAX_PX``, its rays span at least
 ``MIN_RAY_DEG``, and it lies within ``MAX_DEPTH_CHANGE`` of its depth-lifted range. Every other
-keypoint keeps its depth-lifted point.
+keypoint keeps the point it has.
 
-A frame is triangulated against the frames registered before it, so the first frames of a scene keep
-more depth-lifted points than later ones (on the kitchen map 38 % of keypoints were triangulated
-against 47 % with neighbours on both sides, and 79 against 81 % for `sparse`); registering never
-rewrites a stored frame, so a crash mid-import leaves every frame as it was written.
+When (``pipeline.register``): an import stores its frames with depth-lifted points and ends by
+triangulating each once, against neighbours on both sides, so the first frames of a walk get as
+many views as the later ones; a frame uploaded alone is triangulated against the frames before it,
+then again with both sides once the uploads stop (``service.refiner``). A frame's points are
+replaced whole, so a crash mid-import leaves every frame readable.
 """
 from __future__ import annotations
 
@@ -29,7 +30,12 @@ from .camera import Intrinsics, invert_pose, project_elementwise
 from .sparse import disc_matches_per_image
 
 NEIGHBOURS = 12
-MIN_BASELINE_M = 0.03
+MIN_BASELINE_M = 0.08
+"""Neighbours nearer than this are left out: from under 8 cm a view sees a point 2.3 m away (the
+kitchen's depths are 1-3 m) within ``MIN_RAY_DEG`` of the frame's own ray, so it adds little angle,
+and it takes the place of a wider one among the ``NEIGHBOURS`` (a walk's nearest frames are its next
+ones). On the kitchen map an import's pass triangulated 47.6 % of the keypoints with 3 cm, 59.6 % with
+8 cm (docs/results/triangulation-variants.txt)."""
 MAX_DISTANCE_M = 1.0
 MAX_AXIS_DEG = 40.0
 MATCH_RADIUS_PX = 8.0       # around the depth's prediction: depth errors of a few cm at these baselines

@@ -1,8 +1,9 @@
 """Map refinement after frame-by-frame uploads: the two-sided triangulation an import ends with.
 
-Registration triangulates a frame against the frames registered before it; an import then
-triangulates all its frames again against neighbours on both sides (``pipeline.register.retriangulate``),
-which on the kitchen took `dsm` from 79 to 89 % within (1 cm, 1°) on every 4th query. A client that
+A frame uploaded alone is triangulated against the frames registered before it; an import
+triangulates all its frames, once they are stored, against neighbours on both sides
+(``pipeline.register.retriangulate``), which on the kitchen took `dsm` from 79 to 89 % within (1 cm, 1°)
+on every 4th query over the frames before alone. A client that
 uploads frames one by one (``POST /v1/scenes/{id}/frames``) never ends an import, so each uploaded
 frame is queued in the store's metadata, and once a scene has had no new frame for ``quiet_s``
 seconds a background thread refines its queued frames. Queries meanwhile see each frame's old or

@@ -249,14 +249,15 @@ def test_frames_stored_before_pixels_were_kept_still_serve(tmp_path, demo_room, 
 
 def test_neighbours_need_a_baseline_and_a_shared_view():
     pose = np.eye(4)
-    near, same, far, turned = np.eye(4), np.eye(4), np.eye(4), np.eye(4)
+    near, same, close, far, turned = np.eye(4), np.eye(4), np.eye(4), np.eye(4), np.eye(4)
     near[0, 3] = 0.2
     same[0, 3] = 0.001                      # no baseline: nothing to triangulate with
+    close[0, 3] = 0.05                      # a ray under 2° from ours beyond 1.4 m: a wider view's place
     far[0, 3] = 3.0
     turned[:3, :3] = np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]])   # looks sideways (90°)
     turned[0, 3] = 0.1
-    ids = np.array([5, 6, 7, 8])
-    assert triangulate.neighbours(pose, ids, np.stack([near, same, far, turned])) == [5]
+    ids = np.array([5, 6, 7, 8, 9])
+    assert triangulate.neighbours(pose, ids, np.stack([near, same, close, far, turned])) == [5]
 
 
 def _triangulated_share(view) -> float:
@@ -267,8 +268,8 @@ def _triangulated_share(view) -> float:
 
 
 def test_an_import_triangulates_its_first_frames_against_the_later_ones(tmp_path, demo_room, models):
-    """Registration can only use the frames before each one; the import's last step uses both sides,
-    so the walk's first frame ends up triangulated too."""
+    """An import triangulates its frames once all are stored, against both sides, so the walk's first
+    frame that shares a view with another is triangulated too, as a frame registered alone is not."""
     from dataclasses import replace
 
     from pipeline.register import import_layout
@@ -294,6 +295,28 @@ def test_an_import_triangulates_its_first_frames_against_the_later_ones(tmp_path
     k = Intrinsics(*demo_room.intrinsics)
     fid, _ = register(alone, models.backbone, sid2, RGBDFrame(f.rgb, f.depth_m, f.pose, k))
     assert _triangulated_share(alone.load_views(sid2, [fid])[0]) == 0.0
+
+
+def test_frames_registered_in_a_batch_wait_for_the_pass_over_both_sides(tmp_path, demo_room, models):
+    """An import's frames are stored as depth lifted them, and only its last pass triangulates them,
+    once (``register_frames``); ``one_sided=True`` also triangulates each against the frames before it
+    as it is stored, the work that pass redid."""
+    from pipeline.register import register_frames, retriangulate
+
+    store = SceneStore(tmp_path)
+    k = Intrinsics(*demo_room.intrinsics)
+    makers = [lambda f=f: RGBDFrame(f.rgb, f.depth_m, f.pose, k) for f in demo_room.frames[0:12:2]]
+    shares = {}
+    for one_sided in (False, True):
+        sid = store.create_scene(f"walk-{one_sided}").id
+        ids = [fid for fid, _ in register_frames(store, models.backbone, sid, makers, one_sided=one_sided)]
+        shares[one_sided] = [_triangulated_share(v) for v in store.load_views(sid, ids, keypoints_only=True)]
+        if not one_sided:
+            assert retriangulate(store, sid, ids) > 0
+            after = [_triangulated_share(v) for v in store.load_views(sid, ids, keypoints_only=True)]
+    assert shares[False] == [0.0] * 6
+    assert shares[True][0] == 0.0 and max(shares[True]) > 0.1       # the first had none before it
+    assert max(after) > 0.1
 
 
 def test_the_final_triangulation_on_threads_places_every_point_as_on_one(tmp_path, demo_room, models):
