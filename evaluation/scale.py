@@ -58,7 +58,7 @@ def _records(store: SceneStore, scene_id: str) -> list[FrameRecord]:
     for info in frames:
         v = store.load_views(scene_id, [info.id])[0]
         out.append(FrameRecord(list(v.feats), list(v.xyz), index.reconstruct(int(info.id)), v.pose, v.intrinsics,
-                               info.width, info.height, info.name, v.kp_xyz, v.kp_desc, v.kp_uv))
+                               info.width, info.height, info.name, v.kp_xyz, v.kp_desc, v.kp_uv, v.kp_lifted))
     return out
 
 

@@ -54,6 +54,7 @@ class SceneView:
     kp_xyz: np.ndarray | None = None    # (n, 3) world points of the sparse keypoints (method=sparse)
     kp_desc: np.ndarray | None = None   # (n, 128) uint8 RootSIFT
     kp_uv: np.ndarray | None = None     # (n, 2) their pixels in this frame (None: stored before pixels were kept)
+    kp_lifted: np.ndarray | None = None  # (n, 3) their depth-lifted points (None: stored before they were kept)
 
 
 @dataclass

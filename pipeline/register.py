@@ -36,7 +36,7 @@ def frame_record(frame: RGBDFrame, backbone: Backbone, keypoints: str = sparse.D
     kp_xyz, kp_desc, kp_uv = lifted.result()
     h, w = frame.rgb.shape[:2]
     return FrameRecord(pyr.feats, xyz, pyr.descriptor, frame.pose, pyr.intrinsics, w, h, frame.name,
-                       kp_xyz, kp_desc, kp_uv)
+                       kp_xyz, kp_desc, kp_uv, kp_lifted=kp_xyz)
 
 
 def place_keypoints(store: SceneStore, scene_id: str, rec: FrameRecord) -> int:
@@ -45,19 +45,18 @@ def place_keypoints(store: SceneStore, scene_id: str, rec: FrameRecord) -> int:
     if rec.kp_xyz is None or not len(rec.kp_xyz):
         return 0
     ids, poses, _ = store.cameras(scene_id)
-    rec.kp_xyz, n = _against_neighbours(rec, ids, poses, lambda near: store.load_views(scene_id, near,
-                                                                                       keypoints_only=True))
+    rec.kp_xyz, n = _against_neighbours(rec, rec.kp_xyz, ids, poses,
+                                        lambda near: store.load_views(scene_id, near, keypoints_only=True))
     return n
 
 
-def _against_neighbours(frame, ids, poses, load) -> tuple[np.ndarray, int]:
-    """``frame``'s keypoints (a FrameRecord or a stored view) triangulated against its neighbours
-    among the cameras ``ids``/``poses``, whose keypoints ``load(ids)`` reads."""
+def _against_neighbours(frame, start, ids, poses, load) -> tuple[np.ndarray, int]:
+    """``frame``'s keypoints (a FrameRecord or a stored view), from the points ``start``, triangulated
+    against its neighbours among the cameras ``ids``/``poses``, whose keypoints ``load(ids)`` reads."""
     near = triangulate.neighbours(frame.pose, ids, poses)
     if not near:
-        return np.asarray(frame.kp_xyz, np.float32), 0
-    return triangulate.triangulate(frame.kp_uv, frame.kp_xyz, frame.kp_desc, frame.pose, frame.intrinsics,
-                                   load(near))
+        return np.asarray(start, np.float32), 0
+    return triangulate.triangulate(frame.kp_uv, start, frame.kp_desc, frame.pose, frame.intrinsics, load(near))
 
 
 IMPORT_WORKERS = max(1, min(4, os.cpu_count() or 1))
@@ -67,11 +66,13 @@ IMPORT_WORKERS = max(1, min(4, os.cpu_count() or 1))
 def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None, workers: int = 1,
                   written=None) -> int:
     """The given frames' keypoints triangulated against the registered frames on both sides of them:
-    what an import ends with, once all its frames are stored (with depth-lifted points), and what the
-    refiner runs on frames uploaded one by one, which were triangulated against the frames before
-    them alone, leaving the first frames of a walk mostly depth-lifted (kitchen map frames 0-49: 7 %
-    triangulated against 44 % overall, with the neighbours of that release). A keypoint this pass
-    cannot triangulate keeps the point it has. Each frame's points are replaced whole
+    what an import ends with, once all its frames are stored, and what the refiner runs on frames
+    uploaded one by one, which were triangulated against the frames before them alone, leaving the
+    first frames of a walk mostly depth-lifted (kitchen map frames 0-49: 7 % triangulated against 44 %
+    overall, with the neighbours of that release). Each frame starts again from its depth-lifted
+    points (``kp_lifted``; frames stored before they were kept: from the points they have), and a
+    keypoint this pass cannot triangulate gets that point back, so the map is the same whichever way
+    its frames came (tests/test_triangulate.py). Each frame's points are replaced whole
     (``SceneStore.replace_keypoints``), so a query meanwhile, or a crash, sees old or new points,
     both valid. Neighbours only lend their pixels and descriptors, so neither the order nor the
     ``workers`` threads the frames are spread over change a point (numpy and the store's files
@@ -88,12 +89,14 @@ def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None, worker
     def placed(fid: int):
         view = load([fid])[0]
         if view.kp_xyz is None or view.kp_uv is None or not len(view.kp_xyz):
-            return fid, None, 0
-        return (fid, *_against_neighbours(view, ids, poses, load))
+            return fid, None, 0, False
+        start = view.kp_lifted if view.kp_lifted is not None else view.kp_xyz
+        xyz, n = _against_neighbours(view, start, ids, poses, load)
+        return fid, xyz, n, not np.array_equal(xyz, view.kp_xyz)
 
     def write(job) -> int:
-        fid, xyz, n = job.result()
-        if n:
+        fid, xyz, n, changed = job.result()
+        if changed:
             store.replace_keypoints(scene_id, fid, xyz)
             if written is not None:
                 written(fid)

@@ -38,7 +38,7 @@ from pipeline.errors import DamagedSceneError
 from .backends import StoreUnavailable, load_npy
 
 log = logging.getLogger("dsmloc.store")
-FRAME_FILES = {"feats.npy", "xyz.npy", "kp_xyz.npy", "kp_desc.npy", "kp_uv.npy"}
+FRAME_FILES = {"feats.npy", "xyz.npy", "kp_xyz.npy", "kp_desc.npy", "kp_uv.npy", "kp_lifted.npy"}
 CACHE_BYTES = 2 * 2 ** 30
 """Default local frame cache per replica (DSMLOC_CACHE_BYTES): ~2300 frames of 0.9 MB."""
 ORPHAN_AGE_S = 3600.0

@@ -84,6 +84,8 @@ class FrameRecord:
     kp_xyz: np.ndarray | None = None   # (n, 3) float32 world points of sparse keypoints
     kp_desc: np.ndarray | None = None  # (n, D) uint8, D the scene's keypoint layer's (KEYPOINT_KINDS)
     kp_uv: np.ndarray | None = None    # (n, 2) float32 their pixels at the backbone resolution
+    kp_lifted: np.ndarray | None = None  # (n, 3) float32 their points lifted from depth, which every
+    #                                      pass over both sides starts from (pipeline.register.retriangulate)
 
 
 @dataclass
@@ -137,6 +139,8 @@ def frame_arrays(rec: FrameRecord, keypoints: str = DEFAULT_KEYPOINTS) -> tuple[
         arrays["kp_desc.npy"] = keypoint_descriptors(rec.kp_desc, len(arrays["kp_xyz.npy"]), keypoints)
         if rec.kp_uv is not None:
             arrays["kp_uv.npy"] = np.asarray(rec.kp_uv, np.float32).reshape(-1, 2)
+        if rec.kp_lifted is not None:
+            arrays["kp_lifted.npy"] = np.asarray(rec.kp_lifted, np.float32).reshape(-1, 3)
     return shapes, arrays
 
 
@@ -178,7 +182,7 @@ def read_view(scene_id: str, fdir: Path, row, keypoints_only: bool = False) -> S
     is missing, short or of the wrong shape."""
     fid = row["id"]
     f_levels, x_levels = ([], []) if keypoints_only else _levels(scene_id, fdir, row)
-    kp_xyz = kp_desc = kp_uv = None
+    kp_xyz = kp_desc = kp_uv = kp_lifted = None
     if (fdir / "kp_xyz.npy").exists():
         try:
             kp_xyz = load_npy(fdir / "kp_xyz.npy", "r")
@@ -190,10 +194,14 @@ def read_view(scene_id: str, fdir: Path, row, keypoints_only: bool = False) -> S
                 kp_uv = load_npy(fdir / "kp_uv.npy", "r")
                 if kp_uv.shape != (len(kp_xyz), 2):
                     raise ValueError("keypoint pixels do not match")
+            if (fdir / "kp_lifted.npy").exists():  # frames stored before the one-pass release have none
+                kp_lifted = load_npy(fdir / "kp_lifted.npy", "r")
+                if kp_lifted.shape != kp_xyz.shape:
+                    raise ValueError("keypoints' depth-lifted points do not match")
         except (OSError, ValueError, EOFError) as e:
             raise DamagedSceneError(f"scene {scene_id}: frame {fid} keypoints are unreadable ({e})") from e
     return SceneView(f_levels, x_levels, np.array(json.loads(row["pose"])),
-                     Intrinsics(**json.loads(row["intrinsics"])), fid, kp_xyz, kp_desc, kp_uv)
+                     Intrinsics(**json.loads(row["intrinsics"])), fid, kp_xyz, kp_desc, kp_uv, kp_lifted)
 
 
 class SceneStore:

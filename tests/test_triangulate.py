@@ -319,6 +319,29 @@ def test_frames_registered_in_a_batch_wait_for_the_pass_over_both_sides(tmp_path
     assert max(after) > 0.1
 
 
+def test_the_map_is_the_same_whichever_way_its_frames_came(tmp_path, demo_room, models):
+    """Frames uploaded one by one are triangulated against the frames before them as they come, then
+    refined against both sides; an import stores them as depth lifted them and triangulates them once.
+    Every pass over both sides starts from the depth-lifted points, so the two end with the same map."""
+    from pipeline.register import register_frames, retriangulate
+
+    store = SceneStore(tmp_path)
+    k = Intrinsics(*demo_room.intrinsics)
+    frames = [RGBDFrame(f.rgb, f.depth_m, f.pose, k) for f in demo_room.frames[0:16:2]]
+    uploaded = store.create_scene("uploaded").id
+    up_ids = [register(store, models.backbone, uploaded, f)[0] for f in frames]
+    on_arrival = [v.kp_xyz.copy() for v in store.load_views(uploaded, up_ids, keypoints_only=True)]
+    retriangulate(store, uploaded, up_ids)
+    imported = store.create_scene("imported").id
+    im_ids = [fid for fid, _ in register_frames(store, models.backbone, imported, [lambda f=f: f for f in frames])]
+    retriangulate(store, imported, im_ids[::-1], workers=2)
+    up = store.load_views(uploaded, up_ids, keypoints_only=True)
+    im = store.load_views(imported, im_ids, keypoints_only=True)
+    assert all(np.array_equal(a.kp_xyz, b.kp_xyz) for a, b in zip(up, im))
+    assert not all(np.array_equal(a, b.kp_xyz) for a, b in zip(on_arrival, up))   # the refinement moved some
+    assert all(np.array_equal(a.kp_lifted, b.kp_lifted) for a, b in zip(up, im))
+
+
 def test_the_final_triangulation_on_threads_places_every_point_as_on_one(tmp_path, demo_room, models):
     """An import spreads its last step over threads (register.IMPORT_WORKERS): the frames are
     independent, so the map is the same to the bit, whatever the threads' order."""
