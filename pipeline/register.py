@@ -146,9 +146,9 @@ def register_frames(store: SceneStore, backbone: Backbone, scene_id: str, makers
     callables that read and validate each frame (``make_frame``; a DsmlocError refuses it). The next
     frame is read, validated and its features computed in a worker thread while this one is written
     (fsynced). Keypoints are the scene's layer. ``one_sided``: each frame is also triangulated
-    against the frames before it as it is stored, as imports were until the final pass alone did as
-    well (the benchmark's ``--map-points both-passes``; that pass then redoes the work, which cost
-    registration 1.12x its rate: docs/history/speed.md). Yields, per frame in order, its id or the
+    against the frames before it as it is stored, as imports did before the one-pass release (the
+    benchmark's ``--map-points both-passes``); the last pass redoes that work, and without it an import
+    registers 1.07-1.12x faster (docs/history/speed.md). Yields, per frame in order, its id or the
     DsmlocError that refused it (a scene deleted meanwhile: NotFoundError), and the time of each step
     (ms: make_frame, features, triangulate, store)."""
     def features(make):

@@ -14,13 +14,14 @@ the same place (camera centres ``MIN_BASELINE_M`` to ``MAX_DISTANCE_M`` apart, o
 triangulated (linear, all its views); views that miss by more than ``DROP_PX`` are dropped and it is
 refitted; it is kept when every view agrees within ``MAX_PX``, its rays span at least
 ``MIN_RAY_DEG``, and it lies within ``MAX_DEPTH_CHANGE`` of its depth-lifted range. Every other
-keypoint keeps the point it has.
+keypoint keeps the point it started from.
 
 When (``pipeline.register``): an import stores its frames with depth-lifted points and ends by
 triangulating each once, against neighbours on both sides, so the first frames of a walk get as
 many views as the later ones; a frame uploaded alone is triangulated against the frames before it,
-then again with both sides once the uploads stop (``service.refiner``). A frame's points are
-replaced whole, so a crash mid-import leaves every frame readable.
+then again, from its depth-lifted points, with both sides once the uploads stop (``service.refiner``),
+so it ends as an imported one would. A frame's points are replaced whole, so a crash mid-import
+leaves every frame readable.
 """
 from __future__ import annotations
 
