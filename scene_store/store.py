@@ -368,6 +368,14 @@ class SceneStore:
                                  f"{None if view.kp_xyz is None else view.kp_xyz.shape} keypoints")
             self.blobs.replace_array(scene_id, r["uid"], "kp_xyz.npy", kp_xyz)
             self._forget_views(scene_id, r["uid"])
+        if self.meta.frame(scene_id, int(frame_id)) is None:
+            # deleted while the points were written (a refinement racing a DELETE, which takes no
+            # lock against it): what the write left behind goes too, so no folder outlives its scene
+            if self.meta.scene_exists(scene_id):
+                self.blobs.discard_frame(scene_id, r["uid"])
+            else:
+                self.blobs.delete_scene(scene_id)
+            raise NotFoundError(f"frame {frame_id} of scene {scene_id!r} was deleted meanwhile")
 
     def _append_camera(self, scene_id: str, frame_id: int, rec: FrameRecord, version: int) -> None:
         """Extend the cached camera table by the frame just added when it is one version behind, as
