@@ -245,6 +245,39 @@ def test_replace_keypoints_is_whole_and_leaves_no_temporary_file(tmp_path):
     assert np.array_equal(np.asarray(reopened.load_views(sid, [fid])[0].kp_xyz), new)
 
 
+@pytest.mark.parametrize("deleted", ["scene", "frame"])
+def test_keypoints_written_while_their_frame_is_deleted_leave_nothing_behind(tmp_path, monkeypatch, deleted):
+    """A refinement replaces a frame's points while a request deletes the frame or its whole scene (a
+    DELETE takes no lock against it). Here the delete runs between the write's check and its file
+    landing, as when the delete's rmtree has listed the folder before the new file appears: the write
+    is refused afterwards and what it left goes, so no folder outlives its frame or scene."""
+    rng = np.random.default_rng(6)
+    store = SceneStore(tmp_path)
+    other = SceneStore(tmp_path)                       # the request that deletes, another handle
+    sid = store.create_scene("kp").id
+    keep = store.add_frame(sid, with_keypoints(record(rng, "keep"), rng))
+    fid = store.add_frame(sid, with_keypoints(record(rng, "f"), rng))
+    uid = store.meta.frame(sid, fid)["uid"]
+    real = store.blobs.replace_array
+
+    def racing(scene_id, frame_uid, name, array):
+        if deleted == "scene":
+            other.delete_scene(sid)
+        else:
+            other.delete_frame(sid, fid)
+        (tmp_path / "scenes" / sid / "frames" / frame_uid).mkdir(parents=True, exist_ok=True)
+        real(scene_id, frame_uid, name, array)         # lands after the delete's removal
+
+    monkeypatch.setattr(store.blobs, "replace_array", racing)
+    with pytest.raises(NotFoundError, match="deleted meanwhile"):
+        store.replace_keypoints(sid, fid, rng.standard_normal((50, 3)).astype(np.float32))
+    if deleted == "scene":
+        assert not (tmp_path / "scenes" / sid).exists()
+    else:
+        assert not (tmp_path / "scenes" / sid / "frames" / uid).exists()
+        assert [v.frame_id for v in store.load_views(sid, [keep])] == [keep] and store.damage(sid) is None
+
+
 def test_opened_frames_are_kept_only_while_their_files_stay_the_same(tmp_path):
     """Queries reuse opened frames (SceneStore.load_views); what another process (a second worker,
     the background refiner) changes on disk must show at the next load all the same."""
