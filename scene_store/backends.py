@@ -23,6 +23,9 @@ from typing import Protocol
 import numpy as np
 
 
+FRAME_FILES = frozenset({"feats.npy", "xyz.npy", "kp_xyz.npy", "kp_desc.npy", "kp_uv.npy", "kp_lifted.npy"})
+"""The arrays a stored frame may have (``scene_store.store.frame_arrays``)."""
+
 _NPY_HEADERS = threading.Lock()
 
 
@@ -55,6 +58,9 @@ class Metadata(Protocol):
         Raises NotFoundError / ConflictError *before* anything commits."""
 
     def delete_frame(self, scene_id: str, frame_id: int) -> str | None: ...  # the uid, None if gone
+    def move_frame(self, scene_id: str, frame_id: int, uid: str, new_uid: str) -> bool:
+        """Point the frame's row at ``new_uid`` if it still names ``uid`` (one compare-and-set, the
+        scene's version unchanged: the frame's pose and descriptor are); False if deleted or moved."""
     def frames(self, scene_id: str, ids: list[int] | None = None) -> list: ...
     def frame(self, scene_id: str, frame_id: int): ...
     def descriptors(self, scene_id: str) -> tuple[np.ndarray, list[bytes], int]: ...  # one snapshot
@@ -91,8 +97,10 @@ class Blobs(Protocol):
         """Store a frame's arrays completely or not at all (raises, leaving nothing visible)."""
 
     def discard_frame(self, scene_id: str, uid: str) -> None: ...       # best effort
-    def replace_array(self, scene_id: str, uid: str, name: str, array: np.ndarray) -> None:
-        """Replace one of a stored frame's arrays whole: a reader sees the old one or the new one."""
+    def derive_frame(self, scene_id: str, uid: str, new_uid: str, arrays: dict[str, np.ndarray]) -> None:
+        """Store frame ``new_uid``: ``uid``'s arrays with ``arrays`` in place of theirs, as
+        :meth:`put_frame` does (whole or not at all). A uid's arrays never change, so that every
+        process may keep what it read under it; a changed frame is a new uid that its row then names."""
 
     def frame_dir(self, scene_id: str, uid: str) -> Path:
         """A local folder holding the frame's ``.npy`` files (fetched into the cache if need be)."""

@@ -18,6 +18,7 @@ import numpy as np
 
 from pipeline.errors import ConflictError, NotFoundError
 
+from .backends import FRAME_FILES, load_npy
 from .index import load_index, save_index
 
 _SCHEMA = """
@@ -169,6 +170,11 @@ class SqliteMetadata:
             db.execute("DELETE FROM frames WHERE id = ?", (frame_id,))
             db.execute("UPDATE scenes SET version = version + 1 WHERE id = ?", (scene_id,))
         return row["uid"]
+
+    def move_frame(self, scene_id, frame_id, uid, new_uid):
+        with self._tx() as db:
+            return db.execute("UPDATE frames SET uid = ? WHERE scene_id = ? AND id = ? AND uid = ?",
+                              (new_uid, scene_id, int(frame_id), uid)).rowcount == 1
 
     def frames(self, scene_id, ids=None):
         with self._db() as db:
@@ -338,11 +344,27 @@ class FolderBlobs:
         (self.scene_dir(scene_id) / "frames").mkdir(parents=True, exist_ok=True)
 
     def put_frame(self, scene_id, uid, arrays):
+        (self.scene_dir(scene_id) / "frames").mkdir(parents=True, exist_ok=True)
+        self._publish(scene_id, uid, arrays)
+
+    def derive_frame(self, scene_id, uid, new_uid, arrays):
+        """The arrays it keeps are hard links to ``uid``'s files, not copies (a re-triangulated
+        frame rewrites 12 bytes a keypoint, not its 0.9 MB of features). The scene's folder is not
+        made again: FileNotFoundError when it or ``uid`` was deleted meanwhile."""
+        self._publish(scene_id, new_uid, arrays, linked_from=self.frame_dir(scene_id, uid))
+
+    def _publish(self, scene_id, uid, arrays, linked_from: Path | None = None):
+        """Files written into a hidden folder, fsynced, then renamed into place at once."""
         fdir = self.scene_dir(scene_id) / "frames"
-        fdir.mkdir(parents=True, exist_ok=True)
         tmp = fdir / f".{uid}.tmp"
         tmp.mkdir()
         try:
+            for p in linked_from.iterdir() if linked_from is not None else ():
+                if p.name in FRAME_FILES and p.name not in arrays:
+                    try:
+                        os.link(p, tmp / p.name)
+                    except OSError:               # a file system without hard links
+                        _fsync_write(tmp / p.name, load_npy(p))
             for name, a in arrays.items():
                 _fsync_write(tmp / name, a)
             os.replace(tmp, fdir / uid)
@@ -352,16 +374,6 @@ class FolderBlobs:
 
     def discard_frame(self, scene_id, uid):
         shutil.rmtree(self.scene_dir(scene_id) / "frames" / uid, ignore_errors=True)
-
-    def replace_array(self, scene_id, uid, name, array):
-        fdir = self.scene_dir(scene_id) / "frames" / uid
-        tmp = fdir / f".{name}.tmp"
-        try:
-            _fsync_write(tmp, array)
-            os.replace(tmp, fdir / name)    # a memory-mapped reader keeps the old file's pages
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
 
     def frame_dir(self, scene_id, uid):
         return self.scene_dir(scene_id) / "frames" / uid
@@ -431,7 +443,7 @@ class FolderBlobs:
                     if (sdir.name, f.name) not in uids:
                         shutil.rmtree(f, ignore_errors=True)
                     elif f.is_dir():
-                        for tmp in f.glob(".*.tmp"):   # an array replacement a crash interrupted
+                        for tmp in f.glob(".*.tmp"):   # an in-place replacement (earlier releases) a crash interrupted
                             tmp.unlink(missing_ok=True)
                 for tmp in sdir.glob(".*.tmp"):
                     tmp.unlink(missing_ok=True)

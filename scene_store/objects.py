@@ -12,8 +12,9 @@ so a frame is all-or-nothing across replicas as it is on one disk. An object no 
 killed between the two steps) is invisible, and :meth:`S3Blobs.sweep` removes it once it is older than
 ``orphan_age_s`` (younger ones may be a live writer's).
 
-Each replica keeps the frames it reads in a bounded local cache (:class:`FrameCache`): frames are
-immutable (a new uid per frame), so a cached copy is never stale and needs no invalidation.
+Each replica keeps the frames it reads in a bounded local cache (:class:`FrameCache`): the object of a
+uid never changes (a re-triangulated frame is a new object under a new uid, which its row then names),
+so a cached copy is never stale and needs no invalidation.
 """
 from __future__ import annotations
 
@@ -35,10 +36,9 @@ from urllib.parse import urlparse
 
 from pipeline.errors import DamagedSceneError
 
-from .backends import StoreUnavailable, load_npy
+from .backends import FRAME_FILES, StoreUnavailable, load_npy
 
 log = logging.getLogger("dsmloc.store")
-FRAME_FILES = {"feats.npy", "xyz.npy", "kp_xyz.npy", "kp_desc.npy", "kp_uv.npy", "kp_lifted.npy"}
 CACHE_BYTES = 2 * 2 ** 30
 """Default local frame cache per replica (DSMLOC_CACHE_BYTES): ~2300 frames of 0.9 MB."""
 ORPHAN_AGE_S = 3600.0
@@ -85,7 +85,11 @@ class FrameCache:
                 self.hits += 1
                 return path
         self.misses += 1
-        data = fetch()
+        return self.add(uid, fetch())
+
+    def add(self, uid: str, data: bytes) -> Path:
+        """Keep a frame object's bytes (a fetched one, or one this replica has just written)."""
+        path = self.root / uid
         tmp = self.root / f".{uid}.{uuid.uuid4().hex[:8]}"
         tmp.mkdir()
         try:
@@ -126,6 +130,13 @@ class FrameCache:
             total -= self._lru.pop(uid)
             # readers that memory-mapped these files keep their mappings (unlink, not truncate)
             shutil.rmtree(self.root / uid, ignore_errors=True)
+
+
+def _frame_object(arrays: dict[str, np.ndarray]) -> bytes:
+    """A frame's arrays as one uncompressed ``.npz`` (its members the ``.npy`` files of a folder)."""
+    buf = io.BytesIO()
+    np.savez(buf, **{name.removesuffix(".npy"): a for name, a in arrays.items()})
+    return buf.getvalue()
 
 
 def _unavailable(e: Exception) -> StoreUnavailable:
@@ -238,19 +249,16 @@ class S3Blobs:
         pass   # prefixes need no creating
 
     def put_frame(self, scene_id, uid, arrays):
-        buf = io.BytesIO()
-        np.savez(buf, **{name.removesuffix(".npy"): a for name, a in arrays.items()})
-        self.put(self._frame_key(scene_id, uid), buf.getvalue())
+        self.put(self._frame_key(scene_id, uid), _frame_object(arrays))
 
-    def replace_array(self, scene_id, uid, name, array):
-        """The frame's object rewritten with the new array (one PUT: readers get either version) and
-        this replica's cached copy dropped; other replicas serve their cached copy until it is
-        evicted (a frame's old keypoints are still valid ones, only less precise)."""
+    def derive_frame(self, scene_id, uid, new_uid, arrays):
+        """A whole new object (S3 has no partial writes), kept in this replica's cache too: the
+        frames a re-triangulated one is read with next are its neighbours, rewritten in turn."""
         fdir = self.frame_dir(scene_id, uid)
-        arrays = {p.name: load_npy(p) for p in fdir.glob("*.npy")}
-        arrays[name] = array
-        self.put_frame(scene_id, uid, arrays)
-        self.cache.drop(uid)
+        kept = {p.name: load_npy(p) for p in fdir.glob("*.npy") if p.name not in arrays}
+        data = _frame_object({**kept, **arrays})
+        self.put(self._frame_key(scene_id, new_uid), data)
+        self.cache.add(new_uid, data)
 
     def discard_frame(self, scene_id, uid):
         self.cache.drop(uid)

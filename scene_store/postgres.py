@@ -149,6 +149,11 @@ class PostgresMetadata:
             cur.execute("UPDATE scenes SET version = version + 1 WHERE id = %s", (scene_id,))
         return row["uid"]
 
+    def move_frame(self, scene_id, frame_id, uid, new_uid):
+        with self._tx() as cur:
+            return cur.execute("UPDATE frames SET uid = %s WHERE scene_id = %s AND id = %s AND uid = %s",
+                               (new_uid, scene_id, int(frame_id), uid)).rowcount == 1
+
     def frames(self, scene_id, ids=None):
         with self._tx() as cur:
             if ids is None:

@@ -310,7 +310,10 @@ class SceneStore:
         """Cheap integrity check (embedded: each array file present and exactly as long as the
         frame's shapes need); None when the scene is healthy. Contents are not read: damage inside
         the data shows when the frame is loaded."""
-        return self.blobs.damage(scene_id, self.meta.frames(scene_id))
+        problem = self.blobs.damage(scene_id, self.meta.frames(scene_id))
+        if problem:     # or a frame rewritten since the rows were read (its old uid gone): read them again
+            problem = self.blobs.damage(scene_id, self.meta.frames(scene_id))
+        return problem
 
     # -- frames -----------------------------------------------------------------------------
     def _require_scene(self, scene_id: str) -> None:
@@ -355,8 +358,15 @@ class SceneStore:
         return frame_id
 
     def replace_keypoints(self, scene_id: str, frame_id: int, kp_xyz: np.ndarray) -> None:
-        """New world points for a stored frame's keypoints (the same keypoints, re-triangulated):
-        replaced whole, so a concurrent reader and a crash see the old points or the new ones."""
+        """New world points for a stored frame's keypoints (the same keypoints, re-triangulated).
+        The arrays under a uid never change, so that every process and replica may keep what it
+        read: the new points go into a new uid (the other arrays linked or copied,
+        ``Blobs.derive_frame``), which the frame's row then names in one compare-and-set. A reader
+        sees the old frame or the new one, whole; a crash leaves an orphan for the sweep. The old
+        uid is deleted at once: a reader that read the row before the move finds it gone and reads
+        the row again (:meth:`load_views`). A DELETE racing the write wins: what was written goes and
+        NotFoundError says so (a refinement racing a DELETE once left a scene's folder behind);
+        ConflictError when another process rewrote the frame meanwhile (its points stand)."""
         with self.writer():
             r = self.meta.frame(scene_id, int(frame_id))
             if r is None:
@@ -366,16 +376,23 @@ class SceneStore:
             if view.kp_xyz is None or kp_xyz.shape != view.kp_xyz.shape:
                 raise ValueError(f"frame {frame_id}: {kp_xyz.shape} points for "
                                  f"{None if view.kp_xyz is None else view.kp_xyz.shape} keypoints")
-            self.blobs.replace_array(scene_id, r["uid"], "kp_xyz.npy", kp_xyz)
+            uid = uuid.uuid4().hex
+            try:
+                self.blobs.derive_frame(scene_id, r["uid"], uid, {"kp_xyz.npy": kp_xyz})
+                moved = self.meta.move_frame(scene_id, int(frame_id), r["uid"], uid)
+            except (OSError, DamagedSceneError):      # its files, or its scene's, deleted meanwhile?
+                if self.meta.frame(scene_id, int(frame_id)) is not None:
+                    raise
+                moved = False
+            if not moved:
+                self.blobs.discard_frame(scene_id, uid)
+                if self.meta.frame(scene_id, int(frame_id)) is not None:
+                    raise ConflictError(f"frame {frame_id} of scene {scene_id!r} was rewritten meanwhile")
+                if not self.meta.scene_exists(scene_id):
+                    self.blobs.delete_scene(scene_id)   # no folder outlives its scene
+                raise NotFoundError(f"frame {frame_id} of scene {scene_id!r} was deleted meanwhile")
+            self.blobs.discard_frame(scene_id, r["uid"])
             self._forget_views(scene_id, r["uid"])
-        if self.meta.frame(scene_id, int(frame_id)) is None:
-            # deleted while the points were written (a refinement racing a DELETE, which takes no
-            # lock against it): what the write left behind goes too, so no folder outlives its scene
-            if self.meta.scene_exists(scene_id):
-                self.blobs.discard_frame(scene_id, r["uid"])
-            else:
-                self.blobs.delete_scene(scene_id)
-            raise NotFoundError(f"frame {frame_id} of scene {scene_id!r} was deleted meanwhile")
 
     def _append_camera(self, scene_id: str, frame_id: int, rec: FrameRecord, version: int) -> None:
         """Extend the cached camera table by the frame just added when it is one version behind, as
@@ -459,14 +476,19 @@ class SceneStore:
             r = rows.get(fid)
             if r is None:
                 raise DamagedSceneError(f"scene {scene_id}: index names frame {fid} that is not stored")
-            views.append(self._view(scene_id, r, keypoints_only))
+            try:
+                views.append(self._view(scene_id, r, keypoints_only))
+            except DamagedSceneError:
+                again = self.meta.frame(scene_id, fid)   # moved to a new uid since it was read?
+                if again is None or again["uid"] == r["uid"]:
+                    raise
+                views.append(self._view(scene_id, again, keypoints_only))
         return views
 
     def _view(self, scene_id: str, row, keypoints_only: bool) -> SceneView:
-        """A frame as :func:`read_view` opens it, kept while its files stay the same. A frame's uid
-        names immutable arrays but for its keypoints' points (:meth:`replace_keypoints`, here or in
-        another process), whose file is replaced whole; a file changed in any other way (damage) is
-        opened again too, so that the checks of :func:`read_view` see it."""
+        """A frame as :func:`read_view` opens it, kept while its files stay the same. A uid names
+        arrays that never change (:meth:`replace_keypoints`), so the stamp is there for damage: a file
+        changed behind the store's back is opened again, and the checks of :func:`read_view` see it."""
         fdir = self.blobs.frame_dir(scene_id, row["uid"])
         try:
             stamp = tuple((st.st_ino, st.st_size, st.st_mtime_ns)

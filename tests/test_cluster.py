@@ -525,6 +525,29 @@ def test_replaced_keypoints_reach_the_object_store(cluster_env, tmp_path):
     a.close(), b.close()
 
 
+def test_a_frame_rewritten_by_one_replica_is_read_new_by_one_that_had_it_cached(cluster_env, tmp_path):
+    """A rewritten frame is a new object under a new uid, so no replica serves the copy it cached of
+    the old one. (The rewrite went to the same key once, and replica B, whose refiner had read the
+    frame, kept serving the old points: its pose was 0.3 mm from the embedded store's in
+    test_register_through_one_replica_localize_through_the_other.) The old object is deleted."""
+    from test_store import record, with_keypoints
+
+    rng = np.random.default_rng(8)
+    a, b = store_for(tmp_path, cluster_env, "a"), store_for(tmp_path, cluster_env, "b")
+    sid = a.create_scene("cached").id
+    rec = with_keypoints(record(rng, "f"), rng)
+    fid = a.add_frame(sid, rec)
+    assert np.array_equal(np.asarray(b.load_views(sid, [fid])[0].kp_xyz), rec.kp_xyz)    # b caches it
+    for writer in (a, b, a):
+        new = rng.standard_normal(rec.kp_xyz.shape).astype(np.float32)
+        writer.replace_keypoints(sid, fid, new)
+        for reader in (a, b):
+            assert np.array_equal(np.asarray(reader.load_views(sid, [fid])[0].kp_xyz), new)
+    objects = [k for k, _ in a.blobs.listing(a.blobs.key("scenes", sid, "frames") + "/")]
+    assert objects == [a.blobs.key("scenes", sid, "frames", f"{a.meta.frame(sid, fid)['uid']}.npz")]
+    a.close(), b.close()
+
+
 def test_a_scenes_keypoint_layer_is_kept_in_the_database(cluster_env, tmp_path):
     """The store suite's contract (test_store.check_keypoint_layers) on PostgreSQL + S3: the layer is
     a column of schema 4, read back by another replica."""

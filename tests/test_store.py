@@ -1,4 +1,6 @@
 """The scene store on disk: atomic frames, the persisted index checked against the database."""
+import shutil
+
 import numpy as np
 import pytest
 
@@ -233,24 +235,27 @@ def check_replace_keypoints(store, rng):
 
 
 def test_replace_keypoints_is_whole_and_leaves_no_temporary_file(tmp_path):
+    """The new points are a new uid (the frame's other files hard links to the old ones'); the old
+    uid goes. A process killed in the middle leaves a hidden folder, or a whole one that no row names
+    yet: the next start sweeps both, and the frame reads as it was."""
     store = SceneStore(tmp_path)
     sid, fid, new = check_replace_keypoints(store, np.random.default_rng(5))
     frames = tmp_path / "scenes" / sid / "frames"
-    assert [p.name for p in frames.rglob("*") if p.name.startswith(".")] == [] and store.damage(sid) is None
-    # a process killed between writing the replacement and renaming it: the next start sweeps it away
-    (half,) = [p for p in frames.iterdir() if p.is_dir()]
-    (half / ".kp_xyz.npy.tmp").write_bytes(b"\x93NUMPY half")
+    (only,) = list(frames.iterdir())
+    assert only.name == store.meta.frame(sid, fid)["uid"] and store.damage(sid) is None
+    shutil.copytree(only, frames / f".{'0' * 32}.tmp")           # killed while writing the new uid
+    shutil.copytree(only, frames / ("1" * 32))                   # killed before the row named it
     reopened = SceneStore(tmp_path)
-    assert not (half / ".kp_xyz.npy.tmp").exists()
+    assert [p.name for p in frames.iterdir()] == [only.name]
     assert np.array_equal(np.asarray(reopened.load_views(sid, [fid])[0].kp_xyz), new)
 
 
 @pytest.mark.parametrize("deleted", ["scene", "frame"])
-def test_keypoints_written_while_their_frame_is_deleted_leave_nothing_behind(tmp_path, monkeypatch, deleted):
+@pytest.mark.parametrize("when", ["before the new files land", "before the row moves"])
+def test_keypoints_written_while_their_frame_is_deleted_leave_nothing_behind(tmp_path, monkeypatch, deleted, when):
     """A refinement replaces a frame's points while a request deletes the frame or its whole scene (a
-    DELETE takes no lock against it). Here the delete runs between the write's check and its file
-    landing, as when the delete's rmtree has listed the folder before the new file appears: the write
-    is refused afterwards and what it left goes, so no folder outlives its frame or scene."""
+    DELETE takes no lock against it): the write is refused, what it left goes, and no folder outlives
+    its frame or scene (a refinement racing a DELETE once left a scene's folder behind in CI)."""
     rng = np.random.default_rng(6)
     store = SceneStore(tmp_path)
     other = SceneStore(tmp_path)                       # the request that deletes, another handle
@@ -258,24 +263,55 @@ def test_keypoints_written_while_their_frame_is_deleted_leave_nothing_behind(tmp
     keep = store.add_frame(sid, with_keypoints(record(rng, "keep"), rng))
     fid = store.add_frame(sid, with_keypoints(record(rng, "f"), rng))
     uid = store.meta.frame(sid, fid)["uid"]
-    real = store.blobs.replace_array
+    real = store.blobs.derive_frame
 
-    def racing(scene_id, frame_uid, name, array):
+    def delete():
         if deleted == "scene":
             other.delete_scene(sid)
         else:
             other.delete_frame(sid, fid)
-        (tmp_path / "scenes" / sid / "frames" / frame_uid).mkdir(parents=True, exist_ok=True)
-        real(scene_id, frame_uid, name, array)         # lands after the delete's removal
 
-    monkeypatch.setattr(store.blobs, "replace_array", racing)
+    def racing(*args):
+        if when == "before the new files land":
+            delete()
+        real(*args)
+        if when == "before the row moves":
+            delete()
+
+    monkeypatch.setattr(store.blobs, "derive_frame", racing)
     with pytest.raises(NotFoundError, match="deleted meanwhile"):
         store.replace_keypoints(sid, fid, rng.standard_normal((50, 3)).astype(np.float32))
     if deleted == "scene":
         assert not (tmp_path / "scenes" / sid).exists()
     else:
-        assert not (tmp_path / "scenes" / sid / "frames" / uid).exists()
+        frames = tmp_path / "scenes" / sid / "frames"
+        assert [p.name for p in frames.iterdir()] == [store.meta.frame(sid, keep)["uid"]] != [uid]
         assert [v.frame_id for v in store.load_views(sid, [keep])] == [keep] and store.damage(sid) is None
+
+
+def test_a_reader_that_read_the_row_before_a_rewrite_reads_it_again(tmp_path, monkeypatch):
+    """A query reads a frame's row, then its files; a rewrite between the two (the refiner, another
+    worker) has deleted the uid it read. The store reads the row again, rather than calling the scene
+    damaged; a frame whose files are gone while its row still names them stays damaged."""
+    from pipeline.errors import DamagedSceneError
+
+    rng = np.random.default_rng(7)
+    store, other = SceneStore(tmp_path), SceneStore(tmp_path)
+    sid = store.create_scene("race").id
+    fid = store.add_frame(sid, with_keypoints(record(rng, "f"), rng))
+    stale = store.meta.frames(sid)
+    new = rng.standard_normal((50, 3)).astype(np.float32)
+    other.replace_keypoints(sid, fid, new)
+    real = store.meta.frames
+    monkeypatch.setattr(store.meta, "frames", lambda scene_id, ids=None: stale)   # as read before the move
+    assert np.array_equal(np.asarray(store.load_views(sid, [fid])[0].kp_xyz), new)
+    first = iter([stale])                                 # the damage check, its first read stale
+    monkeypatch.setattr(store.meta, "frames", lambda scene_id, ids=None: next(first, None) or real(scene_id, ids))
+    assert store.damage(sid) is None
+    monkeypatch.setattr(store.meta, "frames", real)
+    shutil.rmtree(tmp_path / "scenes" / sid / "frames" / store.meta.frame(sid, fid)["uid"])
+    with pytest.raises(DamagedSceneError):
+        store.load_views(sid, [fid])
 
 
 def test_opened_frames_are_kept_only_while_their_files_stay_the_same(tmp_path):
