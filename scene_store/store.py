@@ -367,26 +367,28 @@ class SceneStore:
         the row again (:meth:`load_views`). A DELETE racing the write wins: what was written goes and
         NotFoundError says so (a refinement racing a DELETE once left a scene's folder behind);
         ConflictError when another process rewrote the frame meanwhile (its points stand)."""
+        fid = int(frame_id)
         with self.writer():
-            r = self.meta.frame(scene_id, int(frame_id))
+            r = self.meta.frame(scene_id, fid)
             if r is None:
                 raise NotFoundError(f"unknown frame id {frame_id} in scene {scene_id!r}")
-            view = read_view(scene_id, self.blobs.frame_dir(scene_id, r["uid"]), r, keypoints_only=True)
-            kp_xyz = np.asarray(kp_xyz, np.float32)
-            if view.kp_xyz is None or kp_xyz.shape != view.kp_xyz.shape:
-                raise ValueError(f"frame {frame_id}: {kp_xyz.shape} points for "
-                                 f"{None if view.kp_xyz is None else view.kp_xyz.shape} keypoints")
             uid = uuid.uuid4().hex
             try:
+                view = read_view(scene_id, self.blobs.frame_dir(scene_id, r["uid"]), r, keypoints_only=True)
+                kp_xyz = np.asarray(kp_xyz, np.float32)
+                if view.kp_xyz is None or kp_xyz.shape != view.kp_xyz.shape:
+                    raise ValueError(f"frame {frame_id}: {kp_xyz.shape} points for "
+                                     f"{None if view.kp_xyz is None else view.kp_xyz.shape} keypoints")
                 self.blobs.derive_frame(scene_id, r["uid"], uid, {"kp_xyz.npy": kp_xyz})
-                moved = self.meta.move_frame(scene_id, int(frame_id), r["uid"], uid)
-            except (OSError, DamagedSceneError):      # its files, or its scene's, deleted meanwhile?
-                if self.meta.frame(scene_id, int(frame_id)) is not None:
-                    raise
+                moved = self.meta.move_frame(scene_id, fid, r["uid"], uid)
+            except (OSError, DamagedSceneError):   # its files gone: deleted, or moved, meanwhile?
+                now = self.meta.frame(scene_id, fid)
+                if now is not None and now["uid"] == r["uid"]:
+                    raise                             # damaged
                 moved = False
             if not moved:
                 self.blobs.discard_frame(scene_id, uid)
-                if self.meta.frame(scene_id, int(frame_id)) is not None:
+                if self.meta.frame(scene_id, fid) is not None:
                     raise ConflictError(f"frame {frame_id} of scene {scene_id!r} was rewritten meanwhile")
                 if not self.meta.scene_exists(scene_id):
                     self.blobs.delete_scene(scene_id)   # no folder outlives its scene

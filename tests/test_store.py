@@ -289,6 +289,28 @@ def test_keypoints_written_while_their_frame_is_deleted_leave_nothing_behind(tmp
         assert [v.frame_id for v in store.load_views(sid, [keep])] == [keep] and store.damage(sid) is None
 
 
+def test_a_frame_rewritten_by_another_process_meanwhile_keeps_that_ones_points(tmp_path, monkeypatch):
+    """Two writers re-triangulating one frame at once (a refinement whose lease ran out, taken over):
+    the row moves once, the later move is refused with ConflictError, and its files go."""
+    rng = np.random.default_rng(9)
+    store, other = SceneStore(tmp_path), SceneStore(tmp_path)
+    sid = store.create_scene("twice").id
+    fid = store.add_frame(sid, with_keypoints(record(rng, "f"), rng))
+    theirs, ours = (rng.standard_normal((50, 3)).astype(np.float32) for _ in range(2))
+    real = store.blobs.derive_frame
+
+    def racing(*args):
+        real(*args)
+        other.replace_keypoints(sid, fid, theirs)
+
+    monkeypatch.setattr(store.blobs, "derive_frame", racing)
+    with pytest.raises(ConflictError, match="rewritten meanwhile"):
+        store.replace_keypoints(sid, fid, ours)
+    assert np.array_equal(np.asarray(store.load_views(sid, [fid])[0].kp_xyz), theirs)
+    frames = tmp_path / "scenes" / sid / "frames"
+    assert [p.name for p in frames.iterdir()] == [store.meta.frame(sid, fid)["uid"]]
+
+
 def test_a_reader_that_read_the_row_before_a_rewrite_reads_it_again(tmp_path, monkeypatch):
     """A query reads a frame's row, then its files; a rewrite between the two (the refiner, another
     worker) has deleted the uid it read. The store reads the row again, rather than calling the scene
