@@ -1,4 +1,4 @@
-"""Is one method's lead real? A paired comparison of two methods of one benchmark run.
+"""Is one method's lead real, or one run's? Paired comparisons of benchmark runs.
 
 Two methods scored on the same queries differ only on the *discordant* ones: those one method gets
 within the thresholds and the other does not. Under "no difference", each discordant query is a fair
@@ -10,10 +10,18 @@ from one query to the next moves far less than the two medians and their ratio (
 the same poses: 0.707x and 0.716x as a ratio of medians, 0.707x and 0.708x paired).
 
     python -m evaluation.paired docs/results/kitchen-revisit.json dsm sparse
+    python -m evaluation.paired --runs OLD.json NEW.json [--methods dsm,sparse]
+
+``--runs`` pairs two runs of the same queries (by name), method by method: what a change of the code
+or the map did, each run's shares, the queries only one run gets within each threshold (the same
+sign test), and how many poses came closer to the truth or went further, with the largest change of
+a translation error (none either way and 0.000 mm: the same poses, as an exact change must give).
+``evaluation.tuning --compare`` makes the same table set by set.
 """
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from math import comb
 from pathlib import Path
@@ -70,13 +78,80 @@ def paired_times(result: dict, a: str, b: str) -> dict:
             "latency_ratio": float(np.median(np.divide(lat_a, lat_b))) if lat_a else float("nan")}
 
 
+def _t(rec: dict) -> float:
+    """A query's translation error in metres, a query without a pose as infinitely far."""
+    return rec["t_m"] if rec["localized"] and rec["t_m"] is not None else float("inf")
+
+
+def run_changes(old: dict, new: dict, methods=None, thresholds=POSE_THRESHOLDS[:3]) -> list[dict]:
+    """Two ``dsmloc bench --json`` results of the same queries (matched by name), per method both
+    have (or of ``methods``): per threshold each run's share, the queries only one gets and the sign
+    test's p-value; the poses closer to the truth and further (by more than a micrometre) and the
+    largest change of a translation error (mm; ``lost_or_found``: a pose one run has and not the other)."""
+    qa = {q["name"]: q for q in old["queries"]}
+    qb = {q["name"]: q for q in new["queries"]}
+    names = [n for n in qb if n in qa]
+    both = [m for m in new["summary"] if m in old["summary"]] if methods is None else list(methods)
+    out = []
+    for m in both:
+        if not names or m not in qa[names[0]]["methods"] or m not in qb[names[0]]["methods"]:
+            if methods is not None:
+                raise ValueError(f"both runs must have method {m!r}")
+            continue
+        ra, rb = [qa[n]["methods"][m] for n in names], [qb[n]["methods"][m] for n in names]
+        buckets = []
+        for t_m, r_deg in thresholds:
+            ga, gb = [within(r, t_m, r_deg) for r in ra], [within(r, t_m, r_deg) for r in rb]
+            only_old = sum(a and not b for a, b in zip(ga, gb))
+            only_new = sum(b and not a for a, b in zip(ga, gb))
+            buckets.append({"t_cm": 100 * t_m, "r_deg": r_deg, "old_pct": 100 * sum(ga) / len(names),
+                            "new_pct": 100 * sum(gb) / len(names), "only_old": only_old, "only_new": only_new,
+                            "p": sign_test(only_old, only_old + only_new)})
+        moved = [_t(b) - _t(a) for a, b in zip(ra, rb)]
+        finite = [abs(d) for d in moved if math.isfinite(d)]
+        out.append({"method": m, "queries": len(names), "buckets": buckets,
+                    "closer": sum(d < -1e-6 for d in moved), "further": sum(d > 1e-6 for d in moved),
+                    "largest_mm": 1e3 * max(finite) if finite else None,
+                    "lost_or_found": any(math.isinf(d) for d in moved)})
+    return out
+
+
+def change_cells(change: dict) -> list[str]:
+    """One :func:`run_changes` entry as table cells: per threshold "old → new, only old / only new
+    (p)", then "closer / further, largest change"."""
+    cells = [f"{b['old_pct']:.1f} → {b['new_pct']:.1f}, {b['only_old']} / {b['only_new']} ({b['p']:.2f})"
+             for b in change["buckets"]]
+    largest = "-" if change["largest_mm"] is None else f"{change['largest_mm']:.3f} mm"
+    if change["lost_or_found"]:
+        largest += ", and a pose lost or found"
+    return cells + [f"{change['closer']} / {change['further']}, {largest}"]
+
+
+def change_header(thresholds=POSE_THRESHOLDS[:3]) -> list[str]:
+    return ([f"({100 * t:g} cm, {r:g}°) old → new, only old / only new (p)" for t, r in thresholds]
+            + ["closer / further (> 1 µm), largest change of the error"])
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("result", type=Path, help="a dsmloc bench --json file")
-    p.add_argument("a", help="a method of that run")
-    p.add_argument("b", help="another method of that run")
+    p.add_argument("result", type=Path, nargs="?", help="a dsmloc bench --json file")
+    p.add_argument("a", nargs="?", help="a method of that run")
+    p.add_argument("b", nargs="?", help="another method of that run")
+    p.add_argument("--runs", nargs=2, type=Path, metavar=("OLD", "NEW"),
+                   help="pair two runs of the same queries instead, method by method")
+    p.add_argument("--methods", help="with --runs: comma-separated (default: every method both have)")
     args = p.parse_args(argv)
+    if (args.runs is None) == (args.b is None) or (args.runs is not None and args.result is not None):
+        p.error("give either RESULT A B or --runs OLD NEW")
     try:
+        if args.runs is not None:
+            methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
+            changes = run_changes(*(read_result(f) for f in args.runs), methods)
+            head = ["method", "queries"] + change_header()
+            print("\n".join("| " + " | ".join(r) + " |" for r in
+                            [head, ["---"] * len(head)]
+                            + [[c["method"], str(c["queries"])] + change_cells(c) for c in changes]))
+            return 0
         result = read_result(args.result)
         rows, times = paired(result, args.a, args.b), paired_times(result, args.a, args.b)
     except (OSError, ValueError, KeyError) as e:

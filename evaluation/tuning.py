@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,7 +43,7 @@ from pipeline.sparse import DEFAULT_KEYPOINTS, KEYPOINT_KINDS
 
 from .bench import check_methods, json_ready, run_benchmark
 from .metrics import POSE_THRESHOLDS, pose_key
-from .paired import sign_test, within
+from .paired import change_cells, change_header, run_changes
 
 SPLITS = Path(__file__).resolve().parent / "splits"
 
@@ -164,42 +163,12 @@ def load_run(folder: Path) -> dict[str, dict]:
     return found
 
 
-def _t(rec: dict) -> float:
-    """A query's translation error in metres, a query without a pose as infinitely far."""
-    return rec["t_m"] if rec["localized"] and rec["t_m"] is not None else float("inf")
-
-
 def compare(old: dict[str, dict], new: dict[str, dict]) -> str:
-    """Set by set, for every method both runs have: each run's shares, the queries (matched by name)
-    only one run gets within each threshold, with the sign test's p-value, and how many queries' poses
-    came closer to the truth or went further by more than a micrometre, with the largest change of a
-    translation error (none either way and 0.000 mm: the same poses, as an exact change must give)."""
-    head = (["set", "method"] + [f"({100 * t:g} cm, {r:g}°) old → new, only old / only new (p)"
-                                 for t, r in POSE_THRESHOLDS[:3]]
-            + ["closer / further (> 1 µm), largest change of the error"])
+    """Set by set, :func:`evaluation.paired.run_changes` of the two runs as one table."""
+    head = ["set", "method"] + change_header()
     rows = [head, ["---"] * len(head)]
     for name in [n for n in new if n in old]:
-        qa = {q["name"]: q for q in old[name]["queries"]}
-        qb = {q["name"]: q for q in new[name]["queries"]}
-        names = [n for n in qb if n in qa]
-        for m in [m for m in new[name]["summary"] if m in old[name]["summary"]]:
-            if not names or m not in qa[names[0]]["methods"] or m not in qb[names[0]]["methods"]:
-                continue
-            cells = []
-            for t, r in POSE_THRESHOLDS[:3]:
-                ga = [within(qa[n]["methods"][m], t, r) for n in names]
-                gb = [within(qb[n]["methods"][m], t, r) for n in names]
-                only_a = sum(a and not b for a, b in zip(ga, gb))
-                only_b = sum(b and not a for a, b in zip(ga, gb))
-                cells.append(f"{100 * sum(ga) / len(names):.1f} → {100 * sum(gb) / len(names):.1f}, "
-                             f"{only_a} / {only_b} ({sign_test(only_a, only_a + only_b):.2f})")
-            moved = [_t(qb[n]["methods"][m]) - _t(qa[n]["methods"][m]) for n in names]
-            finite = [abs(d) for d in moved if math.isfinite(d)]
-            largest = f"{1e3 * max(finite):.3f} mm" if finite else "-"
-            if any(math.isinf(d) for d in moved):
-                largest += ", and a pose lost or found"
-            cells.append(f"{sum(d < -1e-6 for d in moved)} / {sum(d > 1e-6 for d in moved)}, {largest}")
-            rows.append([name, m] + cells)
+        rows += [[name, c["method"]] + change_cells(c) for c in run_changes(old[name], new[name])]
     return "\n".join("| " + " | ".join(r) + " |" for r in rows)
 
 

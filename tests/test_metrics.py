@@ -147,6 +147,40 @@ def test_paired_times_are_the_median_of_each_querys_difference():
     assert paired_times(result, "a", "b") == {"latency_ms": -10.0, "cpu_ms": -20.0, "latency_ratio": 0.95}
 
 
+def test_two_runs_are_paired_query_by_query_by_name(tmp_path, capsys):
+    """``evaluation.paired --runs``: the queries matched by name (whatever their order, one only in
+    the new run left out), a query moved across a threshold counted on its side, a pose lost named."""
+    import json
+
+    from evaluation.paired import main, run_changes
+
+    def rec(t_m, localized=True):
+        return {"localized": localized, "t_m": t_m, "r_deg": 0.1}
+
+    def run(queries):
+        return {"summary": {"dsm": {}, "sparse": {}},
+                "queries": [{"name": n, "methods": {"dsm": rec(t), "sparse": rec(0.005)}} for n, t in queries]}
+
+    old = run([("q1", 0.005), ("q2", 0.015), ("q3", 0.03)])
+    new = run([("q3", 0.03), ("q2", 0.008), ("q1", 0.005), ("q9", 0.001)])
+    new["queries"][0]["methods"]["sparse"] = rec(None, localized=False)         # q3's sparse pose lost
+    dsm, sparse = run_changes(old, new)
+    assert dsm["queries"] == 3 and (dsm["closer"], dsm["further"]) == (1, 0) and not dsm["lost_or_found"]
+    one_cm = dsm["buckets"][0]
+    assert (one_cm["only_old"], one_cm["only_new"]) == (0, 1) and one_cm["new_pct"] == pytest.approx(200 / 3)
+    assert dsm["largest_mm"] == pytest.approx(7.0)
+    assert sparse["lost_or_found"] and sparse["further"] == 1 and sparse["buckets"][2]["only_old"] == 1
+    assert run_changes(old, old)[0]["largest_mm"] == 0.0
+    for name, r in (("old.json", old), ("new.json", new)):
+        (tmp_path / name).write_text(json.dumps(r))
+    assert main(["--runs", str(tmp_path / "old.json"), str(tmp_path / "new.json"), "--methods", "dsm"]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert len(table) == 3 and table[2].startswith("| dsm | 3 | 33.3 → 66.7, 0 / 1 (1.00) |")
+    assert main(["--runs", str(tmp_path / "old.json"), str(tmp_path / "new.json"), "--methods", "top1"]) == 2
+    with pytest.raises(SystemExit):
+        main([str(tmp_path / "old.json"), "dsm"])              # two methods of one run, or --runs
+
+
 def test_drift_finds_one_rigid_motion_between_the_worlds_and_nothing_where_there_is_none(tmp_path):
     from evaluation.drift import drift, fit_rigid
 
