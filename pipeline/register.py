@@ -117,22 +117,20 @@ def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None, worker
     return total
 
 
-def register(store: SceneStore, backbone: Backbone, scene_id: str, frame: RGBDFrame,
-             triangulated: bool = True) -> tuple[int, dict]:
-    """Persist one frame; returns its id and the time spent per step (ms). ``triangulated=False``
-    keeps every keypoint depth-lifted (the benchmark's ``--map-points depth`` ablation)."""
+def register(store: SceneStore, backbone: Backbone, scene_id: str, frame: RGBDFrame) -> tuple[int, dict]:
+    """Persist one uploaded frame, its keypoints triangulated against the frames stored before it
+    (the refiner later does both sides); returns its id and the time spent per step (ms)."""
     t0 = time.perf_counter()
     rec = frame_record(frame, backbone, store.keypoints_of(scene_id))
     features_ms = 1e3 * (time.perf_counter() - t0)
-    frame_id, ms = _persist(store, scene_id, rec, triangulated)
+    frame_id, ms = _persist(store, scene_id, rec, one_sided=True)
     return frame_id, {"features": features_ms, **ms}
 
 
-def _persist(store: SceneStore, scene_id: str, rec: FrameRecord, triangulated: bool) -> tuple[int, dict]:
-    """A frame's keypoints placed against the frames stored before it (``triangulated``), then the
-    frame stored."""
+def _persist(store: SceneStore, scene_id: str, rec: FrameRecord, one_sided: bool) -> tuple[int, dict]:
+    """A frame stored, its keypoints first placed against the frames stored before it if ``one_sided``."""
     t0 = time.perf_counter()
-    if triangulated:
+    if one_sided:
         place_keypoints(store, scene_id, rec)
     t1 = time.perf_counter()
     frame_id = store.add_frame(scene_id, rec)
