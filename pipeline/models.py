@@ -21,6 +21,15 @@ class Models:
     manifest: dict
     fine: FineMatcher | None = None   # XFeat's fine matcher (pipeline/refine.py), int8; cell-level without it
     fine_float: FineMatcher | None = None   # the same in float32, which the int8 one is checked against
+    # The backbone again, on one onnxruntime thread, for registration (frames uploaded or imported):
+    # the same features to the bit, with less CPU where SIFT's threads run beside it. The registration
+    # is CPU-bound on two cores, and two intra-op threads there only compete with SIFT's: kitchen map,
+    # 200 frames, four rounds alternating in one process, 10.1 -> 12.0 frames/s, 107-125 against
+    # 124-158 ms of CPU a frame (docs/history/speed.md). A query keeps the two-thread one.
+    register_backbone: Backbone | None = None
+
+    def registration_backbone(self) -> Backbone:
+        return self.register_backbone or self.backbone
 
     def fine_matcher(self, int8: bool = True) -> FineMatcher | None:
         """The fine matcher a query runs (``MethodConfig.refine_int8``): the one asked for, or the other
@@ -70,10 +79,11 @@ def load_models(artifacts: Path = ARTIFACTS, threads: int = 2) -> Models:
     manifest_path = artifacts / "manifest.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
     backbone = load_backbone(artifacts, threads)
+    register_backbone = Backbone(_session(artifacts / "xfeat.onnx", 1), backbone.codebook)
     coord_files = [artifacts / f"coords_l{level}.onnx" for level in range(len(STRIDES))]
     heads = None
     if all(p.exists() for p in coord_files) and (artifacts / "conf.onnx").exists():
         heads = Heads([_session(p, threads) for p in coord_files], _session(artifacts / "conf.onnx", threads))
     fine, fine_float = (FineMatcher(_session(artifacts / name, threads)) if (artifacts / name).exists() else None
                         for name in ("fine_int8.onnx", "fine.onnx"))
-    return Models(backbone, heads, manifest, fine, fine_float)
+    return Models(backbone, heads, manifest, fine, fine_float, register_backbone)

@@ -79,6 +79,20 @@ def test_backbone_onnx_matches_torch(models, request, source):
     assert np.abs(onnx - ref).max() < 1e-3 and np.abs(onnx - ref).mean() < 1e-5
 
 
+def test_registration_backbone_is_one_thread_and_makes_the_querys_features_to_the_bit(icl_frames):
+    """Registration runs the backbone on its own one-thread session (less CPU beside SIFT's threads);
+    the map it stores must be the one the query's two-thread session would make, or queries would
+    correlate against other features."""
+    two = load_models(threads=2)
+    assert two.registration_backbone() is two.register_backbone is not None
+    for backbone, threads in ((two.backbone, 2), (two.register_backbone, 1)):
+        assert backbone.session.get_session_options().intra_op_num_threads == threads
+    for f in icl_frames[::20]:
+        a, b = two.backbone(f.rgb, f.intrinsics), two.register_backbone(f.rgb, f.intrinsics)
+        assert all(np.array_equal(x, y) for x, y in zip(a.feats, b.feats))
+        assert np.array_equal(a.descriptor, b.descriptor)
+
+
 def test_raw_descriptor_norm_is_the_constant_the_fine_matcher_assumes(icl_frames):
     """The service keeps unit descriptors; the fine matcher is fed them times RAW_DESCRIPTOR_NORM,
     which must be what XFeat's raw descriptors measure (ICL: mean 14.8, std 0.5)."""
