@@ -24,8 +24,9 @@ class Models:
     # The backbone again, on one onnxruntime thread, for registration (frames uploaded or imported):
     # the same features to the bit, with less CPU where SIFT's threads run beside it. The registration
     # is CPU-bound on two cores, and two intra-op threads there only compete with SIFT's: kitchen map,
-    # 200 frames, four rounds alternating in one process, 10.1 -> 12.0 frames/s, 107-125 against
-    # 124-158 ms of CPU a frame (docs/history/speed.md). A query keeps the two-thread one.
+    # 200 frames, alternating in one process, the frames' phase 8 of 10 rounds faster, its median
+    # 1.16x and 1.08x in two runs (docs/results/registration-backbone-one-thread.txt). A query keeps
+    # the two-thread one (one thread there gained within noise: docs/history/speed.md).
     register_backbone: Backbone | None = None
 
     def registration_backbone(self) -> Backbone:
