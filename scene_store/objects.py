@@ -115,6 +115,18 @@ class FrameCache:
             self._evict(keep=uid)
         return path
 
+    def arrays(self, uid: str, fetch) -> dict[str, np.ndarray]:
+        """The frame's arrays read whole (a rewrite's source), by file name. Read under the lock that
+        eviction takes, so that no other thread's fetch removes the folder halfway and leaves a frame
+        rewritten without some of its arrays; from the object itself where the frame was evicted
+        before the lock was taken (only a cache smaller than two frames evicts the newest one)."""
+        path = self.get(uid, fetch)
+        with self._lock:
+            if uid in self._lru and path.is_dir():
+                return {p.name: load_npy(p) for p in path.glob("*.npy")}
+        with np.load(io.BytesIO(fetch())) as z:
+            return {f"{name}.npy": z[name] for name in z.files}
+
     def drop(self, uid: str) -> None:
         with self._lock:
             self._lru.pop(uid, None)
@@ -254,8 +266,7 @@ class S3Blobs:
     def derive_frame(self, scene_id, uid, new_uid, arrays):
         """A whole new object (S3 has no partial writes), kept in this replica's cache too: the
         frames a re-triangulated one is read with next are its neighbours, rewritten in turn."""
-        fdir = self.frame_dir(scene_id, uid)
-        kept = {p.name: load_npy(p) for p in fdir.glob("*.npy") if p.name not in arrays}
+        kept = {n: a for n, a in self.cache.arrays(uid, self._fetcher(scene_id, uid)).items() if n not in arrays}
         data = _frame_object({**kept, **arrays})
         self.put(self._frame_key(scene_id, new_uid), data)
         self.cache.add(new_uid, data)
@@ -264,14 +275,17 @@ class S3Blobs:
         self.cache.drop(uid)
         self._delete_quietly([self._frame_key(scene_id, uid)])
 
-    def frame_dir(self, scene_id, uid):
-        def fetch():
+    def _fetcher(self, scene_id, uid):
+        def fetch() -> bytes:
             data = self.get(self._frame_key(scene_id, uid))
             if data is None:
                 raise DamagedSceneError(f"scene {scene_id}: frame object {uid} is missing from the object store")
             return data
 
-        return self.cache.get(uid, fetch)
+        return fetch
+
+    def frame_dir(self, scene_id, uid):
+        return self.cache.get(uid, self._fetcher(scene_id, uid))
 
     def delete_scene(self, scene_id):
         try:

@@ -178,6 +178,38 @@ def test_frame_cache_is_bounded_and_evicts_least_recently_used(cluster_env, tmp_
     a.close(), b.close()
 
 
+def test_a_rewrites_source_arrays_are_whole_even_where_the_cache_lost_the_frame(tmp_path, monkeypatch):
+    """``FrameCache.arrays``, what a rewrite copies from: every array of the frame, read under the
+    eviction lock; where the folder went before the lock (a cache of under two frames), from the object."""
+    from scene_store.objects import FrameCache, _frame_object
+
+    rng = np.random.default_rng(3)
+    arrays = {"feats.npy": rng.standard_normal((40, 8)).astype(np.float16),
+              "xyz.npy": rng.standard_normal((40, 3)).astype(np.float32),
+              "kp_xyz.npy": rng.standard_normal((5, 3)).astype(np.float32)}
+    data = _frame_object(arrays)
+    fetched = []
+
+    def fetch():
+        fetched.append(1)
+        return data
+
+    cache = FrameCache(tmp_path / "cache", max_bytes=10 * len(data))
+    for got in (cache.arrays("u1", fetch), cache.arrays("u1", fetch)):      # fetched once, then cached
+        assert got.keys() == arrays.keys() and all(np.array_equal(got[n], a) for n, a in arrays.items())
+    assert len(fetched) == 1
+    real_get = cache.get
+
+    def evicted_after(uid, fetch):                  # another thread's fetch evicts it before the lock
+        path = real_get(uid, fetch)
+        cache.drop(uid)
+        return path
+
+    monkeypatch.setattr(cache, "get", evicted_after)
+    got = cache.arrays("u1", fetch)
+    assert got.keys() == arrays.keys() and all(np.array_equal(got[n], a) for n, a in arrays.items())
+
+
 def test_object_store_down_fails_uncached_reads_and_writes_cleanly(postgres, tmp_path, monkeypatch):
     sw = Seaweed()   # its own server: this test stops it
     try:
