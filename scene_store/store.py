@@ -183,6 +183,10 @@ def read_view(scene_id: str, fdir: Path, row, keypoints_only: bool = False) -> S
     fid = row["id"]
     f_levels, x_levels = ([], []) if keypoints_only else _levels(scene_id, fdir, row)
     kp_xyz = kp_desc = kp_uv = kp_lifted = None
+    if keypoints_only and not (fdir / "feats.npy").exists():
+        # gone (a rewrite moved the frame to a new uid since its row was read: load_views reads the row
+        # again), not a frame without keypoints: read as one, a neighbour lent triangulation nothing
+        raise DamagedSceneError(f"scene {scene_id}: frame {fid} is unreadable (its files are missing)")
     if (fdir / "kp_xyz.npy").exists():
         try:
             kp_xyz = load_npy(fdir / "kp_xyz.npy", "r")

@@ -327,6 +327,9 @@ def test_a_reader_that_read_the_row_before_a_rewrite_reads_it_again(tmp_path, mo
     real = store.meta.frames
     monkeypatch.setattr(store.meta, "frames", lambda scene_id, ids=None: stale)   # as read before the move
     assert np.array_equal(np.asarray(store.load_views(sid, [fid])[0].kp_xyz), new)
+    # what triangulation reads: a neighbour's keypoints alone. Its old folder gone must not read as a
+    # frame without keypoints (an import's pass on threads then placed points its one thread did not)
+    assert np.array_equal(np.asarray(store.load_views(sid, [fid], keypoints_only=True)[0].kp_xyz), new)
     first = iter([stale])                                 # the damage check, its first read stale
     monkeypatch.setattr(store.meta, "frames", lambda scene_id, ids=None: next(first, None) or real(scene_id, ids))
     assert store.damage(sid) is None
