@@ -276,7 +276,7 @@ def _register(store: SceneStore, scene_id: str, layout, names: list[str], index:
     steps, ids = [], []
     t0, cpu0 = time.perf_counter(), time.process_time()
     one_sided = map_points == "both-passes"      # each frame also against the ones before it, as it is stored
-    for i, (fid, ms) in enumerate(register_frames(store, models.registration_backbone(), scene_id, makers, one_sided)):
+    for i, (fid, ms) in enumerate(register_frames(store, models.register_backbone, scene_id, makers, one_sided)):
         if isinstance(fid, Exception):
             raise fid
         ids.append(fid)

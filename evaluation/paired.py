@@ -83,9 +83,9 @@ def _t(rec: dict) -> float:
     return rec["t_m"] if rec["localized"] and rec["t_m"] is not None else float("inf")
 
 
-def run_changes(old: dict, new: dict, methods=None, thresholds=POSE_THRESHOLDS[:3]) -> list[dict]:
+def run_changes(old: dict, new: dict, methods=None) -> list[dict]:
     """Two ``dsmloc bench --json`` results of the same queries (matched by name), per method both
-    have (or of ``methods``): per threshold each run's share, the queries only one gets and the sign
+    have (or of ``methods``): per threshold (the first three) each run's share, the queries only one gets and the sign
     test's p-value; the poses closer to the truth and further (by more than a micrometre) and the
     largest change of a translation error (mm; ``lost_or_found``: a pose one run has and not the other)."""
     qa = {q["name"]: q for q in old["queries"]}
@@ -100,7 +100,7 @@ def run_changes(old: dict, new: dict, methods=None, thresholds=POSE_THRESHOLDS[:
             continue
         ra, rb = [qa[n]["methods"][m] for n in names], [qb[n]["methods"][m] for n in names]
         buckets = []
-        for t_m, r_deg in thresholds:
+        for t_m, r_deg in POSE_THRESHOLDS[:3]:
             ga, gb = [within(r, t_m, r_deg) for r in ra], [within(r, t_m, r_deg) for r in rb]
             only_old = sum(a and not b for a, b in zip(ga, gb))
             only_new = sum(b and not a for a, b in zip(ga, gb))
@@ -116,7 +116,7 @@ def run_changes(old: dict, new: dict, methods=None, thresholds=POSE_THRESHOLDS[:
     return out
 
 
-def change_cells(change: dict) -> list[str]:
+def _change_cells(change: dict) -> list[str]:
     """One :func:`run_changes` entry as table cells: per threshold "old → new, only old / only new
     (p)", then "closer / further, largest change"."""
     cells = [f"{b['old_pct']:.1f} → {b['new_pct']:.1f}, {b['only_old']} / {b['only_new']} ({b['p']:.2f})"
@@ -127,9 +127,13 @@ def change_cells(change: dict) -> list[str]:
     return cells + [f"{change['closer']} / {change['further']}, {largest}"]
 
 
-def change_header(thresholds=POSE_THRESHOLDS[:3]) -> list[str]:
-    return ([f"({100 * t:g} cm, {r:g}°) old → new, only old / only new (p)" for t, r in thresholds]
+def changes_table(lead: list[str], rows: list[tuple[list[str], dict]]) -> str:
+    """:func:`run_changes` entries as one markdown table, each row's own ``lead`` cells first
+    (``lead`` names those columns): ``--runs`` and ``evaluation.tuning --compare``."""
+    head = (lead + [f"({100 * t:g} cm, {r:g}°) old → new, only old / only new (p)" for t, r in POSE_THRESHOLDS[:3]]
             + ["closer / further (> 1 µm), largest change of the error"])
+    lines = [head, ["---"] * len(head)] + [cells + _change_cells(change) for cells, change in rows]
+    return "\n".join("| " + " | ".join(r) + " |" for r in lines)
 
 
 def main(argv=None) -> int:
@@ -147,10 +151,7 @@ def main(argv=None) -> int:
         if args.runs is not None:
             methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
             changes = run_changes(*(read_result(f) for f in args.runs), methods)
-            head = ["method", "queries"] + change_header()
-            print("\n".join("| " + " | ".join(r) + " |" for r in
-                            [head, ["---"] * len(head)]
-                            + [[c["method"], str(c["queries"])] + change_cells(c) for c in changes]))
+            print(changes_table(["method", "queries"], [([c["method"], str(c["queries"])], c) for c in changes]))
             return 0
         result = read_result(args.result)
         rows, times = paired(result, args.a, args.b), paired_times(result, args.a, args.b)

@@ -43,7 +43,7 @@ from pipeline.sparse import DEFAULT_KEYPOINTS, KEYPOINT_KINDS
 
 from .bench import check_methods, json_ready, run_benchmark
 from .metrics import POSE_THRESHOLDS, pose_key
-from .paired import change_cells, change_header, run_changes
+from .paired import changes_table, run_changes
 
 SPLITS = Path(__file__).resolve().parent / "splits"
 
@@ -165,11 +165,8 @@ def load_run(folder: Path) -> dict[str, dict]:
 
 def compare(old: dict[str, dict], new: dict[str, dict]) -> str:
     """Set by set, :func:`evaluation.paired.run_changes` of the two runs as one table."""
-    head = ["set", "method"] + change_header()
-    rows = [head, ["---"] * len(head)]
-    for name in [n for n in new if n in old]:
-        rows += [[name, c["method"]] + change_cells(c) for c in run_changes(old[name], new[name])]
-    return "\n".join("| " + " | ".join(r) + " |" for r in rows)
+    return changes_table(["set", "method"], [([name, c["method"]], c) for name in new if name in old
+                                             for c in run_changes(old[name], new[name])])
 
 
 def main(argv=None) -> int:

@@ -17,20 +17,17 @@ from .refine import FineMatcher
 @dataclass
 class Models:
     backbone: Backbone
-    heads: Heads | None        # None when no trained heads ship: method=dsm then answers 409
-    manifest: dict
-    fine: FineMatcher | None = None   # XFeat's fine matcher (pipeline/refine.py), int8; cell-level without it
-    fine_float: FineMatcher | None = None   # the same in float32, which the int8 one is checked against
     # The backbone again, on one onnxruntime thread, for registration (frames uploaded or imported):
     # the same features to the bit, with less CPU where SIFT's threads run beside it. The registration
     # is CPU-bound on two cores, and two intra-op threads there only compete with SIFT's: kitchen map,
     # 200 frames, alternating in one process, the frames' phase 8 of 10 rounds faster, its median
     # 1.16x and 1.08x in two runs (docs/results/registration-backbone-one-thread.txt). A query keeps
     # the two-thread one (one thread there gained within noise: docs/history/speed.md).
-    register_backbone: Backbone | None = None
-
-    def registration_backbone(self) -> Backbone:
-        return self.register_backbone or self.backbone
+    register_backbone: Backbone
+    heads: Heads | None        # None when no trained heads ship: method=dsm then answers 409
+    manifest: dict
+    fine: FineMatcher | None = None   # XFeat's fine matcher (pipeline/refine.py), int8; cell-level without it
+    fine_float: FineMatcher | None = None   # the same in float32, which the int8 one is checked against
 
     def fine_matcher(self, int8: bool = True) -> FineMatcher | None:
         """The fine matcher a query runs (``MethodConfig.refine_int8``): the one asked for, or the other
@@ -87,4 +84,4 @@ def load_models(artifacts: Path = ARTIFACTS, threads: int = 2) -> Models:
         heads = Heads([_session(p, threads) for p in coord_files], _session(artifacts / "conf.onnx", threads))
     fine, fine_float = (FineMatcher(_session(artifacts / name, threads)) if (artifacts / name).exists() else None
                         for name in ("fine_int8.onnx", "fine.onnx"))
-    return Models(backbone, heads, manifest, fine, fine_float, register_backbone)
+    return Models(backbone, register_backbone, heads, manifest, fine, fine_float)

@@ -33,8 +33,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                            settings.store_timeout_s, settings.orphan_age_s)
         models = load_models(threads=settings.onnx_threads)
         if settings.demo_scene:
-            ensure_demo_scene(store, models.registration_backbone())
-        jobs = make_jobs(store, models.registration_backbone(), settings)
+            ensure_demo_scene(store, models.register_backbone)
+        jobs = make_jobs(store, models.register_backbone, settings)
         app.state.metrics = Metrics(store)
         refiner = MapRefiner(store, settings.refine_after_s, app.state.metrics.refined)
         app.state.runtime = Runtime(settings, store, models, jobs,

@@ -84,7 +84,7 @@ def test_registration_backbone_is_one_thread_and_makes_the_querys_features_to_th
     the map it stores must be the one the query's two-thread session would make, or queries would
     correlate against other features."""
     two = load_models(threads=2)
-    assert two.registration_backbone() is two.register_backbone is not None
+    assert two.register_backbone is not two.backbone
     for backbone, threads in ((two.backbone, 2), (two.register_backbone, 1)):
         assert backbone.session.get_session_options().intra_op_num_threads == threads
     for f in icl_frames[::20]:

@@ -77,7 +77,7 @@ def add_frame(scene_id: str,
     frame = make_frame(image.file.read(), depth.file.read(), json_field(pose, "pose"),
                        intrinsics_field(intrinsics), intrinsics_field(depth_intrinsics, "depth_intrinsics", False),
                        depth_scale, name, rt.settings.max_image_pixels)
-    frame_id, timings = register(rt.store, rt.models.registration_backbone(), scene_id, frame)
+    frame_id, timings = register(rt.store, rt.models.register_backbone, scene_id, frame)
     rt.refiner.touch(scene_id, frame_id)
     return FrameCreated(id=frame_id, scene_id=scene_id, timings_ms=timings)
 
