@@ -287,11 +287,21 @@ class Prepared:
     thread_cpu0: float = 0.0                # time.thread_time() then, of the calling thread
     store: SceneStore | None = None         # where more of the scene's frames can be opened
     first_pose: np.ndarray | None = None    # the co-visible retrieval's first estimate, where it made one
+    # when the calling thread first had the keypoints (time.perf_counter()) and how long it waited on
+    # SIFT's thread for them (ms): which of the two threads holds the query (estimate's timings)
+    keypoints_at: float | None = None
+    keypoints_wait_ms: float = 0.0
     _matcher: sparse.ProjectionMatcher | None = field(default=None, init=False, repr=False, compare=False)
 
     def query_keypoints(self) -> sparse.Keypoints:
-        return (self.keypoints.result() if self.keypoints is not None
-                else sparse.extract(self.rgb, self.intrinsics, self.keypoint_kind))[0]
+        if self.keypoints is None:
+            return sparse.extract(self.rgb, self.intrinsics, self.keypoint_kind)[0]
+        if self.keypoints_at is None:
+            t = time.perf_counter()
+            self.keypoints.result()
+            self.keypoints_at = time.perf_counter()
+            self.keypoints_wait_ms = 1e3 * (self.keypoints_at - t)
+        return self.keypoints.result()[0]
 
     def keypoint_matcher(self, reuse: bool = True) -> sparse.ProjectionMatcher:
         """The query's keypoints matched to its frames' from one pose after another: one matcher for the
@@ -380,6 +390,7 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     caller wants the pose alone, so the dense stage stays where the pose was made (``conf.early_levels``)
     and its map is not matched again from the pose (``conf.pose_map``); neither changes the pose."""
     timings, extra = dict(p.timings), dict(p.extra)
+    t_estimate = time.perf_counter()
     if conf.matcher == "sparse":
         t2 = time.perf_counter()
         dense = use = guided = rival = None
@@ -400,6 +411,7 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
             refined = _verified(p, conf, models, dense, use, pix, pts, refined, rival, extra)
         pnp.pose_c2w, extra["refine_noise_px"], extra["refine_matches"] = refined
         timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
+    _keypoint_timings(p, t_estimate, timings)
     # the process's CPU (every thread's) until the pose: with one query at a time, as in the benchmark,
     # the query's own, and half of it the floor of its latency on two cores; and the calling thread's,
     # the sequential part no second core can take
@@ -421,6 +433,20 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     extra["inliers_px"], extra["inliers_xyz"] = pix[pnp.inliers], pts[pnp.inliers]   # backbone pixels (viewer)
     return LocalizeResult(pnp.ok, pnp.pose_c2w, n_in, n_in / max(len(pix), 1), p.retrieved, timings,
                           pnp.reason, dense, p.scene_id, method, extra)
+
+
+def _keypoint_timings(p: Prepared, since: float, timings: dict) -> None:
+    """``keypoints_wait``: how long the calling thread waited on SIFT's thread for the query's keypoints
+    (0 where they were ready); ``after_keypoints``: from having them to the pose, the steps that each
+    need the one before, during which the second core has no work of this query. Together they say
+    which thread a query's latency waits on (docs/benchmarks.md, "What holds the three that are
+    missed"). Only where this estimate used keypoints extracted beside the backbone; a second estimate
+    of the same query (a video frame's single-frame one) counts from its own start."""
+    if p.keypoints_at is None:
+        return
+    first = p.keypoints_at >= since
+    timings["keypoints_wait"] = p.keypoints_wait_ms if first else 0.0
+    timings["after_keypoints"] = 1e3 * (time.perf_counter() - max(p.keypoints_at, since))
 
 
 MAP_STAGES = ("map_levels", "pose_map")

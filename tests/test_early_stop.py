@@ -348,3 +348,29 @@ def test_the_keypoints_last_matching_reuses_the_candidates_before_it_and_matches
     assert fresh._matcher is None             # a new matcher for every matching
     np.testing.assert_array_equal(reused.pose_c2w, afresh.pose_c2w)
     assert reused.extra["refine_matches"] == afresh.extra["refine_matches"]
+
+
+def test_the_query_says_how_long_it_waited_on_sifts_thread_and_what_came_after(query):
+    """``keypoints_wait`` is the calling thread's wait for the keypoints, ``after_keypoints`` the time
+    from having them to the pose: with SIFT's result 0.3 s late the wait shows it, and a second
+    estimate of a query that has its keypoints waits for nothing."""
+    import time
+
+    class _Late(_StillRunning):
+        def result(self, timeout=None):
+            if not getattr(self, "waited", False):
+                time.sleep(0.3)
+                self.waited = True
+            return super().result(timeout)
+
+    rt, conf, p = query
+    slow = replace(p, keypoints=_Late(p.keypoints), keypoints_at=None)
+    t = time.perf_counter()
+    r = estimate(slow, conf, rt.models, "dsm", coordinate_map=False)
+    wall = 1e3 * (time.perf_counter() - t)
+    assert r.localized
+    assert 300 <= r.timings_ms["keypoints_wait"] <= wall
+    assert 0 < r.timings_ms["after_keypoints"] < wall - r.timings_ms["keypoints_wait"]
+    again = estimate(slow, conf, rt.models, "dsm", coordinate_map=False)
+    assert again.timings_ms["keypoints_wait"] == 0.0 and again.timings_ms["after_keypoints"] > 0
+    np.testing.assert_array_equal(again.pose_c2w, r.pose_c2w)
