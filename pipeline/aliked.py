@@ -112,8 +112,12 @@ def _upsampled(branch: np.ndarray, ys: np.ndarray, xs: np.ndarray, hw: tuple[int
     fy, fx = (sy - y0).astype(np.float32)[:, None], (sx - x0).astype(np.float32)[:, None]
     flat = branch.reshape(-1, c)
     i = y0 * w + x0
-    top = flat[i] + (flat[i + 1] - flat[i]) * fx
-    bottom = flat[i + w] + (flat[i + w + 1] - flat[i + w]) * fx
+    # np.take, not flat[i]: the same rows, a fifth of the time (numpy's fancy indexing of rows is the
+    # slow general path); this gather of a query's 70 000-odd sampled pixels was most of the head's time
+    a, b = np.take(flat, i, axis=0), np.take(flat, i + 1, axis=0)
+    top = a + (b - a) * fx
+    a, b = np.take(flat, i + w, axis=0), np.take(flat, i + w + 1, axis=0)
+    bottom = a + (b - a) * fx
     return top + (bottom - top) * fy
 
 
@@ -128,7 +132,7 @@ def _features(branches: list[np.ndarray], pixels: np.ndarray) -> np.ndarray:
     parts = [g1.reshape(g1.shape[0], -1)[:, unique].T] + [_upsampled(b, ys, xs, hw) for b in branches[1:]]
     f = np.concatenate(parts, axis=1)
     f /= np.maximum(np.sqrt(np.einsum("ij,ij->i", f, f)), 1e-12)[:, None]
-    return f[back.reshape(-1)]
+    return np.take(f, back.reshape(-1), axis=0)
 
 
 def describe(xy: np.ndarray, branches: list[np.ndarray], w: dict) -> np.ndarray:
