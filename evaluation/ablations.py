@@ -6,7 +6,7 @@ scene frames. Writes a markdown table headed by the command line that reproduces
         --rgb-intrinsics 525,525,320,240 --depth-intrinsics 585,585,320,240 --out docs/ablations.md
 
 Variants of ``--base B`` (``dsm`` or ``top1``): ``B``, ``B+sort=false``, ``B+covisible=false``, ``B+refine=false``, ``B+pose_map=false``, ``B+early_levels=0``, ``dsm+heads_from=0`` (``dsm`` only), ``B+retrieve=1``,
-``B+retrieve=3``, ``B+retrieve=5``, ``B+retrieve=10`` (:func:`pipeline.localize.parse_method`); they are
+``B+retrieve=3``, ``B+retrieve=5``, ``B+retrieve=10`` (:func:`pipeline.methods.parse_method`); they are
 scored by :func:`evaluation.bench.run_benchmark` on the same registered scene, query by query, so the rows
 differ only in the method. Every benchmark option applies (``--every``, ``--limit-queries``,
 intrinsics, ``--json``, ``--plots``). The kitchen is evaluation-only: report ablations on it, never pick
@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from datetime import datetime, timezone
 from pathlib import Path
 
-from pipeline.localize import parse_method
+from pipeline.methods import parse_method
 
 from . import bench
 from .metrics import coord_key, format_cell, pose_key

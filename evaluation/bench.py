@@ -45,7 +45,8 @@ import numpy as np
 from pipeline.camera import Intrinsics, pose_errors, quaternion_wxyz
 from pipeline.errors import DsmlocError, InputError
 from pipeline.frames import decode_image, make_frame
-from pipeline.localize import MAP_STAGES, METHODS, localize, localize_video, method_config, parse_method
+from pipeline.localize import MAP_STAGES, localize, localize_video
+from pipeline.methods import METHODS, method_config, parse_method
 from pipeline.sequences import Sequences
 from pipeline.models import Models, load_models
 from pipeline.register import IMPORT_WORKERS, register_frames, retriangulate
@@ -118,7 +119,7 @@ def _finite_or_none(x):
 
 
 def check_methods(methods: Sequence[str]) -> None:
-    """A ``ValueError`` naming every method that is not a name of :data:`pipeline.localize.METHODS`
+    """A ``ValueError`` naming every method that is not a name of :data:`pipeline.methods.METHODS`
     (with optional ``+key=value`` overrides and an ``@video`` / ``@video-both`` suffix)."""
     unknown = [m for m in methods if m.split("@")[0].split("+")[0] not in METHODS
                or m.partition("@")[2] not in ("", "video", "video-both")]
@@ -136,7 +137,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
                   keypoints: str = DEFAULT_KEYPOINTS) -> dict:
     """Register ``data_dir``'s map frames, localize its queries with every method, return all numbers.
 
-    ``methods``: names from :data:`pipeline.localize.METHODS`; one the installation cannot run (``dsm``
+    ``methods``: names from :data:`pipeline.methods.METHODS`; one the installation cannot run (``dsm``
     without trained heads) is reported under ``summary[m]["skipped"]``, an unknown name is a
     ``ValueError`` (raised before any work). ``rgb_intrinsics`` / ``depth_intrinsics``: see the module
     docstring. ``depth_scale``: depth units per metre (default: the layout's, 1000 for 7-Scenes).

@@ -11,7 +11,8 @@ from pipeline.camera import Intrinsics, pose_errors
 from pipeline.dense import regress
 from pipeline.frames import decode_image
 from pipeline.localize import (_cells_pnp, _dense_pose, _early_levels, _keypoints_may_stand_alone, _pnp_from_first,
-                               estimate, method_config, prepare)
+                               estimate, prepare)
+from pipeline.methods import method_config
 from pipeline.pnp import reprojection_errors, solve_pnp
 
 

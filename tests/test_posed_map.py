@@ -91,7 +91,8 @@ def test_a_query_map_gets_better_from_the_pose_and_from_more_frames(api, icl):
 
     from pipeline.camera import Intrinsics, pose_errors
     from pipeline.frames import decode_image
-    from pipeline.localize import estimate, method_config, prepare
+    from pipeline.localize import estimate, prepare
+    from pipeline.methods import method_config
 
     rt = api.app.state.runtime
     conf = method_config("dsm", rt.models)

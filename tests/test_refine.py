@@ -157,7 +157,8 @@ def test_keypoints_standing_alone_set_the_loss_threshold_from_their_own_residual
     from pipeline import sparse
     from pipeline.camera import Intrinsics
     from pipeline.frames import decode_image
-    from pipeline.localize import estimate, method_config, prepare
+    from pipeline.localize import estimate, prepare
+    from pipeline.methods import method_config
     from pipeline.pnp import reprojection_errors
 
     rt = api.app.state.runtime

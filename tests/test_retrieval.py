@@ -8,7 +8,8 @@ import pytest
 from pipeline.camera import Intrinsics
 from pipeline.features import l2_normalise, vlad
 from pipeline.frames import decode_image
-from pipeline.localize import method_config, prepare
+from pipeline.localize import prepare
+from pipeline.methods import method_config
 from pipeline.retrieval import MAX_POINTS, covisible, subsample
 from scene_store.store import SceneStore
 from tests.test_store import record

@@ -13,7 +13,8 @@ from pipeline import sparse
 from pipeline.camera import Intrinsics, pose_errors
 from pipeline.frames import decode_image
 from pipeline.localize import (_cells_pnp, _early_levels, _guided, _refined_pose, _regress, _stop_config, _verified,
-                                _whole_image_check, estimate, method_config, prepare)
+                                _whole_image_check, estimate, prepare)
+from pipeline.methods import method_config
 from tests.conftest import metric_sample
 
 

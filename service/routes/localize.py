@@ -14,7 +14,8 @@ from pipeline.camera import Intrinsics, invert_pose, quaternion_wxyz
 from pipeline.frames import decode_image
 from pipeline.errors import DamagedSceneError, InputError
 from pipeline.features import INPUT_HW
-from pipeline.localize import METHODS, LocalizeResult, localize, localize_video
+from pipeline.localize import LocalizeResult, localize, localize_video
+from pipeline.methods import METHODS
 
 from ..auth import require_read
 from ..deps import Runtime, runtime
