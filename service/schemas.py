@@ -120,7 +120,11 @@ class LocalizeResponse(BaseModel):
         description="how retrieved_frames were chosen: 'covisible' = the frames that see a first, coarse "
                     "estimate's points (every frame of a sequence makes its own); 'appearance' = global "
                     "descriptor similarity alone (when no first estimate could be made)")
-    timings_ms: dict[str, float]
+    timings_ms: dict[str, float] = Field(
+        description="milliseconds per pipeline stage (backbone, retrieval, covisible_retrieval, correlation, "
+                    "heads, pnp, refine, matching, map_levels, pose_map, as the method runs them) and 'total'; "
+                    "'keypoints_wait' is the time this request waited for its SIFT keypoints and "
+                    "'after_keypoints' the time from having them to the pose")
     reason: str | None = Field(None, description="why no pose was found, when localized is false")
     coordinates: DenseMap | None = None
     temporal: Literal["none", "fused", "single"] | None = Field(
