@@ -15,6 +15,7 @@ distances by ratio (:func:`pipeline.sparse.best_mutual`), which the scale leaves
 from __future__ import annotations
 
 import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -135,11 +136,31 @@ def _features(branches: list[np.ndarray], pixels: np.ndarray) -> np.ndarray:
     return np.take(f, back.reshape(-1), axis=0)
 
 
+HEAD_SPLIT_FROM = 512
+"""From this many keypoints the descriptor head runs in two halves at once, one on a thread of its own
+(its numpy steps on large arrays release the GIL): during an extraction the calling thread waits for
+it alone (a query's whole wait on its keypoints, docs/benchmarks.md), so the second core was idle.
+Each keypoint's descriptor is computed from its own pixels, so the halves give the same descriptors."""
+_HEAD_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="aliked-head")
+
+
 def describe(xy: np.ndarray, branches: list[np.ndarray], w: dict) -> np.ndarray:
     """The authors' SDDH at keypoints ``xy`` (n, 2): 16 offsets predicted from the 3x3 features at each,
     the features sampled there bilinearly (zero outside the image), mixed by 16 learned matrices;
     unit descriptors (n, 64)."""
-    h, wd = branches[0].shape[1:]
+    coarse = [np.ascontiguousarray(b.transpose(1, 2, 0)) for b in branches[1:]]
+    levels = [branches[0], *coarse]
+    if len(xy) < HEAD_SPLIT_FROM:
+        return _describe(xy, levels, w)
+    half = len(xy) // 2
+    second = _HEAD_POOL.submit(_describe, xy[half:], levels, w)
+    return np.concatenate([_describe(xy[:half], levels, w), second.result()])
+
+
+def _describe(xy: np.ndarray, levels: list[np.ndarray], w: dict) -> np.ndarray:
+    """:func:`describe` on one set of keypoints; ``levels``: the full-resolution branch (c, H, W) and the
+    coarser ones (h, w, c)."""
+    h, wd = levels[0].shape[1:]
     n = len(xy)
     corner_x = np.clip(xy[:, 0].astype(np.int64) - 1, 0, wd - 1 - PATCH)
     corner_y = np.clip(xy[:, 1].astype(np.int64) - 1, 0, h - 1 - PATCH)
@@ -147,15 +168,14 @@ def describe(xy: np.ndarray, branches: list[np.ndarray], w: dict) -> np.ndarray:
     py = (corner_y[:, None, None] + d[None, :, None]).repeat(PATCH, axis=2)
     px = (corner_x[:, None, None] + d[None, None, :]).repeat(PATCH, axis=1)
     # every pixel the head reads, made once: the patches', then the four neighbours of each sample
-    coarse = [np.ascontiguousarray(b.transpose(1, 2, 0)) for b in branches[1:]]
-    patch = _features([branches[0], *coarse], (py * wd + px).reshape(-1)).reshape(n, PATCH * PATCH * FEATURES)
+    patch = _features(levels, (py * wd + px).reshape(-1)).reshape(n, PATCH * PATCH * FEATURES)
     hidden = _selu(patch @ w["offset0"] + w["offset0_bias"])
     offset = np.clip(hidden @ w["offset1"] + w["offset1_bias"], -max(h, wd) / 4, max(h, wd) / 4)
     pos = xy[:, None, :] + offset.reshape(n, 2, POSITIONS).transpose(0, 2, 1)         # (n, M, 2)
     x0, y0 = np.floor(pos[..., 0]).astype(np.int64), np.floor(pos[..., 1]).astype(np.int64)
     corners = [(y0 + oy, x0 + ox) for oy in (0, 1) for ox in (0, 1)]
     flat = np.stack([np.clip(cy, 0, h - 1) * wd + np.clip(cx, 0, wd - 1) for cy, cx in corners])
-    f = _features([branches[0], *coarse], flat.reshape(-1)).reshape(4, n, POSITIONS, -1)
+    f = _features(levels, flat.reshape(-1)).reshape(4, n, POSITIONS, -1)
     sampled = 0.0
     for (cy, cx), fc in zip(corners, f):
         weight = (1 - np.abs(pos[..., 0] - cx)) * (1 - np.abs(pos[..., 1] - cy))

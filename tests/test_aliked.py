@@ -85,3 +85,22 @@ def test_the_committed_artifacts_are_what_the_export_makes(tmp_path):
     assert sorted(committed.files) == sorted(exported.files)
     for name in committed.files:
         np.testing.assert_array_equal(committed[name], exported[name])
+
+
+def test_the_head_in_two_halves_is_the_head_on_one_thread():
+    """From ``HEAD_SPLIT_FROM`` keypoints the descriptor head runs in two halves at once; each keypoint's
+    descriptor comes from its own pixels, so the halves give the one-thread descriptors (to float32
+    rounding: BLAS sums a half's rows in another order), in the keypoints' order."""
+    m = aliked._loaded()
+    rgb = generated_image()
+    image = np.ascontiguousarray(rgb.transpose(2, 0, 1)[None], np.float32) / 255
+    _, *branches = m["session"].run(None, {"image": image})
+    branches = [b[0] for b in branches]
+    rng = np.random.default_rng(0)
+    xy = rng.uniform([0, 0], [639, 479], (aliked.HEAD_SPLIT_FROM + 301, 2))
+    levels = [branches[0], *(np.ascontiguousarray(b.transpose(1, 2, 0)) for b in branches[1:])]
+    split = aliked.describe(xy, branches, m)
+    one = aliked._describe(xy, levels, m)
+    assert split.shape == (len(xy), KEYPOINT_KINDS["aliked"])
+    np.testing.assert_allclose(split, one, atol=2e-6)
+    np.testing.assert_array_equal(aliked.describe(xy[:100], branches, m), aliked._describe(xy[:100], levels, m))
