@@ -140,7 +140,9 @@ HEAD_SPLIT_FROM = 512
 """From this many keypoints the descriptor head runs in two halves at once, one on a thread of its own
 (its numpy steps on large arrays release the GIL): during an extraction the calling thread waits for
 it alone (a query's whole wait on its keypoints, docs/benchmarks.md), so the second core was idle.
-Each keypoint's descriptor is computed from its own pixels, so the halves give the same descriptors."""
+Each keypoint's descriptor is computed from its own pixels, so the halves give the one thread's
+descriptors but for float32 rounding (BLAS sums a half's rows in another order: 7e-7 at most, and 1 of
+670 000 stored values one step apart; docs/results/aliked-head-halves.txt), the same for a given image."""
 _HEAD_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="aliked-head")
 
 

@@ -77,12 +77,12 @@ class Prepared:
     def query_keypoints(self) -> sparse.Keypoints:
         if self.keypoints is None:
             return sparse.extract(self.rgb, self.intrinsics, self.keypoint_kind)[0]
-        if self.keypoints_at is None:
+        if self.keypoints_at is None:           # the first call: time the wait on SIFT's thread
             t = time.perf_counter()
             self.keypoints.result()
             self.keypoints_at = time.perf_counter()
             self.keypoints_wait_ms = 1e3 * (self.keypoints_at - t)
-        return self.keypoints.result()[0]
+        return self.keypoints.result()[0]       # done by now: no wait
 
     def keypoint_matcher(self, reuse: bool = True) -> sparse.ProjectionMatcher:
         """The query's keypoints matched to its frames' from one pose after another: one matcher for the
