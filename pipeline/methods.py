@@ -74,6 +74,16 @@ class MethodConfig:
     # 131) leave it to both sets together.
     keypoints_alone_from: int = 0
     guided_last_radius_px: float = 4.0
+    # ... and of that last disc's pairs only those whose RootSIFT distance is under this multiple of
+    # their median (sparse.ProjectionMatcher.match's distance_gate; 0 = all). Why: a lone candidate in a
+    # small disc passes the ratio test whatever it looks like, and the last refinement's threshold (3-6 px)
+    # takes every pair of a 4 px disc. On ICL revisit (a tuning set) the pairs within 2 px of the true
+    # pose alone would give a median 0.31 cm against 0.70; 1.25 (about a third of the pairs dropped):
+    # ICL revisit 0.70 -> 0.57 cm, (1 cm, 1°) 80 -> 92 %; ICL sparse map 0.32 -> 0.28 cm; changed room
+    # 0.15 -> 0.13; ICL far sparse map a query lost within (2 cm, 2°) (1.9 mm); the other sets'
+    # shares the same (docs/results/tuning/compare-distance-gate.md). 1.1 lost on ICL far and sparse map. The
+    # kitchen, run once to accept it: no change (106 queries closer, 106 further; docs/history/accuracy.md)
+    guided_last_distance: float = 0.0
     # Where the keypoints may stand alone, the dense stage first stops after this many levels (coarse
     # first; 0 = never): its pose has only to put the scene's keypoints within guided_radius_px of the
     # query's. When that finds keypoints_alone_from of them, they make the pose and the finer levels run
@@ -187,10 +197,11 @@ METHODS: dict[str, MethodConfig] = {
     # the finest level only")
     "dsm": MethodConfig(DenseConfig(learned=True, heads_from=2), min_confidence=0.3, guided=True,
                         keypoints_alone_from=200, keypoints_ransac=True, keypoints_rounds=2, early_levels=2,
-                        whole_image_check_below=150, stop_top1=True, covisible_keep=2, stop_from_first=True),
+                        whole_image_check_below=150, stop_top1=True, covisible_keep=2, stop_from_first=True,
+                        guided_last_distance=1.25),
     "top1": MethodConfig(DenseConfig(learned=False), guided=True, keypoints_alone_from=200, keypoints_ransac=True,
                          keypoints_rounds=2, early_levels=2, whole_image_check_below=150, covisible_keep=2,
-                         stop_from_first=True),
+                         stop_from_first=True, guided_last_distance=1.25),
     "sparse": MethodConfig(DenseConfig(learned=False), matcher="sparse", pnp_threshold_px=8.0),
 }
 

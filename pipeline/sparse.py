@@ -257,11 +257,12 @@ def descriptor_distances(q_desc: np.ndarray, qi: np.ndarray, s_desc: np.ndarray,
 
 
 def best_mutual(qi: np.ndarray, si: np.ndarray, d: np.ndarray, n_query: int, n_scene: int, ratio: float,
-                s_group: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                s_group: np.ndarray | None = None, distances: bool = False) -> tuple[np.ndarray, ...]:
     """:func:`disc_matches`' choice among candidate pairs (``disc_candidates``); its result does not
-    depend on the order of the pairs (a tie for a query keypoint's best fails the ratio test)."""
+    depend on the order of the pairs (a tie for a query keypoint's best fails the ratio test).
+    ``distances``: the chosen pairs' descriptor distances too, as a third array."""
     if len(qi) == 0:
-        return qi, si
+        return (qi, si, d) if distances else (qi, si)
     # Sorted on one int64 key, (group and) query keypoint above the distance's float32 bits (a
     # non-negative float's bits order as it does): lexsort's order to the pair, a third faster (the
     # kitchen queries' disc matchings 5.4 -> 4.0 ms a call, the same matches)
@@ -284,6 +285,8 @@ def best_mutual(qi: np.ndarray, si: np.ndarray, d: np.ndarray, n_query: int, n_s
     nearest_for_s = np.full(n_scene, np.inf, np.float32)
     nearest_for_s[s_of[head]] = (by_s[head] & 0x7FFFFFFF).astype(np.int32).view(np.float32)
     good &= best_d <= nearest_for_s[best_s]
+    if distances:
+        return best_q[good], best_s[good], best_d[good]
     return best_q[good], best_s[good]
 
 
@@ -315,10 +318,19 @@ class ProjectionMatcher:
         self.desc = np.concatenate([np.asarray(v.kp_desc) for v in views])
         self.group = np.repeat(np.arange(len(views), dtype=np.int64), [len(v.kp_xyz) for v in views])
 
-    def match(self, pose_c2w: np.ndarray, radius_px: float, ratio: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+    def match(self, pose_c2w: np.ndarray, radius_px: float, ratio: float = 0.9,
+              distance_gate: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Pairs that are each other's best RootSIFT match among the keypoints within ``radius_px`` of
         where ``pose_c2w`` projects each scene keypoint (in its own frame), the query keypoint's best
-        clearly better than its second best (``ratio``): (pixels (m, 2), world points (m, 3))."""
+        clearly better than its second best (``ratio``): (pixels (m, 2), world points (m, 3)).
+
+        ``distance_gate`` (0: off): only the pairs whose descriptor distance is under that multiple of
+        the median of the chosen pairs'. Why: in a small disc a query keypoint often has one candidate,
+        which passes the ratio test whatever it looks like, so where its own point was not detected in
+        that frame, a neighbour's is matched instead; such pairs sit within the disc, inside any robust
+        loss's threshold, and pull the pose (ICL revisit, a tuning set: 17 % of the last 4 px disc's
+        pairs are over 3 px off at the true pose, and their distances are a median 1.9x the others'
+        within a query, while across queries the two overlap: a fixed threshold does not separate them)."""
         if self.empty:
             return no_correspondences()
         u, v, front = project_elementwise(self.xyz, invert_pose(pose_c2w), self.k)
@@ -329,7 +341,10 @@ class ProjectionMatcher:
             self._kept = (radius_px, uv, candidates)
         else:
             self.reused += 1
-        qi, si = best_mutual(*candidates, len(self.kp.xy), len(uv), ratio, self.group)
+        qi, si, d = best_mutual(*candidates, len(self.kp.xy), len(uv), ratio, self.group, distances=True)
+        if distance_gate > 0 and len(d):
+            near = d < distance_gate * np.median(d)
+            qi, si = qi[near], si[near]
         return self.kp.xy[qi].astype(np.float64), self.xyz[si]
 
     def _within_kept(self, uv: np.ndarray, radius_px: float):

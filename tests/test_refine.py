@@ -178,3 +178,63 @@ def test_keypoints_standing_alone_set_the_loss_threshold_from_their_own_residual
     for r in (own, cells):
         t, deg = pose_errors(r.pose_c2w, icl.pose(45))
         assert t < 0.02 and deg < 1.0, (t, deg)
+
+
+def test_the_last_discs_distance_gate_drops_the_lone_candidates_that_look_unlike():
+    """A query keypoint whose own point is missing from a frame still has a lone candidate in its disc,
+    and a lone candidate passes the ratio test whatever it looks like: the gate drops exactly the pairs
+    whose descriptor distance is over its multiple of the chosen pairs' median, and only them."""
+    from types import SimpleNamespace
+
+    from pipeline import sparse
+    from pipeline.camera import Intrinsics
+
+    rng = np.random.default_rng(3)
+    k = Intrinsics(500.0, 500.0, 320.0, 240.0)
+    q_xy = rng.uniform(40, 600, (200, 2)).astype(np.float32)
+    q_desc = rng.integers(0, 60, (200, 128)).astype(np.uint8)
+    s_desc = q_desc.copy()
+    s_desc[:150] = np.clip(s_desc[:150].astype(int) + rng.integers(-4, 5, (150, 128)), 0, 255)   # their twins
+    s_desc[150:] = rng.integers(0, 60, (50, 128))            # a neighbour's point in their place: unlike
+    s_xy = q_xy + rng.normal(0, 0.5, q_xy.shape)
+    z = rng.uniform(1.5, 3.0, 200)
+    xyz = np.stack([(s_xy[:, 0] - k.cx) / k.fx * z, (s_xy[:, 1] - k.cy) / k.fy * z, z], axis=1)
+    view = SimpleNamespace(kp_xyz=xyz, kp_desc=s_desc)
+    kp = sparse.Keypoints(q_xy, q_desc)
+    every = sparse.ProjectionMatcher(kp, [view], k).match(np.eye(4), 4.0, 0.9)
+    gated = sparse.ProjectionMatcher(kp, [view], k).match(np.eye(4), 4.0, 0.9, distance_gate=1.25)
+    assert len(every[0]) == 200                              # the unlike ones pass the ratio test, alone in their disc
+    kept = {tuple(p) for p in gated[1].round(9).tolist()}
+    assert kept == {tuple(p) for p in xyz[:150].round(9).tolist()}
+
+
+def test_the_last_discs_distance_gate_keeps_fewer_pairs_that_are_off_at_the_truth(api, icl):
+    """On a real ICL query through the real store: of the keypoints' last 4 px disc from the final pose,
+    the gate keeps a smaller share of the pairs that the true pose puts more than 3 px off, and the pose
+    it gives stays on the truth."""
+    from dataclasses import replace
+
+    from pipeline.camera import Intrinsics
+    from pipeline.frames import decode_image
+    from pipeline.localize import estimate, prepare
+    from pipeline.methods import method_config
+    from pipeline.pnp import reprojection_errors
+
+    rt = api.app.state.runtime
+    conf = method_config("dsm", rt.models)
+    assert conf.guided_last_distance > 0                     # the default gates
+    shares = []
+    for i in (45, 99, 153):
+        p = prepare(decode_image(icl.image(i)), Intrinsics(**icl.K), rt.store, api.icl_scene, rt.models, conf)
+        gated = estimate(p, conf, rt.models, "dsm", coordinate_map=False)
+        every = estimate(replace(p), replace(conf, guided_last_distance=0.0), rt.models, "dsm", coordinate_map=False)
+        assert gated.extra["refine_matches"]["keypoints_alone"]
+        assert gated.extra["refine_matches"]["guided_last"] < every.extra["refine_matches"]["guided_last"]
+        t, deg = pose_errors(gated.pose_c2w, icl.pose(i))
+        assert t < 0.02 and deg < 1.0, (i, t, deg)
+        matcher = p.keypoint_matcher(False)
+        for gate in (0.0, conf.guided_last_distance):
+            pix, pts = matcher.match(every.pose_c2w, conf.guided_last_radius_px, conf.guided_ratio, gate)
+            shares.append(float(np.mean(reprojection_errors(icl.pose(i), pix, pts, p.pyr.intrinsics) > 3.0)))
+    every_share, gated_share = np.mean(shares[0::2]), np.mean(shares[1::2])
+    assert gated_share < 0.8 * every_share, shares
