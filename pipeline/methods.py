@@ -82,7 +82,9 @@ class MethodConfig:
     # ICL revisit 0.70 -> 0.57 cm, (1 cm, 1°) 80 -> 92 %; ICL sparse map 0.32 -> 0.28 cm; changed room
     # 0.15 -> 0.13; ICL far sparse map a query lost within (2 cm, 2°) (1.9 mm); the other sets'
     # shares the same (docs/results/tuning/compare-distance-gate.md). 1.1 lost on ICL far and sparse map. The
-    # kitchen, run once to accept it: no change (106 queries closer, 106 further; docs/history/accuracy.md)
+    # kitchen, run once to accept it: no change (106 queries closer, 106 further; docs/history/accuracy.md).
+    # The sift layer's only: on the aliked layer's tuning protocol 92 poses closer, 115 further
+    # (docs/results/tuning-aliked/distance-gate-not-kept.md)
     guided_last_distance: float = 0.0
     # Where the keypoints may stand alone, the dense stage first stops after this many levels (coarse
     # first; 0 = never): its pose has only to put the scene's keypoints within guided_radius_px of the

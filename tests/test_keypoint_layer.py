@@ -122,7 +122,7 @@ def layers_asked(monkeypatch):
 
 @pytest.mark.skipif(importlib.util.find_spec("pipeline.aliked") is None,
                     reason="pipeline/aliked.py (the ALIKED-t16 extractor) is not in this tree yet")
-def test_an_aliked_scene_registers_and_localizes_with_aliked_keypoints(fresh, demo_room, layers_asked):
+def test_an_aliked_scene_registers_and_localizes_with_aliked_keypoints(fresh, demo_room, layers_asked, monkeypatch):
     """The learned layer end to end: frames uploaded to an "aliked" scene store ALIKED's 64-long
     descriptors, and the demo query is localized from them within a few cm, by the keypoints alone and
     by dsm. A query without a scene starts with the default layer and extracts again once retrieval
@@ -132,10 +132,19 @@ def test_an_aliked_scene_registers_and_localizes_with_aliked_keypoints(fresh, de
     store = fresh.app.state.runtime.store
     views = store.load_views(sid, [f.id for f in store.list_frames(sid)], keypoints_only=True)
     assert {np.asarray(v.kp_desc).shape[1] for v in views} == {sparse.KEYPOINT_KINDS["aliked"]}
+    gates = []                      # the last disc's distance gate is RootSIFT's: never applied here
+    real_match = sparse.ProjectionMatcher.match
+
+    def match(self, pose, radius_px, ratio=0.9, distance_gate=0.0):
+        gates.append(distance_gate)
+        return real_match(self, pose, radius_px, ratio, distance_gate)
+
+    monkeypatch.setattr(sparse.ProjectionMatcher, "match", match)
     for method in ("sparse", "dsm"):
         layers_asked.clear()
         error_cm, _ = _localized_cm(fresh, sid, method)
         assert layers_asked == ["aliked"] and error_cm < 2, (method, error_cm)
+    assert gates and set(gates) == {0.0}
     layers_asked.clear()
     error_cm, body = _localized_cm(fresh, None, "sparse")
     assert body["scene_id"] == sid and error_cm < 2, error_cm
