@@ -150,8 +150,7 @@ def describe(xy: np.ndarray, branches: list[np.ndarray], w: dict) -> np.ndarray:
     """The authors' SDDH at keypoints ``xy`` (n, 2): 16 offsets predicted from the 3x3 features at each,
     the features sampled there bilinearly (zero outside the image), mixed by 16 learned matrices;
     unit descriptors (n, 64)."""
-    coarse = [np.ascontiguousarray(b.transpose(1, 2, 0)) for b in branches[1:]]
-    levels = [branches[0], *coarse]
+    levels = head_levels(branches)
     if len(xy) < HEAD_SPLIT_FROM:
         return _describe(xy, levels, w)
     half = len(xy) // 2
@@ -159,9 +158,14 @@ def describe(xy: np.ndarray, branches: list[np.ndarray], w: dict) -> np.ndarray:
     return np.concatenate([_describe(xy[:half], levels, w), second.result()])
 
 
+def head_levels(branches: list[np.ndarray]) -> list[np.ndarray]:
+    """The levels the head reads: the full-resolution branch as it is (c, H, W), the coarser ones made
+    contiguous channel-last (h, w, c), once for both halves."""
+    return [branches[0], *(np.ascontiguousarray(b.transpose(1, 2, 0)) for b in branches[1:])]
+
+
 def _describe(xy: np.ndarray, levels: list[np.ndarray], w: dict) -> np.ndarray:
-    """:func:`describe` on one set of keypoints; ``levels``: the full-resolution branch (c, H, W) and the
-    coarser ones (h, w, c)."""
+    """:func:`describe` on one set of keypoints; ``levels``: :func:`head_levels`."""
     h, wd = levels[0].shape[1:]
     n = len(xy)
     corner_x = np.clip(xy[:, 0].astype(np.int64) - 1, 0, wd - 1 - PATCH)

@@ -480,9 +480,8 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
         pose = refine_pose(pnp.pose_c2w, np.concatenate([cells[0], guided[0]]),
                            np.concatenate([cells[1], guided[1]]), k, threshold, conf.refine_loss)
     if alone:
-        # the gate is RootSIFT's: on the aliked layer's tuning protocol it moved more poses further than closer
-        gate = conf.guided_last_distance if p.keypoint_kind == "sift" else 0.0
-        again = p.keypoint_matcher(conf.keypoints_reuse).match(pose, conf.guided_last_radius_px, conf.guided_ratio, gate)
+        again = p.keypoint_matcher(conf.keypoints_reuse).match(pose, conf.guided_last_radius_px, conf.guided_ratio,
+                                                               conf.last_disc_gate(p.keypoint_kind))
         pose = refine_pose(pose, again[0], again[1], k, threshold, conf.refine_loss)
         counts["guided_last"] = len(again[0])
     return pose, noise, counts

@@ -183,6 +183,11 @@ class MethodConfig:
     # 87.8 %, TUM 91.1 -> 91.2 %; 10 frames no better than 5)
     pose_map_frames: int = 5
 
+    def last_disc_gate(self, keypoint_kind: str) -> float:
+        """``guided_last_distance`` for a scene of the keypoint layer ``keypoint_kind``: RootSIFT's only
+        (on the aliked layer's tuning protocol the gate moved more poses further than closer)."""
+        return self.guided_last_distance if keypoint_kind == "sift" else 0.0
+
 
 METHODS: dict[str, MethodConfig] = {
     # dense methods refine on their cells' sub-cell matches and on keypoints matched near the map's

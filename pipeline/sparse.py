@@ -183,7 +183,7 @@ def disc_matches(q_xy: np.ndarray, q_desc: np.ndarray, s_uv: np.ndarray, s_desc:
     int per scene keypoint, e.g. its frame) makes each group a separate scene: a query keypoint gets
     a best match in each, ordered by group, then query keypoint."""
     qi, si, d = disc_candidates(q_xy, q_desc, s_uv, s_desc, radius_px)
-    return best_mutual(qi, si, d, len(q_xy), len(s_uv), ratio, s_group)
+    return best_mutual(qi, si, d, len(q_xy), len(s_uv), ratio, s_group)[:2]
 
 
 def disc_matches_per_image(q_xy: np.ndarray, q_desc: np.ndarray, q_image: np.ndarray, s_uv: np.ndarray,
@@ -210,7 +210,7 @@ def disc_matches_per_image(q_xy: np.ndarray, q_desc: np.ndarray, q_image: np.nda
     dx, dy = s_uv[si, 0] - q_xy[qi, 0], s_uv[si, 1] - q_xy[qi, 1]
     near = dx * dx + dy * dy < radius_px ** 2
     qi, si = qi[near], si[near]
-    return best_mutual(qi, si, descriptor_distances(q_desc, qi, s_desc, si), len(q_xy), len(s_uv), ratio)
+    return best_mutual(qi, si, descriptor_distances(q_desc, qi, s_desc, si), len(q_xy), len(s_uv), ratio)[:2]
 
 
 def disc_candidates(q_xy: np.ndarray, q_desc: np.ndarray, s_uv: np.ndarray, s_desc: np.ndarray,
@@ -257,12 +257,12 @@ def descriptor_distances(q_desc: np.ndarray, qi: np.ndarray, s_desc: np.ndarray,
 
 
 def best_mutual(qi: np.ndarray, si: np.ndarray, d: np.ndarray, n_query: int, n_scene: int, ratio: float,
-                s_group: np.ndarray | None = None, distances: bool = False) -> tuple[np.ndarray, ...]:
-    """:func:`disc_matches`' choice among candidate pairs (``disc_candidates``); its result does not
-    depend on the order of the pairs (a tie for a query keypoint's best fails the ratio test).
-    ``distances``: the chosen pairs' descriptor distances too, as a third array."""
+                s_group: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`disc_matches`' choice among candidate pairs (``disc_candidates``): the chosen pairs (query
+    keypoint, scene keypoint) and their descriptor distances. The result does not depend on the order of
+    the pairs (a tie for a query keypoint's best fails the ratio test)."""
     if len(qi) == 0:
-        return (qi, si, d) if distances else (qi, si)
+        return qi, si, d
     # Sorted on one int64 key, (group and) query keypoint above the distance's float32 bits (a
     # non-negative float's bits order as it does): lexsort's order to the pair, a third faster (the
     # kitchen queries' disc matchings 5.4 -> 4.0 ms a call, the same matches)
@@ -285,9 +285,7 @@ def best_mutual(qi: np.ndarray, si: np.ndarray, d: np.ndarray, n_query: int, n_s
     nearest_for_s = np.full(n_scene, np.inf, np.float32)
     nearest_for_s[s_of[head]] = (by_s[head] & 0x7FFFFFFF).astype(np.int32).view(np.float32)
     good &= best_d <= nearest_for_s[best_s]
-    if distances:
-        return best_q[good], best_s[good], best_d[good]
-    return best_q[good], best_s[good]
+    return best_q[good], best_s[good], best_d[good]
 
 
 class ProjectionMatcher:
@@ -341,7 +339,7 @@ class ProjectionMatcher:
             self._kept = (radius_px, uv, candidates)
         else:
             self.reused += 1
-        qi, si, d = best_mutual(*candidates, len(self.kp.xy), len(uv), ratio, self.group, distances=True)
+        qi, si, d = best_mutual(*candidates, len(self.kp.xy), len(uv), ratio, self.group)
         if distance_gate > 0 and len(d):
             near = d < distance_gate * np.median(d)
             qi, si = qi[near], si[near]

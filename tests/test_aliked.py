@@ -98,7 +98,7 @@ def test_the_head_in_two_halves_is_the_head_on_one_thread():
     branches = [b[0] for b in branches]
     rng = np.random.default_rng(0)
     xy = rng.uniform([0, 0], [639, 479], (aliked.HEAD_SPLIT_FROM + 301, 2))
-    levels = [branches[0], *(np.ascontiguousarray(b.transpose(1, 2, 0)) for b in branches[1:])]
+    levels = aliked.head_levels(branches)
     split = aliked.describe(xy, branches, m)
     one = aliked._describe(xy, levels, m)
     assert split.shape == (len(xy), KEYPOINT_KINDS["aliked"])
