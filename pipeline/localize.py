@@ -256,11 +256,15 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
         else:
             if stop is None:
                 stop = _cells_pnp(p, conf, dense, timings)
-            pnp, guided = stop[3], _guided(p, conf, stop[3], timings)
-            if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
-                rival = (_whole_image_check(p, conf, pnp, timings, extra)
-                         if int(pnp.inliers.sum()) < conf.whole_image_check_below else None)
-                return (dense, *stop, guided, rival)
+            pnp = stop[3]
+            weak = int(pnp.inliers.sum()) < conf.whole_image_check_below
+            if weak and conf.weak_stop_finest:
+                extra["weak_stop"] = "finest"
+            else:
+                guided = _guided(p, conf, pnp, timings)
+                if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
+                    rival = _whole_image_check(p, conf, pnp, timings, extra) if weak else None
+                    return (dense, *stop, guided, rival)
         dense = _regress(p, conf, models, temporal, timings, start=dense)
     seed = stop[3].pose_c2w if conf.cells_ransac_seeded and stop is not None and stop[3].ok else None
     cells = _cells_pnp(p, conf, dense, timings, seed)

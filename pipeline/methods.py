@@ -108,6 +108,10 @@ class MethodConfig:
     # one of them took the whole-image start (docs/history/accuracy.md, "A first pose far off" and "The
     # whole-image check judged after the keypoints")
     whole_image_check_below: int = 0
+    # ... or, where that stop's PnP keeps fewer inliers than whole_image_check_below, the dense stage goes
+    # on to the finest level as where the keypoints are too few, and the keypoints start from the finest
+    # map's PnP instead (standing alone there where enough of them match near it); no whole-image check
+    weak_stop_finest: bool = False
     # ... and that stop is made from the top-1 candidates; Net_coords runs where the dense stage goes on
     # and for the map (on the stop's coarsest volume, which no estimate shapes, where it runs on the
     # coarse levels; from the stop itself where it runs on the finest only, dsm's heads_from=2). Why:

@@ -112,3 +112,21 @@ def test_far_queries_are_localized_over_http_and_counted(fresh, icl):
                                                             rt.store, sid, rt.models, conf))
         assert chosen == won and theirs is not None
         assert pose_errors(ours if won == "whole_image" else theirs, icl.pose(frame))[0] > other_off, frame
+
+
+def test_a_weak_stop_can_go_on_to_the_finest_level_instead(fresh, icl):
+    """``weak_stop_finest`` (an option, off by default): where the stop keeps few inlier cells the dense
+    stage goes on to the finest level, as where the keypoints are too few, and the keypoints start from
+    the finest map's pose, with no whole-image check. On the far queries of a sparse ICL map (frames
+    0-20, every 2nd) both land within 3 cm, frame 203 among them, whose keypoints settle 21 cm off from
+    the stop's own pose (above)."""
+    sid = fresh.icl_scene("icl-far-map", icl, range(0, 21, 2))
+    rt = fresh.app.state.runtime
+    conf = replace(method_config("dsm", rt.models), weak_stop_finest=True)
+    for frame in (200, 203):
+        p = prepare(decode_image(icl.image(frame)), Intrinsics(**icl.K), rt.store, sid, rt.models, conf)
+        r = estimate(p, conf, rt.models, "dsm", coordinate_map=False)
+        assert r.extra["weak_stop"] == "finest" and "whole_image_check" not in r.extra, frame
+        assert r.extra["pose_levels"] > conf.early_levels and r.extra["refine_matches"]["keypoints_alone"], frame
+        t, deg = pose_errors(r.pose_c2w, icl.pose(frame))
+        assert t < 0.03 and deg < 2.0, (frame, t, deg)
