@@ -174,7 +174,7 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     t_estimate = time.perf_counter()
     if conf.matcher == "sparse":
         t2 = time.perf_counter()
-        dense = use = guided = rival = None
+        dense = use = guided = rivals = None
         pix, pts = sparse_correspondences(p.query_keypoints(), p.views)
         timings["matching"] = 1e3 * (time.perf_counter() - t2)
         t3 = time.perf_counter()
@@ -182,14 +182,14 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
                         min_inliers=conf.min_inliers)
         timings["pnp"] = 1e3 * (time.perf_counter() - t3)
     else:
-        dense, pix, pts, use, pnp, guided, rival = _dense_pose(p, conf, models, temporal, timings, extra)
+        dense, pix, pts, use, pnp, guided, rivals = _dense_pose(p, conf, models, temporal, timings, extra)
     if dense is not None:
         extra["pose_levels"] = dense.levels     # of the dense stage, when the pose was made from it
     if dense is not None and conf.refine and pnp.ok:
         t4 = time.perf_counter()
         refined = _refined_pose(p, conf, models, dense, use, pix, pts, pnp, guided)
-        if rival is not None:
-            refined = _verified(p, conf, models, dense, use, pix, pts, refined, rival, extra)
+        if rivals is not None:
+            refined = _verified(p, conf, models, dense, use, pix, pts, refined, rivals, extra)
         pnp.pose_c2w, extra["refine_noise_px"], extra["refine_matches"] = refined
         timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
     _keypoint_timings(p, t_estimate, timings)
@@ -236,11 +236,11 @@ MAP_STAGES = ("map_levels", "pose_map")
 
 def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Temporal | None, timings: dict,
                 extra: dict):
-    """The dense stage and the PnP on its cells: ``(dense, pix, pts, use, pnp, guided, rival)``. It first
+    """The dense stage and the PnP on its cells: ``(dense, pix, pts, use, pnp, guided, rivals)``. It first
     stops at ``_early_levels``; it goes on to the finest level where the keypoints cannot stand alone (too
     few to reach ``keypoints_alone_from``, or too few matched near the stop's pose), and the PnP is then
-    the finest map's. ``rival``: a second start for the keypoints where the stop is kept and its pose
-    was weak (:func:`_whole_image_check`), or None."""
+    the finest map's. ``rivals``: the other starts for the keypoints where the stop is kept and its
+    pose was weak (:func:`_whole_image_check`), or None."""
     dense = _regress(p, _stop_config(conf), models, temporal, timings, levels=_early_levels(conf) or None)
     stop = None
     if not dense.finest:
@@ -256,19 +256,26 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
         else:
             if stop is None:
                 stop = _cells_pnp(p, conf, dense, timings)
-            pnp = stop[3]
-            weak = int(pnp.inliers.sum()) < conf.whole_image_check_below
-            if weak and conf.weak_stop_finest:
-                extra["weak_stop"] = "finest"
-            else:
-                guided = _guided(p, conf, pnp, timings)
-                if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
-                    rival = _whole_image_check(p, conf, pnp, timings, extra) if weak else None
-                    return (dense, *stop, guided, rival)
+            pnp, guided = stop[3], _guided(p, conf, stop[3], timings)
+            if pnp.ok and len(guided[0]) >= conf.keypoints_alone_from:
+                rivals = None
+                if int(pnp.inliers.sum()) < conf.whole_image_check_below:
+                    finest = _finest_start(p, conf, models, temporal, timings, dense, pnp) if conf.finest_start else None
+                    rivals = _whole_image_check(p, conf, pnp, timings, extra, finest)
+                return (dense, *stop, guided, rivals)
         dense = _regress(p, conf, models, temporal, timings, start=dense)
     seed = stop[3].pose_c2w if conf.cells_ransac_seeded and stop is not None and stop[3].ok else None
     cells = _cells_pnp(p, conf, dense, timings, seed)
     return (dense, *cells, _guided(p, conf, cells[3], timings), None)
+
+
+def _finest_start(p: Prepared, conf: MethodConfig, models: Models, temporal: Temporal | None, timings: dict,
+                  stop: DenseResult, stop_pnp: PnPResult) -> PnPResult:
+    """The finest map's PnP, the dense stage gone on from its stop: a third start for the keypoints where
+    the stop is weak (``conf.finest_start``)."""
+    finest = _regress(p, conf, models, temporal, timings, start=stop)
+    seed = stop_pnp.pose_c2w if conf.cells_ransac_seeded and stop_pnp.ok else None
+    return _cells_pnp(p, conf, finest, timings, seed)[3]
 
 
 def _stop_config(conf: MethodConfig) -> MethodConfig:
@@ -361,19 +368,23 @@ def _pnp_from_first(p: Prepared, conf: MethodConfig, pix: np.ndarray, pts: np.nd
 
 @dataclass
 class Rival:
-    """The pose of the query's keypoints matched over the whole image, as a second start for the
-    keypoints (:func:`_whole_image_check`), and those matches, on which the two final poses are judged."""
+    """Another start for the keypoints than the dense stop's pose (:func:`_whole_image_check`): the pose of
+    the query's keypoints matched over the whole image, or the finest map's (``name``), and the
+    whole-image matches, on which the final poses are judged."""
 
     start: PnPResult
     guided: tuple           # the keypoints matched near ``start`` (pixels, world points)
     matches: tuple          # the whole-image matches (pixels, world points)
+    name: str = "whole_image"
 
 
-def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings: dict, extra: dict) -> Rival | None:
+def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings: dict, extra: dict,
+                       finest: PnPResult | None = None) -> list[Rival] | None:
     """The keypoints matched over the whole image and solved as method ``sparse`` solves them: a rival
-    start to the dense ``pnp`` pose, or None where no whole-image pose is found or too few keypoints
-    match near it to stand alone (the rounds from a start are the keypoints-alone chain, as the dense
-    start's are). Which of the two the query keeps is decided after the keypoints have gone from each
+    start to the dense ``pnp`` pose, unless no whole-image pose is found or too few keypoints match
+    near it to stand alone (the rounds from a start are the keypoints-alone chain, as the dense
+    start's are); and ``finest``, the finest map's pose, where given and as many match near it. The
+    rivals, or None. Which start the query keeps is decided after the keypoints have gone from each
     (:func:`_verified`); ``extra["whole_image_check"]`` says "dense" until then."""
     t = time.perf_counter()
     k = p.pyr.intrinsics
@@ -381,21 +392,28 @@ def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings:
     pix, pts = sparse_correspondences(p.query_keypoints(), views) if views else no_correspondences()
     other = solve_pnp(pix, pts, k, METHODS["sparse"].pnp_threshold_px, conf.pnp_solver, min_inliers=conf.min_inliers)
     extra["whole_image_check"] = "dense"
-    rival = None
+    rivals = []
     if other.ok:
         guided = p.keypoint_matcher(conf.keypoints_reuse).match(other.pose_c2w, conf.guided_radius_px,
                                                                  conf.guided_ratio)
         if len(guided[0]) >= conf.keypoints_alone_from:
-            rival = Rival(replace(pnp, pose_c2w=other.pose_c2w), guided, (pix, pts))
+            rivals.append(Rival(replace(pnp, pose_c2w=other.pose_c2w), guided, (pix, pts)))
     timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t)
-    return rival
+    if finest is not None and finest.ok:
+        t = time.perf_counter()
+        guided = p.keypoint_matcher(conf.keypoints_reuse).match(finest.pose_c2w, conf.guided_radius_px,
+                                                                 conf.guided_ratio)
+        if len(guided[0]) >= conf.keypoints_alone_from:
+            rivals.append(Rival(replace(pnp, pose_c2w=finest.pose_c2w), guided, (pix, pts), "finest"))
+        timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t)
+    return rivals or None
 
 
 def _verified(p: Prepared, conf: MethodConfig, models: Models, dense: DenseResult, use: np.ndarray,
-              pix: np.ndarray, pts: np.ndarray, refined: tuple, rival: Rival, extra: dict) -> tuple:
-    """The keypoints' pose from the dense start (``refined``, :func:`_refined_pose`'s result) or from the
+              pix: np.ndarray, pts: np.ndarray, refined: tuple, rivals: list[Rival], extra: dict) -> tuple:
+    """The keypoints' pose from the dense start (``refined``, :func:`_refined_pose`'s result) or from a
     rival's, whichever more of the query's other evidence agrees with: the whole-image matches and the
-    stop's cells ``pix``, ``pts`` (a tie keeps the dense one).
+    stop's cells ``pix``, ``pts`` (a tie keeps the earlier start, the dense one first).
 
     Why after the keypoints and not at the two starts: each start is the RANSAC optimum of one of
     those sets, so judged there it wins on its own set even beside a right rival (ICL far splits, a
@@ -406,17 +424,20 @@ def _verified(p: Prepared, conf: MethodConfig, models: Models, dense: DenseResul
     3.6 m off against 13 for one 9.6 cm off; 6 cells against 34). Why from every rival, not only one
     its dense pose would miss: starts a few centimetres apart still lead the rounds apart (far split
     query 203: 17 cm from the dense start, 0.9 cm from the rival's)."""
-    theirs = _refined_pose(p, conf, models, dense, use, pix, pts, rival.start, rival.guided)
     k, sparse_px = p.pyr.intrinsics, METHODS["sparse"].pnp_threshold_px
+    matches = rivals[0].matches
 
     def support(pose: np.ndarray) -> int:   # the whole-image matches within sparse's threshold, the cells within theirs
-        return (int((reprojection_errors(pose, *rival.matches, k) < sparse_px).sum())
+        return (int((reprojection_errors(pose, *matches, k) < sparse_px).sum())
                 + int((reprojection_errors(pose, pix, pts, k) < conf.pnp_threshold_px).sum()))
 
-    if support(theirs[0]) > support(refined[0]):
-        extra["whole_image_check"] = "whole_image"
-        return theirs
-    return refined
+    best, best_support = refined, support(refined[0])
+    for rival in rivals:                    # a tie keeps the earlier start
+        theirs = _refined_pose(p, conf, models, dense, use, pix, pts, rival.start, rival.guided)
+        if support(theirs[0]) > best_support:
+            best, best_support = theirs, support(theirs[0])
+            extra["whole_image_check"] = rival.name
+    return best
 
 
 def _map_views(p: Prepared, conf: MethodConfig, dense: DenseResult, pose: np.ndarray) -> list:

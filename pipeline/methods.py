@@ -108,10 +108,16 @@ class MethodConfig:
     # one of them took the whole-image start (docs/history/accuracy.md, "A first pose far off" and "The
     # whole-image check judged after the keypoints")
     whole_image_check_below: int = 0
-    # ... or, where that stop's PnP keeps fewer inliers than whole_image_check_below, the dense stage goes
-    # on to the finest level as where the keypoints are too few, and the keypoints start from the finest
-    # map's PnP instead (standing alone there where enough of them match near it); no whole-image check
-    weak_stop_finest: bool = False
+    # ... and the finest map's PnP (the dense stage gone on to the finest level from the stop) as a third
+    # start beside those two, judged with them after the keypoints (_finest_start). Why: on the far ICL
+    # splits (tuning sets) every query 17-56 cm off was a weak stop whose keypoints settled near a wrong
+    # start, the stop's or the whole-image one's, while the finest map's pose, from the same frames, was
+    # right. `dsm`: icl-far (2 cm, 2°) 66.7 -> 70.8 %, (5 cm, 5°) 87.5 -> 100; icl-far-sparse 50.0 -> 58.3
+    # and 91.7 -> 100; no query lost within any threshold; the other sets have no weak stop. The finest
+    # map's pose in place of the two (measured, not kept) lost two icl-far queries within (2 cm, 2°) and a
+    # kitchen query within (1 cm, 1°) that the whole-image start had right (docs/history/accuracy.md,
+    # "A weak stop's third start"). A weak stop then costs the finest level and a third keypoint chain
+    finest_start: bool = False
     # ... and that stop is made from the top-1 candidates; Net_coords runs where the dense stage goes on
     # and for the map (on the stop's coarsest volume, which no estimate shapes, where it runs on the
     # coarse levels; from the stop itself where it runs on the finest only, dsm's heads_from=2). Why:
@@ -209,10 +215,10 @@ METHODS: dict[str, MethodConfig] = {
     "dsm": MethodConfig(DenseConfig(learned=True, heads_from=2), min_confidence=0.3, guided=True,
                         keypoints_alone_from=200, keypoints_ransac=True, keypoints_rounds=2, early_levels=2,
                         whole_image_check_below=150, stop_top1=True, covisible_keep=2, stop_from_first=True,
-                        guided_last_distance=1.25),
+                        guided_last_distance=1.25, finest_start=True),
     "top1": MethodConfig(DenseConfig(learned=False), guided=True, keypoints_alone_from=200, keypoints_ransac=True,
                          keypoints_rounds=2, early_levels=2, whole_image_check_below=150, covisible_keep=2,
-                         stop_from_first=True, guided_last_distance=1.25),
+                         stop_from_first=True, guided_last_distance=1.25, finest_start=True),
     "sparse": MethodConfig(DenseConfig(learned=False), matcher="sparse", pnp_threshold_px=8.0),
 }
 

@@ -46,7 +46,8 @@ class Metrics:
         self.outcomes = Counter("dsmloc_localize", "localize results", ["method", "outcome"],
                                 registry=self.registry)
         self.first_pose_checks = Counter("dsmloc_first_pose_checks", "weak first poses checked against the "
-                                         "keypoints matched over the whole image, by the pose kept",
+                                         "keypoints matched over the whole image and the finest map, by "
+                                         "the start kept",
                                          ["method", "kept"], registry=self.registry)
         self.refinements = Counter("dsmloc_map_refined_frames", "frames uploaded one by one and then "
                                    "triangulated against neighbours on both sides", registry=self.registry)
@@ -65,8 +66,9 @@ class Metrics:
 
     def observe_localize(self, method: str, localized: bool, reason: str, timings_ms: dict,
                          first_pose_check: str | None = None) -> None:
-        """``first_pose_check``: which pose the whole-image check kept ("dense" or "whole_image"), where
-        it ran: a scene where many queries need it is one whose queries stand far from its frames."""
+        """``first_pose_check``: which start the whole-image check kept ("dense", "whole_image" or
+        "finest"), where it ran: a scene where many queries need it is one whose queries stand far from
+        its frames."""
         for stage, ms in timings_ms.items():
             self.stages.labels(stage).observe(ms / 1e3)
         self.outcomes.labels(method, "localized" if localized else _reason_class(reason)).inc()

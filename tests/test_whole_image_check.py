@@ -46,12 +46,13 @@ def _from_each(rt, conf, p, pose: np.ndarray | None = None) -> tuple[np.ndarray,
         guided = sparse.matches_by_projection(p.query_keypoints(), p.views, pose, p.pyr.intrinsics,
                                               conf.guided_radius_px)
     extra = {}
-    rival = _whole_image_check(p, conf, pnp, {}, extra)
+    rivals = _whole_image_check(p, conf, pnp, {}, extra)
     ours = _refined_pose(p, conf, rt.models, dense, use, pix, pts, pnp, guided)
-    if rival is None:
+    if rivals is None:
         return ours[0], None, extra["whole_image_check"]
+    (rival,) = rivals
     theirs = _refined_pose(p, conf, rt.models, dense, use, pix, pts, rival.start, rival.guided)
-    kept = _verified(p, conf, rt.models, dense, use, pix, pts, ours, rival, extra)
+    kept = _verified(p, conf, rt.models, dense, use, pix, pts, ours, rivals, extra)
     assert kept is ours or kept[0].tobytes() == theirs[0].tobytes()
     return ours[0], theirs[0], extra["whole_image_check"]
 
@@ -114,19 +115,26 @@ def test_far_queries_are_localized_over_http_and_counted(fresh, icl):
         assert pose_errors(ours if won == "whole_image" else theirs, icl.pose(frame))[0] > other_off, frame
 
 
-def test_a_weak_stop_can_go_on_to_the_finest_level_instead(fresh, icl):
-    """``weak_stop_finest`` (an option, off by default): where the stop keeps few inlier cells the dense
-    stage goes on to the finest level, as where the keypoints are too few, and the keypoints start from
-    the finest map's pose, with no whole-image check. On the far queries of a sparse ICL map (frames
-    0-20, every 2nd) both land within 3 cm, frame 203 among them, whose keypoints settle 21 cm off from
-    the stop's own pose (above)."""
+
+def test_a_weak_stop_gets_the_finest_maps_pose_as_a_third_start(fresh, icl):
+    """``finest_start``: where the stop keeps few inlier cells, the finest map's pose (the dense stage gone
+    on from the stop) is a third start, judged with the other two after the keypoints. On a sparse ICL
+    map (frames 0-20, every 2nd) and the far queries a metre from it, frames 194 and 197 keep it and land
+    within 2 cm, where the check without it kept poses 26 and 13 cm off (the whole-image start's and the
+    stop's): from the two other starts the keypoints land further off."""
     sid = fresh.icl_scene("icl-far-map", icl, range(0, 21, 2))
     rt = fresh.app.state.runtime
-    conf = replace(method_config("dsm", rt.models), weak_stop_finest=True)
-    for frame in (200, 203):
+    conf = method_config("dsm", rt.models)
+    assert conf.finest_start
+    for frame in (194, 197):
         p = prepare(decode_image(icl.image(frame)), Intrinsics(**icl.K), rt.store, sid, rt.models, conf)
         r = estimate(p, conf, rt.models, "dsm", coordinate_map=False)
-        assert r.extra["weak_stop"] == "finest" and "whole_image_check" not in r.extra, frame
-        assert r.extra["pose_levels"] > conf.early_levels and r.extra["refine_matches"]["keypoints_alone"], frame
+        assert r.extra["whole_image_check"] == "finest", frame
         t, deg = pose_errors(r.pose_c2w, icl.pose(frame))
-        assert t < 0.03 and deg < 2.0, (frame, t, deg)
+        assert t < 0.02 and deg < 1.5, (frame, t, deg)
+        # the two other starts, from the same query
+        ours, theirs, _ = _from_each(rt, conf, prepare(decode_image(icl.image(frame)), Intrinsics(**icl.K),
+                                                       rt.store, sid, rt.models, conf))
+        assert theirs is not None
+        for other in (ours, theirs):
+            assert pose_errors(other, icl.pose(frame))[0] > 0.05, frame
