@@ -73,6 +73,9 @@ class Prepared:
     keypoints_at: float | None = None
     keypoints_wait_ms: float = 0.0
     _matcher: sparse.ProjectionMatcher | None = field(default=None, init=False, repr=False, compare=False)
+    # the finest level a weak stop's check went on to (_finest_start) and the temporal fusion it was made
+    # with: the coordinate map after the pose is that very result, not computed again
+    _finest: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def query_keypoints(self) -> sparse.Keypoints:
         if self.keypoints is None:
@@ -200,7 +203,8 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     extra["pose_thread_cpu_ms"] = 1e3 * (time.thread_time() - p.thread_cpu0)
     if dense is not None and coordinate_map and not dense.finest:   # the finer levels, for the map alone
         t5 = time.perf_counter()
-        dense = regress(p.pyr, p.views, conf.dense, models.heads, temporal, start=dense)
+        made = p._finest is not None and p._finest[0] is temporal and p._finest[1].config == conf.dense
+        dense = p._finest[1] if made else regress(p.pyr, p.views, conf.dense, models.heads, temporal, start=dense)
         timings["map_levels"] = 1e3 * (time.perf_counter() - t5)
     if dense is not None and conf.pose_map and coordinate_map and pnp.ok:
         t5 = time.perf_counter()
@@ -274,6 +278,7 @@ def _finest_start(p: Prepared, conf: MethodConfig, models: Models, temporal: Tem
     """The finest map's PnP, the dense stage gone on from its stop: a third start for the keypoints where
     the stop is weak (``conf.finest_start``)."""
     finest = _regress(p, conf, models, temporal, timings, start=stop)
+    p._finest = (temporal, finest)
     seed = stop_pnp.pose_c2w if conf.cells_ransac_seeded and stop_pnp.ok else None
     return _cells_pnp(p, conf, finest, timings, seed)[3]
 

@@ -11,6 +11,7 @@ import pytest
 
 from pipeline import sparse
 from pipeline.camera import Intrinsics, pose_errors
+from pipeline.dense import regress
 from pipeline.frames import decode_image
 from pipeline.localize import (_cells_pnp, _early_levels, _guided, _refined_pose, _regress, _stop_config, _verified,
                                 _whole_image_check, estimate, prepare)
@@ -138,3 +139,12 @@ def test_a_weak_stop_gets_the_finest_maps_pose_as_a_third_start(fresh, icl):
         assert theirs is not None
         for other in (ours, theirs):
             assert pose_errors(other, icl.pose(frame))[0] > 0.05, frame
+    # with the coordinate map asked for, the finest level the check made is the map's (not made again):
+    # the same pose, and the network's map the finest level gone on from the stop, to the bit
+    p = prepare(decode_image(icl.image(197)), Intrinsics(**icl.K), rt.store, sid, rt.models, conf)
+    with_map = estimate(p, conf, rt.models, "dsm")
+    np.testing.assert_array_equal(with_map.pose_c2w, r.pose_c2w)
+    assert with_map.dense is p._finest[1]
+    stop = _regress(p, _stop_config(conf), rt.models, None, {}, levels=_early_levels(conf))
+    again = regress(p.pyr, p.views, conf.dense, rt.models.heads, None, start=stop)
+    np.testing.assert_array_equal(with_map.dense.network_coords, again.coords_world)
