@@ -139,6 +139,13 @@ def test_a_weak_stop_gets_the_finest_maps_pose_as_a_third_start(fresh, icl):
         assert theirs is not None
         for other in (ours, theirs):
             assert pose_errors(other, icl.pose(frame))[0] > 0.05, frame
+    # over HTTP, the same pose, counted by the start it kept
+    kept = 'dsmloc_first_pose_checks_total{kept="finest",method="dsm"}'
+    before = metric_sample(fresh.c.get("/metrics").text, kept, default=0.0)
+    answer = fresh.localize(sid, icl.image(194), icl.K, method="dsm")
+    assert answer.status_code == 200 and answer.json()["localized"], answer.text
+    assert pose_errors(np.asarray(answer.json()["pose"]["camera_to_world"]), icl.pose(194))[0] < 0.02
+    assert metric_sample(fresh.c.get("/metrics").text, kept) == before + 1
     # with the coordinate map asked for, the finest level the check made is the map's (not made again):
     # the same pose, and the network's map the finest level gone on from the stop, to the bit
     p = prepare(decode_image(icl.image(197)), Intrinsics(**icl.K), rt.store, sid, rt.models, conf)
