@@ -73,8 +73,8 @@ class Prepared:
     keypoints_at: float | None = None
     keypoints_wait_ms: float = 0.0
     _matcher: sparse.ProjectionMatcher | None = field(default=None, init=False, repr=False, compare=False)
-    # the finest level a weak stop's check went on to (_finest_start) and the temporal fusion it was made
-    # with: the coordinate map after the pose is that very result, not computed again
+    # the finest level a weak stop's check went on to (_finest_start), with the stop it went on from: the
+    # coordinate map after the pose, gone on from that same stop, is that very result, not made again
     _finest: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def query_keypoints(self) -> sparse.Keypoints:
@@ -203,7 +203,7 @@ def estimate(p: Prepared, conf: MethodConfig, models: Models, method: str,
     extra["pose_thread_cpu_ms"] = 1e3 * (time.thread_time() - p.thread_cpu0)
     if dense is not None and coordinate_map and not dense.finest:   # the finer levels, for the map alone
         t5 = time.perf_counter()
-        made = p._finest is not None and p._finest[0] is temporal and p._finest[1].config == conf.dense
+        made = p._finest is not None and p._finest[0] is dense
         dense = p._finest[1] if made else regress(p.pyr, p.views, conf.dense, models.heads, temporal, start=dense)
         timings["map_levels"] = 1e3 * (time.perf_counter() - t5)
     if dense is not None and conf.pose_map and coordinate_map and pnp.ok:
@@ -268,9 +268,16 @@ def _dense_pose(p: Prepared, conf: MethodConfig, models: Models, temporal: Tempo
                     rivals = _whole_image_check(p, conf, pnp, timings, extra, finest)
                 return (dense, *stop, guided, rivals)
         dense = _regress(p, conf, models, temporal, timings, start=dense)
-    seed = stop[3].pose_c2w if conf.cells_ransac_seeded and stop is not None and stop[3].ok else None
-    cells = _cells_pnp(p, conf, dense, timings, seed)
+    cells = _seeded_cells_pnp(p, conf, dense, timings, stop[3] if stop is not None else None)
     return (dense, *cells, _guided(p, conf, cells[3], timings), None)
+
+
+def _seeded_cells_pnp(p: Prepared, conf: MethodConfig, dense: DenseResult, timings: dict,
+                      stop_pnp: PnPResult | None):
+    """:func:`_cells_pnp` on a level past the stop, its RANSAC seeded by the stop's pose where there is
+    one (``conf.cells_ransac_seeded``)."""
+    seed = stop_pnp.pose_c2w if conf.cells_ransac_seeded and stop_pnp is not None and stop_pnp.ok else None
+    return _cells_pnp(p, conf, dense, timings, seed)
 
 
 def _finest_start(p: Prepared, conf: MethodConfig, models: Models, temporal: Temporal | None, timings: dict,
@@ -278,9 +285,8 @@ def _finest_start(p: Prepared, conf: MethodConfig, models: Models, temporal: Tem
     """The finest map's PnP, the dense stage gone on from its stop: a third start for the keypoints where
     the stop is weak (``conf.finest_start``)."""
     finest = _regress(p, conf, models, temporal, timings, start=stop)
-    p._finest = (temporal, finest)
-    seed = stop_pnp.pose_c2w if conf.cells_ransac_seeded and stop_pnp.ok else None
-    return _cells_pnp(p, conf, finest, timings, seed)[3]
+    p._finest = (stop, finest)
+    return _seeded_cells_pnp(p, conf, finest, timings, stop_pnp)[3]
 
 
 def _stop_config(conf: MethodConfig) -> MethodConfig:
@@ -380,7 +386,7 @@ class Rival:
     start: PnPResult
     guided: tuple           # the keypoints matched near ``start`` (pixels, world points)
     matches: tuple          # the whole-image matches (pixels, world points)
-    name: str = "whole_image"
+    name: str = "whole_image"      # which start: "whole_image" or "finest"
 
 
 def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings: dict, extra: dict,
@@ -398,19 +404,14 @@ def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings:
     other = solve_pnp(pix, pts, k, METHODS["sparse"].pnp_threshold_px, conf.pnp_solver, min_inliers=conf.min_inliers)
     extra["whole_image_check"] = "dense"
     rivals = []
-    if other.ok:
-        guided = p.keypoint_matcher(conf.keypoints_reuse).match(other.pose_c2w, conf.guided_radius_px,
+    for start, name in ((other, "whole_image"), (finest, "finest")):
+        if start is None or not start.ok:
+            continue
+        guided = p.keypoint_matcher(conf.keypoints_reuse).match(start.pose_c2w, conf.guided_radius_px,
                                                                  conf.guided_ratio)
         if len(guided[0]) >= conf.keypoints_alone_from:
-            rivals.append(Rival(replace(pnp, pose_c2w=other.pose_c2w), guided, (pix, pts)))
+            rivals.append(Rival(replace(pnp, pose_c2w=start.pose_c2w), guided, (pix, pts), name))
     timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t)
-    if finest is not None and finest.ok:
-        t = time.perf_counter()
-        guided = p.keypoint_matcher(conf.keypoints_reuse).match(finest.pose_c2w, conf.guided_radius_px,
-                                                                 conf.guided_ratio)
-        if len(guided[0]) >= conf.keypoints_alone_from:
-            rivals.append(Rival(replace(pnp, pose_c2w=finest.pose_c2w), guided, (pix, pts), "finest"))
-        timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t)
     return rivals or None
 
 
@@ -439,8 +440,9 @@ def _verified(p: Prepared, conf: MethodConfig, models: Models, dense: DenseResul
     best, best_support = refined, support(refined[0])
     for rival in rivals:                    # a tie keeps the earlier start
         theirs = _refined_pose(p, conf, models, dense, use, pix, pts, rival.start, rival.guided)
-        if support(theirs[0]) > best_support:
-            best, best_support = theirs, support(theirs[0])
+        theirs_support = support(theirs[0])
+        if theirs_support > best_support:
+            best, best_support = theirs, theirs_support
             extra["whole_image_check"] = rival.name
     return best
 
