@@ -116,7 +116,6 @@ def test_far_queries_are_localized_over_http_and_counted(fresh, icl):
         assert pose_errors(ours if won == "whole_image" else theirs, icl.pose(frame))[0] > other_off, frame
 
 
-
 def test_a_weak_stop_gets_the_finest_maps_pose_as_a_third_start(fresh, icl):
     """``finest_start``: where the stop keeps few inlier cells, the finest map's pose (the dense stage gone
     on from the stop) is a third start, judged with the other two after the keypoints. On a sparse ICL
