@@ -55,6 +55,7 @@ from pipeline.sparse import DEFAULT_KEYPOINTS, KEYPOINT_KINDS
 from scene_store.layouts import read_layout
 from scene_store.store import SceneStore
 
+from .degrade import motion_blur
 from .metrics import (CONFIDENT_KEY, CONFIDENT_SHARE_KEY, COORD_THRESHOLDS_M, REACHABLE_KEY, coord_key,
                       coordinate_accuracy, format_table, share_within, summarize)
 from .profile import format_profile, peak_rss_mb
@@ -134,7 +135,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
                   limit_queries: int | None = None, every: int = 1, store_dir: Path | str | None = None,
                   models: Models | None = None, threads: int = 2, keep_maps: bool | str = False,
                   log: Callable[[str], None] | None = None, map_points: str = "triangulated",
-                  keypoints: str = DEFAULT_KEYPOINTS) -> dict:
+                  keypoints: str = DEFAULT_KEYPOINTS, query_blur: float = 0.0) -> dict:
     """Register ``data_dir``'s map frames, localize its queries with every method, return all numbers.
 
     ``methods``: names from :data:`pipeline.methods.METHODS`; one the installation cannot run (``dsm``
@@ -149,7 +150,8 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
     layer (:data:`pipeline.sparse.KEYPOINT_KINDS`), its map frames' and its queries'. ``keep_maps``:
     also keep the predicted finest coordinate maps and the true ones (for :mod:`evaluation.plots`):
     True = of every query, a query name = of that query only (a ``ValueError`` if it is not among the
-    queries used).
+    queries used). ``query_blur``: each query image blurred along a line that many pixels long, in a
+    direction of its own (:func:`evaluation.degrade.motion_blur`); the map's frames are left sharp.
 
     Returns ``{"config", "registration", "summary": {method: summarize(...) | {"skipped": why}},
     "queries": [per-query dicts], "_arrays": {...}}``; translation in metres inside ``queries`` (``t_m``),
@@ -163,6 +165,8 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
     check_methods(methods)
     if every < 1:
         raise ValueError("every must be >= 1")
+    if not (math.isfinite(query_blur) and query_blur >= 0):
+        raise ValueError(f"query_blur must be a length in pixels >= 0, not {query_blur}")
     layout = read_layout(data_dir)
     image_k = rgb_intrinsics or layout.intrinsics
     if image_k is None:
@@ -207,6 +211,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
             query = make_frame(lf.image, lf.depth, true_pose, image_k, depth_intrinsics, scale, name=name)
             true_xyz = coordinate_pyramid(query.depth_m, query.intrinsics, query.pose)[-1]
             rgb = decode_image(lf.image)  # RGB only: the localizer never sees the query's depth or pose
+            rgb = motion_blur(rgb, query_blur, name)
             keep = keep_maps is True or keep_maps == name
             if keep:
                 true_maps[name] = true_xyz
@@ -231,7 +236,7 @@ def run_benchmark(data_dir: Path | str, methods: Sequence[str] = DEFAULT_METHODS
               "rgb_intrinsics": image_k.as_dict(),
               "depth_intrinsics": depth_intrinsics.as_dict() if depth_intrinsics else None,
               "depth_scale": scale, "poses": str(poses) if poses is not None else None, "every": every,
-              "limit_queries": limit_queries, "n_map": len(map_names),
+              "limit_queries": limit_queries, "query_blur": query_blur, "n_map": len(map_names),
               "n_queries": len(query_names), "threads": threads, "models_manifest": models.manifest,
               "git_commit": _git_commit()}
     arrays = {"coord_errors": {m: acc[m]["coord"] for m in runnable}}
@@ -422,6 +427,9 @@ def build_parser(prog: str = "python -m evaluation.bench", description: str | No
                         "depth (the ablation)")
     p.add_argument("--keypoints", choices=tuple(KEYPOINT_KINDS), default=DEFAULT_KEYPOINTS,
                    help="the scene's keypoint layer, its map frames' and its queries' (default: %(default)s)")
+    p.add_argument("--query-blur", type=float, default=0.0, metavar="PX",
+                   help="blur each query along a line PX pixels long, in a direction of its own (the map stays "
+                        "sharp): how a scene fares with photos taken while moving (evaluation/degrade.py)")
     p.add_argument("--store-dir", type=Path, help="register into this store instead of a temporary one")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default: %(default)s)")
     p.add_argument("--artifacts", type=Path, help="models folder (default: model_export/artifacts), e.g. an "
@@ -460,7 +468,7 @@ def run_from_args(args: argparse.Namespace, methods: Sequence[str]) -> dict:
         args.data_dir, methods, rgb_intrinsics=rgb_k, depth_intrinsics=depth_k, depth_scale=args.depth_scale,
         split=args.split, poses=args.poses, limit_queries=args.limit_queries, every=args.every, store_dir=args.store_dir,
         threads=args.threads, keep_maps=keep_maps, models=models, map_points=args.map_points,
-        keypoints=args.keypoints,
+        keypoints=args.keypoints, query_blur=args.query_blur,
         log=None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
 
 

@@ -10,6 +10,9 @@ chosen here instead, on scenes that each hold one of the kitchen's difficulties:
   ``icl-sparse``: a map of every 10th frame, the frames halfway between: sub-centimetre precision on
   exact data.
 * ``tum``: TUM fr3 cabinet, alternate keyframes: a real Kinect, motion-capture truth, few keypoints.
+* ``icl-revisit-blur``, ``tum-blur``: the same queries blurred as by a camera in motion
+  (:mod:`evaluation.degrade`), the map left sharp: the kitchen's blurriest queries hold most of its
+  misses within (1 cm, 1°).
 * ``room-changed``: a generated room (seed 200009) whose second pass finds 4 objects moved, as the
   kitchen's changed table.
 * ``room-kinect``: a generated room (seed 200008) whose depth was recorded 2.5 cm to the side and
@@ -56,10 +59,16 @@ class TuningSet:
     scene: str | None = None          # folder under ../shared/data
     split: str | None = None          # file under evaluation/splits
     room: dict | None = None          # evaluation.synthetic.write_room's arguments
+    query_blur: float = 0.0           # the queries blurred along a line this many pixels long (evaluation.degrade)
 
     def data_dir(self, rooms: Path) -> Path:
         return SHARED_DATA / self.scene if self.scene else rooms / f"room-{self.room['seed']}"
 
+
+QUERY_BLUR_PX = 5.0
+"""The blurred sets' motion blur, in pixels: ICL's Laplacian variance falls 4.5x with it on frame 10
+(281 -> 62), and the kitchen's blurriest 5 % of queries stand 3.3x below its median (42 against 139;
+docs/results/blur-studies.txt): at least as strong as the kitchen's worst."""
 
 SETS = (
     TuningSet("icl-far", "icl_livingroom1", "icl_livingroom1_far.json"),
@@ -67,6 +76,8 @@ SETS = (
     TuningSet("icl-revisit", "icl_livingroom1", "icl_livingroom1_revisit.json"),
     TuningSet("icl-sparse", "icl_livingroom1", "icl_livingroom1_sparse_map.json"),
     TuningSet("tum", "tum_fr3_cabinet", "tum_fr3_cabinet_alternate.json"),
+    TuningSet("icl-revisit-blur", "icl_livingroom1", "icl_livingroom1_revisit.json", query_blur=QUERY_BLUR_PX),
+    TuningSet("tum-blur", "tum_fr3_cabinet", "tum_fr3_cabinet_alternate.json", query_blur=QUERY_BLUR_PX),
     TuningSet("room-changed", room={"seed": 200009, "frames": 240, "changes": 4}),
     TuningSet("room-kinect", room={"seed": 200008, "frames": 240, "depth_baseline": 0.025}),
 )
@@ -123,7 +134,7 @@ def run(methods: list[str], sets: list[TuningSet], out: Path, rooms: Path | None
         say(f"{ts.name}: {data[ts.name]}")
         split = SPLITS / ts.split if ts.split else None
         result = json_ready(run_benchmark(data[ts.name], methods, split=split, limit_queries=limit_queries,
-                                          models=models, keypoints=keypoints))
+                                          models=models, keypoints=keypoints, query_blur=ts.query_blur))
         (out / f"{ts.name}.json").write_text(json.dumps(result, indent=1, allow_nan=False))
         results[ts.name] = result
     (out / "summary.md").write_text(summary_table(results) + "\n")
