@@ -354,9 +354,17 @@ def _guided(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings: dict) -> t
     if not (conf.guided and conf.refine and pnp.ok):
         return no_correspondences()
     t4 = time.perf_counter()
-    guided = p.keypoint_matcher(conf.keypoints_reuse).match(pnp.pose_c2w, conf.guided_radius_px, conf.guided_ratio)
+    guided = _matched_near(p, conf, pnp.pose_c2w, conf.guided_radius_px)
     timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t4)
     return guided
+
+
+def _matched_near(p: Prepared, conf: MethodConfig, pose: np.ndarray, radius_px: float,
+                  distance_gate: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """The query's keypoints matched within ``radius_px`` of where ``pose`` puts the scene's, with the
+    ratio test of the scene's keypoint layer (``conf.disc_ratio``): every disc of the keypoints' rounds."""
+    return p.keypoint_matcher(conf.keypoints_reuse).match(pose, radius_px, conf.disc_ratio(p.keypoint_kind),
+                                                          distance_gate)
 
 
 def _pnp_from_first(p: Prepared, conf: MethodConfig, pix: np.ndarray, pts: np.ndarray, cell_px: int,
@@ -407,8 +415,7 @@ def _whole_image_check(p: Prepared, conf: MethodConfig, pnp: PnPResult, timings:
     for start, name in ((other, "whole_image"), (finest, "finest")):
         if start is None or not start.ok:
             continue
-        guided = p.keypoint_matcher(conf.keypoints_reuse).match(start.pose_c2w, conf.guided_radius_px,
-                                                                 conf.guided_ratio)
+        guided = _matched_near(p, conf, start.pose_c2w, conf.guided_radius_px)
         if len(guided[0]) >= conf.keypoints_alone_from:
             rivals.append(Rival(replace(pnp, pose_c2w=start.pose_c2w), guided, (pix, pts), name))
     timings["refine"] = timings.get("refine", 0.0) + 1e3 * (time.perf_counter() - t)
@@ -502,7 +509,7 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
     for _ in range(conf.keypoints_rounds - 1 if own is not None else 0):   # matched again from their own pose
         if not own.ok:
             break
-        again = p.keypoint_matcher(conf.keypoints_reuse).match(own.pose_c2w, conf.guided_radius_px, conf.guided_ratio)
+        again = _matched_near(p, conf, own.pose_c2w, conf.guided_radius_px)
         noise, threshold = _loss_threshold(conf, own.pose_c2w, again, k)
         own = solve_pnp(again[0], again[1], k, threshold, conf.pnp_solver, min_inliers=conf.min_inliers,
                         min_iterations=conf.keypoints_min_iterations, trials_mult=conf.keypoints_trials_mult)
@@ -512,8 +519,7 @@ def _refined_pose(p: Prepared, conf: MethodConfig, models: Models, dense: DenseR
         pose = refine_pose(pnp.pose_c2w, np.concatenate([cells[0], guided[0]]),
                            np.concatenate([cells[1], guided[1]]), k, threshold, conf.refine_loss)
     if alone:
-        again = p.keypoint_matcher(conf.keypoints_reuse).match(pose, conf.guided_last_radius_px, conf.guided_ratio,
-                                                               conf.last_disc_gate(p.keypoint_kind))
+        again = _matched_near(p, conf, pose, conf.guided_last_radius_px, conf.last_disc_gate(p.keypoint_kind))
         pose = refine_pose(pose, again[0], again[1], k, threshold, conf.refine_loss)
         counts["guided_last"] = len(again[0])
     return pose, noise, counts

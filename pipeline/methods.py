@@ -63,6 +63,16 @@ class MethodConfig:
     guided_radius_px: float = 12.0  # the scene's keypoints (sparse.matches_by_projection), in this disc
     guided_ratio: float = 0.9       # ... each query keypoint's best match clearly better than its second
     # (0.8 and 0.95 measured with the aliked layer: each loses on a tuning set; docs/history/accuracy.md)
+    # ... and on a scene of the sift layer this ratio instead (0 = guided_ratio; disc_ratio). Why 0.93:
+    # where right pairs are scarce (a viewpoint a metre off, a blurred query) 0.9 also drops right ones;
+    # the pairs 0.93 adds are right about as often as those 0.9 keeps on the far splits (8 % against
+    # 8-10 % within 3 px of the true pose, over every disc), half as often on ICL revisit (26 against
+    # 64 %). Tuning sets, `dsm`: icl-far (2 cm, 2°) 70.8 -> 79.2 %, icl-far-sparse 58.3 -> 75.0,
+    # icl-revisit-blur 92 -> 96 and (1 cm, 1°) 76 -> 80, every other share the same (ICL revisit's median
+    # 0.57 -> 0.61 cm); 0.95 lost an ICL revisit query within (1 cm, 1°), 0.92 one on icl-far within
+    # (2 cm, 2°). The kitchen, run once to accept it: (1 cm, 1°) 84.4 -> 86.3 %, (2 cm, 2°) 96.2 -> 96.7
+    # (docs/history/accuracy.md, "The discs' ratio test")
+    guided_ratio_sift: float = 0.0
     # With at least this many keypoints matched near the map's pose, they alone refine it (the cells'
     # sub-cell matches are not even computed), then once more matched from the refined pose in a disc
     # of guided_last_radius_px; 0 = never. Why: the sub-cell matches sit on points interpolated from
@@ -193,6 +203,12 @@ class MethodConfig:
     # 87.8 %, TUM 91.1 -> 91.2 %; 10 frames no better than 5)
     pose_map_frames: int = 5
 
+    def disc_ratio(self, keypoint_kind: str) -> float:
+        """The guided discs' ratio test for a scene of the keypoint layer ``keypoint_kind``:
+        ``guided_ratio_sift`` on the sift layer where set, else ``guided_ratio`` (the aliked layer's was
+        measured at 0.8 and 0.95 and kept at 0.9)."""
+        return self.guided_ratio_sift if keypoint_kind == "sift" and self.guided_ratio_sift > 0 else self.guided_ratio
+
     def last_disc_gate(self, keypoint_kind: str) -> float:
         """``guided_last_distance`` for a scene of the keypoint layer ``keypoint_kind``: RootSIFT's only
         (on the aliked layer's tuning protocol the gate moved more poses further than closer)."""
@@ -215,10 +231,11 @@ METHODS: dict[str, MethodConfig] = {
     "dsm": MethodConfig(DenseConfig(learned=True, heads_from=2), min_confidence=0.3, guided=True,
                         keypoints_alone_from=200, keypoints_ransac=True, keypoints_rounds=2, early_levels=2,
                         whole_image_check_below=150, stop_top1=True, covisible_keep=2, stop_from_first=True,
-                        guided_last_distance=1.25, finest_start=True),
+                        guided_last_distance=1.25, finest_start=True, guided_ratio_sift=0.93),
     "top1": MethodConfig(DenseConfig(learned=False), guided=True, keypoints_alone_from=200, keypoints_ransac=True,
                          keypoints_rounds=2, early_levels=2, whole_image_check_below=150, covisible_keep=2,
-                         stop_from_first=True, guided_last_distance=1.25, finest_start=True),
+                         stop_from_first=True, guided_last_distance=1.25, finest_start=True,
+                         guided_ratio_sift=0.93),
     "sparse": MethodConfig(DenseConfig(learned=False), matcher="sparse", pnp_threshold_px=8.0),
 }
 

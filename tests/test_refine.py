@@ -234,7 +234,40 @@ def test_the_last_discs_distance_gate_keeps_fewer_pairs_that_are_off_at_the_trut
         assert t < 0.02 and deg < 1.0, (i, t, deg)
         matcher = p.keypoint_matcher(False)
         for gate in (0.0, conf.guided_last_distance):
-            pix, pts = matcher.match(every.pose_c2w, conf.guided_last_radius_px, conf.guided_ratio, gate)
+            pix, pts = matcher.match(every.pose_c2w, conf.guided_last_radius_px, conf.disc_ratio(p.keypoint_kind), gate)
             shares.append(float(np.mean(reprojection_errors(icl.pose(i), pix, pts, p.pyr.intrinsics) > 3.0)))
     every_share, gated_share = np.mean(shares[0::2]), np.mean(shares[1::2])
     assert gated_share < 0.8 * every_share, shares
+
+
+def test_the_sift_layers_ratio_test_is_its_own_and_reaches_every_disc(api, icl):
+    """``guided_ratio_sift`` (0.93 for `dsm` and `top1`) on a sift scene, ``guided_ratio`` (0.9) on any
+    other layer. On real ICL queries through the real store: the looser test keeps every pair of the
+    stricter one and more, and a query's discs use it (more pairs matched near the stop's pose than
+    with ``guided_ratio_sift=0``), its pose still on the truth. Why 0.93 is the default is the tuning
+    protocol's to say (docs/history/accuracy.md, "The discs' ratio test"), not this test's."""
+    from dataclasses import replace
+
+    from pipeline.camera import Intrinsics
+    from pipeline.frames import decode_image
+    from pipeline.localize import estimate, prepare
+    from pipeline.methods import METHODS, method_config, parse_method
+
+    assert METHODS["dsm"].disc_ratio("sift") == METHODS["top1"].disc_ratio("sift") == 0.93
+    assert METHODS["dsm"].disc_ratio("aliked") == METHODS["dsm"].guided_ratio == 0.9
+    assert parse_method("dsm+guided_ratio_sift=0").disc_ratio("sift") == 0.9
+    rt = api.app.state.runtime
+    conf = method_config("dsm", rt.models)
+    rows = lambda m: {tuple(x) for x in np.round(np.hstack(m), 6).tolist()}
+    for i in (45, 99, 153):
+        p = prepare(decode_image(icl.image(i)), Intrinsics(**icl.K), rt.store, api.icl_scene, rt.models, conf)
+        assert p.keypoint_kind == "sift"
+        matcher = p.keypoint_matcher(False)
+        strict = rows(matcher.match(icl.pose(i), conf.guided_radius_px, 0.9))
+        loose = rows(matcher.match(icl.pose(i), conf.guided_radius_px, conf.disc_ratio(p.keypoint_kind)))
+        assert strict < loose, i
+        ours = estimate(p, conf, rt.models, "dsm", coordinate_map=False)
+        before = estimate(replace(p), replace(conf, guided_ratio_sift=0.0), rt.models, "dsm", coordinate_map=False)
+        assert ours.extra["refine_matches"]["guided"] > before.extra["refine_matches"]["guided"], i
+        t, deg = pose_errors(ours.pose_c2w, icl.pose(i))
+        assert t < 0.02 and deg < 1.0, (i, t, deg)

@@ -121,7 +121,8 @@ def test_a_weak_stop_gets_the_finest_maps_pose_as_a_third_start(fresh, icl):
     on from the stop) is a third start, judged with the other two after the keypoints. On a sparse ICL
     map (frames 0-20, every 2nd) and the far queries a metre from it, frames 194 and 197 keep it and land
     within 2 cm, where the check without it kept poses 26 and 13 cm off (the whole-image start's and the
-    stop's): from the two other starts the keypoints land further off."""
+    stop's): from the two other starts frame 194's keypoints land further off (197's, since the sift
+    layer's looser ratio test, within 2 cm from one of them too)."""
     sid = fresh.icl_scene("icl-far-map", icl, range(0, 21, 2))
     rt = fresh.app.state.runtime
     conf = method_config("dsm", rt.models)
@@ -136,8 +137,9 @@ def test_a_weak_stop_gets_the_finest_maps_pose_as_a_third_start(fresh, icl):
         ours, theirs, _ = _from_each(rt, conf, prepare(decode_image(icl.image(frame)), Intrinsics(**icl.K),
                                                        rt.store, sid, rt.models, conf))
         assert theirs is not None
-        for other in (ours, theirs):
-            assert pose_errors(other, icl.pose(frame))[0] > 0.05, frame
+        if frame == 194:
+            for other in (ours, theirs):
+                assert pose_errors(other, icl.pose(frame))[0] > 0.05, frame
     # over HTTP, the same pose, counted by the start it kept
     kept = 'dsmloc_first_pose_checks_total{kept="finest",method="dsm"}'
     before = metric_sample(fresh.c.get("/metrics").text, kept, default=0.0)
