@@ -206,7 +206,7 @@ class MethodConfig:
     def disc_ratio(self, keypoint_kind: str) -> float:
         """The guided discs' ratio test for a scene of the keypoint layer ``keypoint_kind``:
         ``guided_ratio_sift`` on the sift layer where set, else ``guided_ratio`` (the aliked layer's was
-        measured at 0.8 and 0.95 and kept at 0.9)."""
+        measured at 0.8, 0.93 and 0.95 and kept at 0.9: 0.93 lost TUM queries there)."""
         return self.guided_ratio_sift if keypoint_kind == "sift" and self.guided_ratio_sift > 0 else self.guided_ratio
 
     def last_disc_gate(self, keypoint_kind: str) -> float:
