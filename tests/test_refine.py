@@ -169,7 +169,8 @@ def test_keypoints_standing_alone_set_the_loss_threshold_from_their_own_residual
     cells = estimate(p, replace(conf, keypoints_own_noise=False), rt.models, "dsm")
     at_map = estimate(p, replace(conf, refine=False), rt.models, "dsm")     # the same seeded RANSAC: the map's pose
     assert own.extra["refine_matches"]["keypoints_alone"]
-    guided = sparse.matches_by_projection(p.query_keypoints(), p.views, at_map.pose_c2w, k, conf.guided_radius_px)
+    guided = sparse.matches_by_projection(p.query_keypoints(), p.views, at_map.pose_c2w, k, conf.guided_radius_px,
+                                          conf.disc_ratio(p.keypoint_kind))
     assert own.extra["refine_noise_px"] == pytest.approx(
         float(np.median(reprojection_errors(at_map.pose_c2w, guided[0], guided[1], k))))
     assert cells.extra["refine_noise_px"] == pytest.approx(float(np.median(reprojection_errors(
