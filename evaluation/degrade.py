@@ -23,10 +23,9 @@ def motion_kernel(length_px: float, angle_deg: float) -> np.ndarray:
     normalised to sum 1."""
     n = max(3, int(round(length_px)) | 1)
     k = np.zeros((n, n), np.float32)
-    c = n // 2
+    c = n // 2                                     # the centre, and the half-length to each edge
     a = np.deg2rad(angle_deg)
-    half = (n - 1) / 2
-    end = lambda s: (int(round((c + s * half * np.cos(a)) * 16)), int(round((c + s * half * np.sin(a)) * 16)))
+    end = lambda s: (int(round((c + s * c * np.cos(a)) * 16)), int(round((c + s * c * np.sin(a)) * 16)))
     cv2.line(k, end(-1), end(1), 1.0, 1, cv2.LINE_AA, shift=4)
     return k / k.sum()
 

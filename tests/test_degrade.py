@@ -9,6 +9,7 @@ import numpy as np
 
 from evaluation import tuning
 from evaluation.degrade import motion_blur, motion_kernel
+from scene_store.store import SceneStore
 from tests.conftest import REPO
 
 
@@ -63,16 +64,22 @@ def test_the_bench_blurs_its_queries_when_asked_and_refuses_a_negative_length(tm
     run = lambda *a: subprocess.run([sys.executable, "-m", *a], cwd=REPO, capture_output=True, text=True,
                                     timeout=600)
     assert run("evaluation.synthetic", "--seed", "200003", "--frames", "24", "--out", str(room)).returncode == 0
-    results = {}
+    results, maps = {}, {}
     for px in ("0", "9"):
         out = tmp_path / f"r{px}.json"
         r = run("evaluation.bench", str(room), "--methods", "sparse", "--limit-queries", "2", "--query-blur", px,
-                "--json", str(out), "--quiet")
+                "--json", str(out), "--store-dir", str(tmp_path / f"store{px}"), "--quiet")
         assert r.returncode == 0, r.stderr
         results[px] = json.loads(out.read_text())
+        store = SceneStore(tmp_path / f"store{px}")
+        sid = store.list_scenes()[0].id
+        maps[px] = store.load_views(sid, list(store.cameras(sid)[0]), keypoints_only=True)
     assert results["0"]["config"]["query_blur"] == 0 and results["9"]["config"]["query_blur"] == 9
-    # the map is the same (registration does not see the option), the queries are not
-    assert results["0"]["registration"]["frames"] == results["9"]["registration"]["frames"]
+    # the map is the same to the bit (registration does not see the option), the queries are not
+    assert len(maps["0"]) == len(maps["9"]) == results["0"]["registration"]["frames"]
+    for a, b in zip(maps["0"], maps["9"]):
+        np.testing.assert_array_equal(np.asarray(a.kp_desc), np.asarray(b.kp_desc))
+        np.testing.assert_array_equal(np.asarray(a.kp_xyz), np.asarray(b.kp_xyz))
     sharp, blurred = ([q["methods"]["sparse"] for q in results[px]["queries"]] for px in ("0", "9"))
     assert any(a["inliers"] != b["inliers"] for a, b in zip(sharp, blurred))
     bad = run("evaluation.bench", str(room), "--query-blur", "-1")
