@@ -15,7 +15,10 @@ cannot be reached, which the HTTP layer answers with 503: a client should retry,
 """
 from __future__ import annotations
 
+import os
+import shutil
 import threading
+import uuid
 from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Protocol
@@ -37,6 +40,23 @@ def load_npy(path: Path, mmap_mode: str | None = None) -> np.ndarray:
     failed an import in CI). Memory-mapped, the lock covers the header and the mapping, not the reads."""
     with _NPY_HEADERS:
         return np.load(path, mmap_mode=mmap_mode)
+
+
+def remove_folder(path: Path) -> None:
+    """A frame's folder removed so that no reader sees part of it: renamed away in one step (to a
+    hidden sibling, which a crash leaves for the sweep), then deleted. Why: ``shutil.rmtree`` unlinks
+    one file at a time, and a reader meanwhile found a rewritten neighbour's ``feats.npy`` but not its
+    keypoints, and read it as a frame without any, one that lent triangulation nothing: two imports of
+    one room stored different points (CI; docs/results/partial-folder-race.txt). Readers check that the
+    same folder is still there once they have read it (``scene_store.store.read_view``)."""
+    gone = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.gone")
+    try:
+        os.rename(path, gone)
+    except FileNotFoundError:
+        return
+    except OSError:                  # cannot be renamed (a busy mount point): removed in place
+        gone = path
+    shutil.rmtree(gone, ignore_errors=True)
 
 
 class StoreUnavailable(Exception):

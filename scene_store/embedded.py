@@ -18,7 +18,7 @@ import numpy as np
 
 from pipeline.errors import ConflictError, NotFoundError
 
-from .backends import FRAME_FILES, load_npy
+from .backends import FRAME_FILES, load_npy, remove_folder
 from .index import load_index, save_index
 
 _SCHEMA = """
@@ -373,7 +373,7 @@ class FolderBlobs:
             raise
 
     def discard_frame(self, scene_id, uid):
-        shutil.rmtree(self.scene_dir(scene_id) / "frames" / uid, ignore_errors=True)
+        remove_folder(self.scene_dir(scene_id) / "frames" / uid)
 
     def frame_dir(self, scene_id, uid):
         return self.scene_dir(scene_id) / "frames" / uid

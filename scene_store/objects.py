@@ -36,7 +36,7 @@ from urllib.parse import urlparse
 
 from pipeline.errors import DamagedSceneError
 
-from .backends import FRAME_FILES, StoreUnavailable, load_npy
+from .backends import FRAME_FILES, StoreUnavailable, load_npy, remove_folder
 
 log = logging.getLogger("dsmloc.store")
 CACHE_BYTES = 2 * 2 ** 30
@@ -130,7 +130,7 @@ class FrameCache:
     def drop(self, uid: str) -> None:
         with self._lock:
             self._lru.pop(uid, None)
-            shutil.rmtree(self.root / uid, ignore_errors=True)
+            remove_folder(self.root / uid)
 
     def _evict(self, keep: str | None) -> None:
         total = sum(self._lru.values())
@@ -141,7 +141,7 @@ class FrameCache:
                 continue
             total -= self._lru.pop(uid)
             # readers that memory-mapped these files keep their mappings (unlink, not truncate)
-            shutil.rmtree(self.root / uid, ignore_errors=True)
+            remove_folder(self.root / uid)
 
 
 def _frame_object(arrays: dict[str, np.ndarray]) -> bytes:

@@ -125,6 +125,9 @@ VIEW_CACHE = 64
 """Opened frames kept per process (:meth:`SceneStore.load_views`): opening one costs five
 memory-mapped ``np.load``s, 1.3 ms, and a query opens 5-10; each kept one holds two or three open
 memory maps (file descriptors), not memory of its own."""
+VIEW_ATTEMPTS = 8
+"""Reads of one frame whose folder keeps going while it is read (:meth:`SceneStore.load_views`): a rewriter
+back to back (one every 13 ms) made 4 miss in a row once in 12 000 reads; the refiner rewrites a frame once."""
 
 
 
@@ -175,12 +178,23 @@ def _levels(scene_id: str, fdir: Path, row) -> tuple[list, list]:
     return f_levels, x_levels
 
 
+def _folder_identity(fdir: Path) -> tuple | None:
+    """Which folder is at ``fdir`` now (None: none): a cache may fetch a frame it evicted again, to the
+    same path, and a folder's ctime changes with any entry added, removed or renamed."""
+    try:
+        st = os.stat(fdir)
+    except FileNotFoundError:
+        return None
+    return st.st_dev, st.st_ino, st.st_ctime_ns
+
+
 def read_view(scene_id: str, fdir: Path, row, keypoints_only: bool = False) -> SceneView:
     """One stored frame as a SceneView, its arrays memory-mapped from ``fdir`` (float16 features stay
     float16); with ``keypoints_only`` no feature or coordinate levels (triangulation reads a dozen
     frames per registered one and needs their keypoints alone). Raises DamagedSceneError when a file
     is missing, short or of the wrong shape."""
     fid = row["id"]
+    folder = _folder_identity(fdir)
     f_levels, x_levels = ([], []) if keypoints_only else _levels(scene_id, fdir, row)
     kp_xyz = kp_desc = kp_uv = kp_lifted = None
     if keypoints_only and not (fdir / "feats.npy").exists():
@@ -204,6 +218,12 @@ def read_view(scene_id: str, fdir: Path, row, keypoints_only: bool = False) -> S
                     raise ValueError("keypoints' depth-lifted points do not match")
         except (OSError, ValueError, EOFError) as e:
             raise DamagedSceneError(f"scene {scene_id}: frame {fid} keypoints are unreadable ({e})") from e
+    if folder is None or _folder_identity(fdir) != folder:
+        # retired while it was read (a rewrite's old uid, an evicted cache entry, maybe fetched again
+        # since): what was found missing may have gone meanwhile. A folder is whole from the rename that
+        # publishes it to the one that retires it (Blobs, remove_folder), so the same one still there
+        # was read whole
+        raise DamagedSceneError(f"scene {scene_id}: frame {fid} was removed while it was read")
     return SceneView(f_levels, x_levels, np.array(json.loads(row["pose"])),
                      Intrinsics(**json.loads(row["intrinsics"])), fid, kp_xyz, kp_desc, kp_uv, kp_lifted)
 
@@ -482,14 +502,21 @@ class SceneStore:
             r = rows.get(fid)
             if r is None:
                 raise DamagedSceneError(f"scene {scene_id}: index names frame {fid} that is not stored")
-            try:
-                views.append(self._view(scene_id, r, keypoints_only))
-            except DamagedSceneError:
-                again = self.meta.frame(scene_id, fid)   # moved to a new uid since it was read?
-                if again is None or again["uid"] == r["uid"]:
-                    raise
-                views.append(self._view(scene_id, again, keypoints_only))
+            views.append(self._view_again(scene_id, r, keypoints_only))
         return views
+
+    def _view_again(self, scene_id: str, row, keypoints_only: bool) -> SceneView:
+        """:meth:`_view`, read again where the frame's folder went while it was read: the row moved to a
+        new uid (a rewrite; the refiner rewrites each frame once, a query reads it a few times), or the
+        cluster cache evicted it (fetched again, once). A folder that stays unreadable is damage."""
+        for attempt in range(VIEW_ATTEMPTS):
+            try:
+                return self._view(scene_id, row, keypoints_only)
+            except DamagedSceneError:
+                again = self.meta.frame(scene_id, row["id"])
+                if again is None or attempt + 1 == VIEW_ATTEMPTS or (again["uid"] == row["uid"] and attempt):
+                    raise
+                row = again
 
     def _view(self, scene_id: str, row, keypoints_only: bool) -> SceneView:
         """A frame as :func:`read_view` opens it, kept while its files stay the same. A uid names

@@ -557,6 +557,22 @@ def test_replaced_keypoints_reach_the_object_store(cluster_env, tmp_path):
     a.close(), b.close()
 
 
+def test_a_frame_read_while_its_keypoints_are_rewritten_is_read_whole_from_the_cache(cluster_env, tmp_path):
+    """The store suite's contract (test_store.check_reads_while_rewritten) on PostgreSQL + S3: the old
+    uid's cached folder goes in one rename too, and nothing renamed away is left. (A reader that
+    fetched an old uid just before its object went may cache it again: dead space until the cache
+    evicts it, never read, since no row names it.)"""
+    from test_store import check_reads_while_rewritten
+
+    a = store_for(tmp_path, cluster_env, "a")
+    check_reads_while_rewritten(a, np.random.default_rng(12))
+    (scene,) = a.list_scenes()
+    (row,) = a.meta.frames(scene.id)
+    cached = [d.name for d in a.blobs.cache.root.iterdir()]
+    assert row["uid"] in cached and not [n for n in cached if n.startswith(".")]
+    a.close()
+
+
 def test_a_frame_rewritten_by_one_replica_is_read_new_by_one_that_had_it_cached(cluster_env, tmp_path):
     """A rewritten frame is a new object under a new uid, so no replica serves the copy it cached of
     the old one. (The rewrite went to the same key once, and replica B, whose refiner had read the

@@ -68,15 +68,16 @@ def test_the_bench_blurs_its_queries_when_asked_and_refuses_a_negative_length(tm
     for px in ("0", "9"):
         out = tmp_path / f"r{px}.json"
         r = run("evaluation.bench", str(room), "--methods", "sparse", "--limit-queries", "2", "--query-blur", px,
-                "--json", str(out), "--store-dir", str(tmp_path / f"store{px}"), "--map-points", "depth", "--quiet")
+                "--json", str(out), "--store-dir", str(tmp_path / f"store{px}"), "--quiet")
         assert r.returncode == 0, r.stderr
         results[px] = json.loads(out.read_text())
         store = SceneStore(tmp_path / f"store{px}")
         sid = store.list_scenes()[0].id
         maps[px] = store.load_views(sid, list(store.cameras(sid)[0]), keypoints_only=True)
     assert results["0"]["config"]["query_blur"] == 0 and results["9"]["config"]["query_blur"] == 9
-    # the map is the same to the bit (registration does not see the option), the queries are not; its points
-    # lifted from depth, since two imports' triangulated points were seen to differ (the closing note)
+    # the map is the same to the bit, its triangulated points too (registration does not see the option), the
+    # queries are not. This once failed in CI: a neighbour read while its old files were being removed lent
+    # triangulation nothing (test_store.check_reads_while_rewritten)
     assert len(maps["0"]) == len(maps["9"]) == results["0"]["registration"]["frames"]
     for a, b in zip(maps["0"], maps["9"]):
         np.testing.assert_array_equal(np.asarray(a.kp_desc), np.asarray(b.kp_desc))

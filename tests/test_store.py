@@ -234,6 +234,63 @@ def check_replace_keypoints(store, rng):
     return scene.id, fid, new
 
 
+def check_reads_while_rewritten(store, rng, writes=100):
+    """What both backends must do: a frame read while another thread keeps rewriting its keypoints
+    comes back whole every time, all its keypoint arrays there and its points one written set. Why:
+    an old uid's files were removed one by one, and a reader in between saw a frame without
+    keypoints, or without their pixels: a neighbour that lent an import's triangulation nothing, so two
+    imports of one room stored different points (CI). Before the fix this read 0.3 % of frames partial."""
+    import threading
+    import time
+
+    sid = store.create_scene("busy").id
+    rec = with_keypoints(record(rng, "f"), rng)
+    rec.kp_lifted = rec.kp_xyz.copy()
+    fid = store.add_frame(sid, rec)
+    sets = [rng.standard_normal(rec.kp_xyz.shape).astype(np.float32) for _ in range(writes)]
+    written = {rec.kp_xyz.tobytes()} | {a.tobytes() for a in sets}
+    writing, problems, reads = threading.Event(), [], [0]
+    writing.set()
+
+    def read():
+        n = 0
+        while writing.is_set():
+            try:
+                views = store.load_views(sid, [fid], keypoints_only=n % 2 == 0)
+            except Exception as e:      # noqa: BLE001 - whatever it is, the test reports it
+                problems.append(repr(e))
+                break
+            for v in views:
+                parts = {k: getattr(v, k) for k in ("kp_xyz", "kp_desc", "kp_uv", "kp_lifted")}
+                if any(a is None for a in parts.values()):
+                    problems.append(sorted(k for k, a in parts.items() if a is None))
+                elif np.asarray(v.kp_xyz, np.float32).tobytes() not in written:
+                    problems.append("points of no write")
+                elif not np.array_equal(np.asarray(v.kp_uv), rec.kp_uv):
+                    problems.append("pixels changed")
+            n += 1
+        reads[0] += n
+
+    readers = [threading.Thread(target=read) for _ in range(2)]
+    for t in readers:
+        t.start()
+    try:
+        for a in sets:
+            store.replace_keypoints(sid, fid, a)
+            time.sleep(0.01)            # a refinement rewrites a frame once a pass, not back to back
+    finally:
+        writing.clear()
+        for t in readers:
+            t.join()
+    assert problems == [] and reads[0] >= writes      # the readers ran all along, and read whole frames
+    assert np.array_equal(np.asarray(store.load_views(sid, [fid])[0].kp_xyz), sets[-1])
+
+
+def test_a_frame_read_while_its_keypoints_are_rewritten_is_read_whole(tmp_path):
+    check_reads_while_rewritten(SceneStore(tmp_path), np.random.default_rng(11))
+    assert len(list((tmp_path / "scenes").glob("*/frames/*"))) == 1     # every old uid went
+
+
 def test_replace_keypoints_is_whole_and_leaves_no_temporary_file(tmp_path):
     """The new points are a new uid (the frame's other files hard links to the old ones'); the old
     uid goes. A process killed in the middle leaves a hidden folder, or a whole one that no row names
@@ -245,6 +302,7 @@ def test_replace_keypoints_is_whole_and_leaves_no_temporary_file(tmp_path):
     assert only.name == store.meta.frame(sid, fid)["uid"] and store.damage(sid) is None
     shutil.copytree(only, frames / f".{'0' * 32}.tmp")           # killed while writing the new uid
     shutil.copytree(only, frames / ("1" * 32))                   # killed before the row named it
+    shutil.copytree(only, frames / f".{'2' * 32}.0123abcd.gone")  # killed while an old uid was removed
     reopened = SceneStore(tmp_path)
     assert [p.name for p in frames.iterdir()] == [only.name]
     assert np.array_equal(np.asarray(reopened.load_views(sid, [fid])[0].kp_xyz), new)
