@@ -565,11 +565,9 @@ def test_a_frame_read_while_its_keypoints_are_rewritten_is_read_whole_from_the_c
     from test_store import check_reads_while_rewritten
 
     a = store_for(tmp_path, cluster_env, "a")
-    check_reads_while_rewritten(a, np.random.default_rng(12))
-    (scene,) = a.list_scenes()
-    (row,) = a.meta.frames(scene.id)
+    sid, fid = check_reads_while_rewritten(a, np.random.default_rng(12))
     cached = [d.name for d in a.blobs.cache.root.iterdir()]
-    assert row["uid"] in cached and not [n for n in cached if n.startswith(".")]
+    assert a.meta.frame(sid, fid)["uid"] in cached and not [n for n in cached if n.startswith(".")]
     a.close()
 
 

@@ -284,6 +284,7 @@ def check_reads_while_rewritten(store, rng, writes=100):
             t.join()
     assert problems == [] and reads[0] >= writes      # the readers ran all along, and read whole frames
     assert np.array_equal(np.asarray(store.load_views(sid, [fid])[0].kp_xyz), sets[-1])
+    return sid, fid
 
 
 def test_a_frame_read_while_its_keypoints_are_rewritten_is_read_whole(tmp_path):
