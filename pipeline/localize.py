@@ -7,6 +7,7 @@ are named configurations of the same stages (hloc style), defined in :mod:`pipel
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 
@@ -24,6 +25,10 @@ from .methods import METHODS, MethodConfig, method_config
 from .models import Models
 from .pnp import PnPResult, no_correspondences, refine_pose, reprojection_errors, solve_pnp
 from .sequences import SequenceState, Sequences
+
+Settle = Callable[[str, list[int]], bool]
+"""``(scene_id, frame_ids) -> whether any was still being refined``: waits until the frames a query chose are as
+their map will keep them (:func:`prepare`)."""
 
 
 @dataclass
@@ -101,12 +106,15 @@ class Prepared:
 
 
 def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
-            conf: MethodConfig) -> Prepared:
+            conf: MethodConfig, settle: Settle | None = None) -> Prepared:
     """Backbone and retrieval. With ``conf.covisible`` the appearance-retrieved frames only serve a
     first, coarse estimate, and the frames matched in the end are the ones that see its points. A lens's
     distortion is undone first, as it was for the scene's frames (:mod:`pipeline.lens`). The query's
     keypoints are its scene's layer; without ``scene_id`` they start as the default layer's, and are
-    extracted again where the scene retrieval finds is of another."""
+    extracted again where the scene retrieval finds is of another. ``settle(scene_id, frame_ids)``
+    is called with the frames chosen, before their keypoints are used (a map still being refined:
+    ``service.refiner.MapRefiner.settle``); where it says some were rewritten meanwhile, their views
+    are opened again (``timings["settle"]``: the wait and the reopening)."""
     t0, cpu0, thread_cpu0 = time.perf_counter(), time.process_time(), time.thread_time()
     rgb, intrinsics = lens.undistort(rgb, intrinsics), intrinsics.pinhole()
     wanted = conf.matcher == "sparse" or conf.guided
@@ -130,6 +138,11 @@ def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id
         t2 = time.perf_counter()
         _retrieve_covisible(p, store, conf)
         timings["covisible_retrieval"] = 1e3 * (time.perf_counter() - t2)
+    if settle is not None:
+        t3, ids = time.perf_counter(), [fid for fid, _ in p.retrieved]
+        if settle(p.scene_id, ids):
+            p.views = store.load_views(p.scene_id, ids)
+            timings["settle"] = 1e3 * (time.perf_counter() - t3)
     return p
 
 
@@ -534,18 +547,20 @@ def _loss_threshold(conf: MethodConfig, pose: np.ndarray, corr: tuple, k: Intrin
 
 
 def localize(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str | None, models: Models,
-             method: str = "dsm", conf: MethodConfig | None = None, coordinate_map: bool = True) -> LocalizeResult:
+             method: str = "dsm", conf: MethodConfig | None = None, coordinate_map: bool = True,
+             settle: Settle | None = None) -> LocalizeResult:
     """Localize one RGB image (any size; intrinsics of that image) in ``scene_id``, or, when
-    ``scene_id`` is None, in whichever scene retrieval finds best; ``coordinate_map``: see :func:`estimate`."""
+    ``scene_id`` is None, in whichever scene retrieval finds best; ``coordinate_map``: see :func:`estimate`;
+    ``settle``: see :func:`prepare`."""
     conf = conf or method_config(method, models)
-    return estimate(prepare(rgb, intrinsics, store, scene_id, models, conf), conf, models, method,
+    return estimate(prepare(rgb, intrinsics, store, scene_id, models, conf, settle), conf, models, method,
                     coordinate_map=coordinate_map)
 
 
 def localize_video(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id: str, models: Models,
                    sequences: Sequences, sequence_id: str, timestamp: float | None = None,
                    method: str = "dsm", conf: MethodConfig | None = None, policy: str = "fallback",
-                   coordinate_map: bool = True) -> LocalizeResult:
+                   coordinate_map: bool = True, settle: Settle | None = None) -> LocalizeResult:
     """One frame of a video stream: DSM's temporal fusion with the sequence's previous frame.
 
     ``policy="both"`` computes the single-frame and the fused estimate and keeps the one with more
@@ -561,7 +576,7 @@ def localize_video(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, s
     # must be of the same level
     conf = replace(conf, early_levels=0)
     prev = sequences.previous(sequence_id, scene_id, timestamp)
-    p = prepare(rgb, intrinsics, store, scene_id, models, conf)
+    p = prepare(rgb, intrinsics, store, scene_id, models, conf, settle)
     if prev is None:
         result = estimate(p, conf, models, method, coordinate_map=coordinate_map)
         result.extra["temporal"] = "none"

@@ -64,7 +64,7 @@ IMPORT_WORKERS = max(1, min(4, os.cpu_count() or 1))
 
 
 def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None, workers: int = 1,
-                  written=None) -> int:
+                  done=None) -> int:
     """The given frames' keypoints triangulated against the registered frames on both sides of them:
     what an import ends with, once all its frames are stored, and what the refiner runs on frames
     uploaded one by one, which were triangulated against the frames before them alone, leaving the
@@ -78,7 +78,8 @@ def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None, worker
     ``workers`` threads the frames are spread over change a point (numpy and the store's files
     release the GIL; the writes take the store's writer lock one at a time). ``frame_ids`` is read
     lazily, at most ``workers`` frames ahead. ``stop()`` true ends the pass between two frames (a
-    server shutting down); ``written(frame_id)`` is called after each frame's points are replaced.
+    server shutting down); ``done(frame_id)`` is called after each frame, its points replaced where
+    they changed (the refiner then takes it off the queue, for the queries waiting on it).
     Returns how many keypoints are triangulated now."""
     ids, poses, _ = store.cameras(scene_id)
     known = {int(i) for i in ids}
@@ -98,8 +99,8 @@ def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None, worker
         fid, xyz, n, changed = job.result()
         if changed:
             store.replace_keypoints(scene_id, fid, xyz)
-            if written is not None:
-                written(fid)
+        if done is not None:
+            done(fid)
         return n
 
     total, ahead = 0, deque()

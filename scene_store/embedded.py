@@ -245,7 +245,7 @@ class SqliteMetadata:
         return self._owned_rows("UPDATE refinements SET lease_until = ?", owner, frame_ids, until)
 
     def finish_refinement(self, owner, frame_ids):
-        self._owned_rows("DELETE FROM refinements", owner, frame_ids)
+        return self._owned_rows("DELETE FROM refinements", owner, frame_ids)
 
     def release_refinement(self, owner, frame_ids):
         self._owned_rows("UPDATE refinements SET owner = NULL, lease_until = NULL", owner, frame_ids)
@@ -253,6 +253,16 @@ class SqliteMetadata:
     def refining_scenes(self):
         with self._db() as db:
             return {r["scene_id"] for r in db.execute("SELECT DISTINCT scene_id FROM refinements")}
+
+    def queued_frames(self, scene_id, frame_ids):
+        ids, found = [int(f) for f in frame_ids], set()
+        with self._db() as db:
+            for lo in range(0, len(ids), 500):       # (in chunks, as _owned_rows)
+                chunk = ids[lo:lo + 500]
+                found |= {r["frame_id"] for r in db.execute(
+                    f"SELECT frame_id FROM refinements WHERE scene_id = ? AND frame_id IN "
+                    f"({', '.join('?' * len(chunk))})", (scene_id, *chunk))}
+        return found
 
     def insert_job(self, job):
         with self._tx() as db:

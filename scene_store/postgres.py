@@ -292,6 +292,7 @@ class PostgresMetadata:
         with self._tx() as cur:
             cur.execute("DELETE FROM refinements WHERE owner = %s AND frame_id = ANY(%s)",
                         (owner, [int(f) for f in frame_ids]))
+            return cur.rowcount
 
     def release_refinement(self, owner, frame_ids):
         with self._tx() as cur:
@@ -301,6 +302,12 @@ class PostgresMetadata:
     def refining_scenes(self):
         with self._tx() as cur:
             return {r["scene_id"] for r in cur.execute("SELECT DISTINCT scene_id FROM refinements")}
+
+    def queued_frames(self, scene_id, frame_ids):
+        with self._tx() as cur:
+            return {r["frame_id"] for r in cur.execute(
+                "SELECT frame_id FROM refinements WHERE scene_id = %s AND frame_id = ANY(%s)",
+                (scene_id, [int(f) for f in frame_ids]))}
 
     def uploads_in_use(self) -> set[str]:
         with self._tx() as cur:

@@ -334,10 +334,23 @@ class SceneStore:
         """Cheap integrity check (embedded: each array file present and exactly as long as the
         frame's shapes need); None when the scene is healthy. Contents are not read: damage inside
         the data shows when the frame is loaded."""
-        problem = self.blobs.damage(scene_id, self.meta.frames(scene_id))
-        if problem:     # or a frame rewritten since the rows were read (its old uid gone): read them again
-            problem = self.blobs.damage(scene_id, self.meta.frames(scene_id))
-        return problem
+        for r in self.meta.frames(scene_id):
+            problem = self.blobs.damage(scene_id, [r])
+            for _ in range(VIEW_ATTEMPTS):
+                if problem is None:
+                    break
+                # or rewritten since the rows were read, its old uid gone: checked again under its new one.
+                # (Read again for all the rows at once, a refinement rewriting a frame every 20-40 ms while
+                # the 200 frames were checked, twice, found a rewritten one each time, and the kitchen's
+                # scene answered 409 "damaged" to every query for 10 s over HTTP)
+                again = self.meta.frame(scene_id, r["id"])
+                if again is None or again["uid"] == r["uid"]:
+                    problem = problem if again is not None else None   # deleted meanwhile: not damage
+                    break
+                r, problem = again, self.blobs.damage(scene_id, [again])
+            if problem:
+                return problem
+        return None
 
     # -- frames -----------------------------------------------------------------------------
     def _require_scene(self, scene_id: str) -> None:
@@ -641,8 +654,10 @@ class SceneStore:
         """Extend the lease; False when none of the frames is queued under ``owner`` any more (deleted)."""
         return self.meta.renew_refinement(owner, frame_ids, time.time() + lease_s) > 0
 
-    def finish_refinement(self, owner: str, frame_ids: list[int]) -> None:
-        self.meta.finish_refinement(owner, frame_ids)
+    def finish_refinement(self, owner: str, frame_ids: list[int]) -> int:
+        """The frames' refinement done; how many of them were still ``owner``'s (the others were queued
+        again meanwhile, or deleted)."""
+        return self.meta.finish_refinement(owner, frame_ids)
 
     def release_refinement(self, owner: str, frame_ids: list[int]) -> None:
         """Give the frames back unrefined (a process stopping), for any process to claim at once."""
@@ -650,6 +665,10 @@ class SceneStore:
 
     def refining_scenes(self) -> set[str]:
         return self.meta.refining_scenes()
+
+    def queued_frames(self, scene_id: str, frame_ids: list[int]) -> set[int]:
+        """Which of the scene's frames are queued for refinement or being refined, by any process."""
+        return self.meta.queued_frames(scene_id, frame_ids) if len(frame_ids) else set()
 
     # -- import jobs ------------------------------------------------------------------------
     def create_job(self, scene_id: str, total: int) -> JobInfo:

@@ -5,7 +5,7 @@ Metrics (``GET /metrics``, Prometheus text format):
   — per endpoint, labelled by the route *template* (``/v1/scenes/{scene_id}/localize``) so ids don't
   explode cardinality;
 * ``dsmloc_stage_seconds{stage}`` — backbone, retrieval, covisible_retrieval, correlation, heads,
-  matching, pnp, refine, total;
+  matching, pnp, refine, total, and settle (a query that waited for its frames' refinement, service.refiner);
 * ``dsmloc_localize_total{method, outcome}`` with outcome ``localized`` or the failure reason class;
 * ``dsmloc_scenes`` / ``dsmloc_frames`` — what the store holds, read at scrape time;
   ``dsmloc_store_up`` 0 while the (cluster) database cannot be reached;

@@ -131,12 +131,37 @@ class MapRefiner:
             del pending[fid]
             yield fid
 
-    def _written(self, scene_id: str, frame_id: int) -> None:
-        """A frame's new points are stored. If it was queued again while this process worked on it (a
-        neighbour was uploaded), another process may have refined it with that neighbour and finished
-        before this older result landed: queue it again, so that the last word has every neighbour."""
-        if not self.store.renew_refinement(self.owner, [frame_id], LEASE_S):
+    def _refined(self, scene_id: str, frame_id: int) -> None:
+        """A frame is refined (its new points stored where they changed): off the queue at once, not
+        with the rest of its batch, so that a query waiting on it (:meth:`settle`), in any process,
+        goes on. If it was queued again while this process worked on it (a neighbour was uploaded),
+        another process may have refined it with that neighbour and finished before this older
+        result landed: queue it again, so that the last word has every neighbour."""
+        if not self.store.finish_refinement(self.owner, [frame_id]):
             self.store.queue_refinement(scene_id, [frame_id])
+        with self._cv:
+            self._cv.notify_all()
+
+    def settle(self, scene_id: str, frame_ids, timeout_s: float) -> bool:
+        """Wait, up to ``timeout_s``, until none of these frames of the scene is queued for refinement
+        or being refined (by any process), this process refining them first (:meth:`asked`); whether
+        any was. Why: a client that localizes right after its last upload (``api_client.py``) ran its
+        first queries on frames triangulated against the frames before them alone, and over HTTP the
+        kitchen's shares differed from the bench's by 0.5-1.9 points, where a settled map answers every
+        query as the bench does (docs/results/http-settled.txt). A query's frames take 20-40 ms each."""
+        pending = self.store.queued_frames(scene_id, list(frame_ids)) if timeout_s > 0 else set()
+        if not pending:
+            return False
+        self.asked(scene_id, sorted(pending))
+        end = time.monotonic() + timeout_s
+        while pending and not self._stop:
+            left = end - time.monotonic()
+            if left <= 0:
+                break
+            with self._cv:                 # woken by each frame done here; another process's: polled
+                self._cv.wait(min(left, 0.05))
+            pending = self.store.queued_frames(scene_id, sorted(pending))
+        return True
 
     def _refine(self, scene_id: str, frames: list[int]) -> None:
         t0 = renewed = time.monotonic()
@@ -151,7 +176,7 @@ class MapRefiner:
 
         try:
             retriangulate(self.store, scene_id, self._order(scene_id, frames), stop=stop,
-                          written=lambda fid: self._written(scene_id, fid))
+                          done=lambda fid: self._refined(scene_id, fid))
             if lost:                              # deleted meanwhile, or taken over: not ours to count
                 log.info("refinement of scene %s given up: its frames are no longer queued here", scene_id)
                 return

@@ -29,6 +29,7 @@ class Settings(BaseSettings):
     workers: int = 1
     demo_scene: bool = True
     refine_after_s: float = 2.0     # frames uploaded one by one are refined once a scene is this quiet
+    refine_wait_s: float = 1.0      # a query waits at most this long for the frames it chose to be refined
     max_upload_bytes: int = 64 * 2 ** 20
     max_archive_bytes: int = 2 * 2 ** 30
     max_unpacked_bytes: int = DEFAULT_MAX_TOTAL_BYTES

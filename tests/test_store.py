@@ -292,6 +292,40 @@ def test_a_frame_read_while_its_keypoints_are_rewritten_is_read_whole(tmp_path):
     assert len(list((tmp_path / "scenes").glob("*/frames/*"))) == 1     # every old uid went
 
 
+def test_a_scene_whose_frames_are_being_rewritten_is_not_called_damaged(tmp_path):
+    """The integrity check reads the frames' rows, then each one's files: a frame rewritten meanwhile
+    (a refinement, one every 20-40 ms) has lost its old uid's files, and is checked again under its new
+    one. (Read again for all the rows at once, the check found a rewritten frame on both passes while
+    the kitchen was being refined, and its scene answered 409 "damaged" to every query for 10 s.) A
+    frame really damaged is still found while the others are rewritten."""
+    import threading
+
+    rng = np.random.default_rng(13)
+    store = SceneStore(tmp_path)
+    sid = store.create_scene("refining").id
+    fids = [store.add_frame(sid, with_keypoints(record(rng, f"f{i}"), rng)) for i in range(40)]
+    points = rng.standard_normal((50, 3)).astype(np.float32)
+    writing, said = threading.Event(), []
+    writing.set()
+
+    def check():
+        while writing.is_set():
+            said.append(store.damage(sid))
+
+    checker = threading.Thread(target=check)
+    checker.start()
+    try:
+        for n in range(200):
+            store.replace_keypoints(sid, fids[n % len(fids)], points)
+    finally:
+        writing.clear()
+        checker.join()
+    assert len(said) >= 5 and set(said) == {None}
+    victim = store.meta.frame(sid, fids[7])["uid"]
+    (tmp_path / "scenes" / sid / "frames" / victim / "xyz.npy").write_bytes(b"")
+    assert "frame" in (store.damage(sid) or "")
+
+
 def test_replace_keypoints_is_whole_and_leaves_no_temporary_file(tmp_path):
     """The new points are a new uid (the frame's other files hard links to the old ones'); the old
     uid goes. A process killed in the middle leaves a hidden folder, or a whole one that no row names

@@ -430,6 +430,34 @@ def test_a_query_starts_the_refinement_with_the_frames_it_used(tmp_path, demo_ro
         assert len(written) > len(first)
 
 
+@pytest.mark.parametrize("wait_s", [30.0, 0.0])
+def test_a_query_right_after_the_uploads_answers_as_on_the_settled_map(tmp_path, demo_room, wait_s):
+    """A query on a map still being refined waits for the frames it chose (DSMLOC_REFINE_WAIT_S), and
+    its pose is then the one the settled map gives, to the bit; the wait shows in its timings. Without
+    the wait (0) the same query, on frames triangulated against the frames before them alone, gives
+    another pose: what the wait is for."""
+    from conftest import Api, make_client, png_bytes
+
+    client, app = make_client(tmp_path, refine_after_s=3600.0, refine_wait_s=wait_s)   # no quiet: the query
+    k = dict(zip(("fx", "fy", "cx", "cy"), demo_room.intrinsics))
+    query = png_bytes(demo_room.frames[21].rgb)
+    with client:
+        api = Api(client, tmp_path, app)
+        sid = api.create_scene("uploaded")
+        upload(api, sid, demo_room, range(0, 24, 2))
+        first = api.localize(sid, query, k, method="sparse").json()
+        used = [f["frame_id"] for f in first["retrieved_frames"]]
+        if wait_s:                          # answered once its frames were refined, the rest maybe not yet
+            assert "settle" in first["timings_ms"] and not app.state.runtime.store.queued_frames(sid, used)
+        else:
+            assert "settle" not in first["timings_ms"]
+        api.settle(sid, timeout_s=60)
+        settled = api.localize(sid, query, k, method="sparse").json()
+        assert "settle" not in settled["timings_ms"]
+    assert first["localized"] and settled["localized"]
+    assert (first["pose"]["camera_to_world"] == settled["pose"]["camera_to_world"]) == bool(wait_s)
+
+
 def test_a_frame_uploaded_after_the_refinement_has_its_neighbours_refined_again(tmp_path, demo_room):
     """Uploads after a query has started the refinement (a robot mapping while others localize): the
     frames a new one neighbours are queued again, so they are refined with it as well."""
@@ -473,9 +501,9 @@ def test_a_frame_refined_elsewhere_meanwhile_is_queued_again_when_the_older_resu
     b.queue_refinement(sid, [f])                       # a neighbour of f uploaded through b
     assert b.claim_refinement("b", 0, 60) == (sid, [f])
     b.finish_refinement("b", [f])
-    refiner._written(sid, g)                           # g: still a's, nothing to do
+    refiner._refined(sid, g)                           # g: still a's, finished
     assert b.claim_refinement("b", 0, 60) is None
-    refiner._written(sid, f)                           # f: a's result is older than b's
+    refiner._refined(sid, f)                           # f: a's result is older than b's
     assert b.claim_refinement("b", 0, 60) == (sid, [f])
 
 
