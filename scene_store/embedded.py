@@ -254,14 +254,14 @@ class SqliteMetadata:
         with self._db() as db:
             return {r["scene_id"] for r in db.execute("SELECT DISTINCT scene_id FROM refinements")}
 
-    def queued_frames(self, scene_id, frame_ids):
-        ids, found = [int(f) for f in frame_ids], set()
+    def queued_frames(self, scene_id, frame_ids, now):
+        ids, found = [int(f) for f in frame_ids], {}
         with self._db() as db:
             for lo in range(0, len(ids), 500):       # (in chunks, as _owned_rows)
                 chunk = ids[lo:lo + 500]
-                found |= {r["frame_id"] for r in db.execute(
-                    f"SELECT frame_id FROM refinements WHERE scene_id = ? AND frame_id IN "
-                    f"({', '.join('?' * len(chunk))})", (scene_id, *chunk))}
+                found.update((r["frame_id"], r["owner"]) for r in db.execute(
+                    "SELECT frame_id, CASE WHEN lease_until >= ? THEN owner END AS owner FROM refinements "
+                    f"WHERE scene_id = ? AND frame_id IN ({', '.join('?' * len(chunk))})", (now, scene_id, *chunk)))
         return found
 
     def insert_job(self, job):

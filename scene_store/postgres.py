@@ -303,11 +303,11 @@ class PostgresMetadata:
         with self._tx() as cur:
             return {r["scene_id"] for r in cur.execute("SELECT DISTINCT scene_id FROM refinements")}
 
-    def queued_frames(self, scene_id, frame_ids):
+    def queued_frames(self, scene_id, frame_ids, now):
         with self._tx() as cur:
-            return {r["frame_id"] for r in cur.execute(
-                "SELECT frame_id FROM refinements WHERE scene_id = %s AND frame_id = ANY(%s)",
-                (scene_id, [int(f) for f in frame_ids]))}
+            return {r["frame_id"]: r["owner"] for r in cur.execute(
+                "SELECT frame_id, CASE WHEN lease_until >= %s THEN owner END AS owner FROM refinements "
+                "WHERE scene_id = %s AND frame_id = ANY(%s)", (now, scene_id, [int(f) for f in frame_ids]))}
 
     def uploads_in_use(self) -> set[str]:
         with self._tx() as cur:

@@ -666,9 +666,10 @@ class SceneStore:
     def refining_scenes(self) -> set[str]:
         return self.meta.refining_scenes()
 
-    def queued_frames(self, scene_id: str, frame_ids: list[int]) -> set[int]:
-        """Which of the scene's frames are queued for refinement or being refined, by any process."""
-        return self.meta.queued_frames(scene_id, frame_ids) if len(frame_ids) else set()
+    def queued_frames(self, scene_id: str, frame_ids: list[int]) -> dict[int, str | None]:
+        """Which of the scene's frames are queued for refinement, each with the owner refining it under
+        a lease still running (None: free for any process to claim)."""
+        return self.meta.queued_frames(scene_id, frame_ids, time.time()) if len(frame_ids) else {}
 
     # -- import jobs ------------------------------------------------------------------------
     def create_job(self, scene_id: str, total: int) -> JobInfo:

@@ -59,6 +59,7 @@ class MapRefiner:
         self._asked: dict[str, list[int]] = {}   # scene -> frames queries used since the loop last looked
         self._poked = False                      # asked since the loop last claimed
         self._stop = False
+        self._busy = False                       # refining a batch (this process's loop)
         self._thread = threading.Thread(target=self._loop, name="map-refiner", daemon=True)
         self._thread.start()
 
@@ -105,7 +106,11 @@ class MapRefiner:
                     if not self._stop and not self._poked:
                         self._cv.wait(max(self.quiet_s / 2, 0.05))
                 continue
-            self._refine(*job)
+            self._busy = True
+            try:
+                self._refine(*job)
+            finally:
+                self._busy = False
 
     def _claim_asked(self) -> tuple[str, list[int]] | None:
         """The queued frames of a scene queries have asked for, however lately they were uploaded.
@@ -143,25 +148,31 @@ class MapRefiner:
             self._cv.notify_all()
 
     def settle(self, scene_id: str, frame_ids, timeout_s: float) -> bool:
-        """Wait, up to ``timeout_s``, until none of these frames of the scene is queued for refinement
-        or being refined (by any process), this process refining them first (:meth:`asked`); whether
-        any was. Why: a client that localizes right after its last upload (``api_client.py``) ran its
-        first queries on frames triangulated against the frames before them alone, and over HTTP the
-        kitchen's shares differed from the bench's by 0.5-1.9 points, where a settled map answers every
-        query as the bench does (docs/results/http-settled.txt). A query's frames take 20-40 ms each."""
-        pending = self.store.queued_frames(scene_id, list(frame_ids)) if timeout_s > 0 else set()
+        """Wait, up to ``timeout_s``, while some of these frames of the scene wait for a refinement
+        this process will get to first: its loop refining them (they go first, :meth:`asked`), or idle,
+        so that it claims them now; whether it waited. A frame another process holds, or one queued
+        behind the batch this loop is working through, is not waited for: a robot mapping while
+        others localize re-queues frames faster than they are refined, and waiting out the cap for
+        them took 14 of 75 queries to 1 s each (docs/results/http-settled.txt). Why wait at all: a
+        client that localizes right after its last upload (``api_client.py``) ran its first queries
+        on frames triangulated against the frames before them alone, and over HTTP the kitchen's
+        shares differed from the bench's by 0.5-1.9 points, where a settled map answers every query
+        as the bench does. A query's frames take 20-40 ms each."""
+        pending = self.store.queued_frames(scene_id, list(frame_ids)) if timeout_s > 0 else {}
         if not pending:
             return False
         self.asked(scene_id, sorted(pending))
-        end = time.monotonic() + timeout_s
-        while pending and not self._stop:
+        end, waited = time.monotonic() + timeout_s, False
+        while not self._stop:
+            worth = [f for f, owner in pending.items() if owner == self.owner or (owner is None and not self._busy)]
             left = end - time.monotonic()
-            if left <= 0:
+            if not worth or left <= 0:
                 break
-            with self._cv:                 # woken by each frame done here; another process's: polled
+            with self._cv:                 # woken by each frame done here
                 self._cv.wait(min(left, 0.05))
+            waited = True
             pending = self.store.queued_frames(scene_id, sorted(pending))
-        return True
+        return waited
 
     def _refine(self, scene_id: str, frames: list[int]) -> None:
         t0 = renewed = time.monotonic()

@@ -507,6 +507,34 @@ def test_a_frame_refined_elsewhere_meanwhile_is_queued_again_when_the_older_resu
     assert b.claim_refinement("b", 0, 60) == (sid, [f])
 
 
+def test_a_query_waits_only_for_frames_this_process_will_refine_now(tmp_path):
+    """MapRefiner.settle: a frame another process is refining (its lease running) is not waited for,
+    however long the cap; the same frame given back (free) is claimed by this process's idle loop,
+    refined first, and waited for until it leaves the queue."""
+    import time
+
+    from service.refiner import MapRefiner
+    from test_store import record
+
+    store = SceneStore(tmp_path)
+    sid = store.create_scene("two processes").id
+    fid = store.add_frame(sid, record(np.random.default_rng(0), "f"))
+    refiner = MapRefiner(store, quiet_s=3600.0)       # its loop idle: no scene is ever quiet enough
+    try:
+        store.queue_refinement(sid, [fid])
+        assert store.claim_refinement("another process", 0, 60) == (sid, [fid])
+        t0 = time.monotonic()
+        assert refiner.settle(sid, [fid], timeout_s=30) is False
+        assert time.monotonic() - t0 < 1 and store.queued_frames(sid, [fid]) == {fid: "another process"}
+        store.release_refinement("another process", [fid])
+        assert store.queued_frames(sid, [fid]) == {fid: None}
+        assert refiner.settle(sid, [fid], timeout_s=30) is True
+        assert store.queued_frames(sid, [fid]) == {}
+        assert refiner.settle(sid, [fid], timeout_s=30) is False          # nothing queued: no wait
+    finally:
+        refiner.shutdown()
+
+
 def test_frames_left_unrefined_by_one_process_are_refined_by_another(tmp_path, demo_room):
     """The refinement queue is the store's: a second worker on the same data says ``refining`` for
     frames the first one took, and refines them, here while the first one (which would wait an hour
