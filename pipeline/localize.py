@@ -27,8 +27,8 @@ from .pnp import PnPResult, no_correspondences, refine_pose, reprojection_errors
 from .sequences import SequenceState, Sequences
 
 Settle = Callable[[str, list[int]], bool]
-"""``(scene_id, frame_ids) -> whether any was still being refined``: waits until the frames a query chose are as
-their map will keep them (:func:`prepare`)."""
+"""``(scene_id, frame_ids) -> whether it waited``: waits while the frames a query chose are being made what
+their map will keep (their keypoints may have changed meanwhile; :func:`prepare`)."""
 
 
 @dataclass
@@ -113,8 +113,8 @@ def prepare(rgb: np.ndarray, intrinsics: Intrinsics, store: SceneStore, scene_id
     keypoints are its scene's layer; without ``scene_id`` they start as the default layer's, and are
     extracted again where the scene retrieval finds is of another. ``settle(scene_id, frame_ids)``
     is called with the frames chosen, before their keypoints are used (a map still being refined:
-    ``service.refiner.MapRefiner.settle``); where it says some were rewritten meanwhile, their views
-    are opened again (``timings["settle"]``: the wait and the reopening)."""
+    ``service.refiner.MapRefiner.settle``); where it waited, their views are opened again
+    (``timings["settle"]``: the wait and the reopening)."""
     t0, cpu0, thread_cpu0 = time.perf_counter(), time.process_time(), time.thread_time()
     rgb, intrinsics = lens.undistort(rgb, intrinsics), intrinsics.pinhole()
     wanted = conf.matcher == "sparse" or conf.guided
