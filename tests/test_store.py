@@ -462,7 +462,9 @@ def check_refinement_queue(store, other):
     state (service/refiner.py relies on it): a scene is due once quiet, or at once when it is named
     (a query asked for it); two processes never hold the same frames; frames given back, or whose
     lease ran out, are claimed again; finished ones leave the queue, unless queued again while being
-    refined; and so does a deleted frame."""
+    refined; and so does a deleted frame. ``queued_frames`` says which frames wait and who holds each
+    under a running lease (a query waits only for what its own process will refine), and a finish
+    says how many frames were still the finisher's."""
     rng = np.random.default_rng(8)
     scene = store.create_scene("queue")
     ids = [store.add_frame(scene.id, record(rng, f"f{i}")) for i in range(3)]
@@ -475,20 +477,23 @@ def check_refinement_queue(store, other):
     store.release_refinement("a", ids[:2])
     assert store.claim_refinement("a", 0, 60) == (scene.id, ids[:2])
     assert other.claim_refinement("b", 0, 60) is None                           # a holds them
+    assert other.queued_frames(scene.id, ids) == {ids[0]: "a", ids[1]: "a"}
     store.queue_refinement(scene.id, [ids[2]])                                  # one more upload
+    assert other.queued_frames(scene.id, ids) == {ids[0]: "a", ids[1]: "a", ids[2]: None}
     assert other.claim_refinement("b", 0, 60) == (scene.id, [ids[2]])           # the free one only
     other.release_refinement("b", [ids[2]])                                     # b stops: given back
     assert store.claim_refinement("c", 0, -1) == (scene.id, [ids[2]])           # (a lease already out)
+    assert store.queued_frames(scene.id, [ids[2]]) == {ids[2]: None}           # free to claim
     assert other.claim_refinement("b", 0, 60) == (scene.id, [ids[2]])           # c is taken for dead
     assert not store.renew_refinement("c", [ids[2]], 60) and store.renew_refinement("a", ids[:2], 60)
-    store.finish_refinement("a", ids[:2])
+    assert store.finish_refinement("a", ids[:2]) == 2
     assert scene.id in store.refining_scenes()
     store.delete_frame(scene.id, ids[2])
     assert scene.id not in other.refining_scenes()
     store.queue_refinement(scene.id, [ids[0]])
     assert store.claim_refinement("a", 0, 60) == (scene.id, [ids[0]])
     other.queue_refinement(scene.id, [ids[0], 10 ** 9])    # a neighbour uploaded: refined again (a
-    store.finish_refinement("a", [ids[0]])                 # frame that is not there is left out)
+    assert store.finish_refinement("a", [ids[0]]) == 0     # frame that is not there is left out)
     assert store.claim_refinement("b", 0, 60) == (scene.id, [ids[0]])
     store.delete_scene(scene.id)
     assert scene.id not in other.refining_scenes()
