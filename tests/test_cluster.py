@@ -52,13 +52,14 @@ def k_of(room) -> dict:
     return {"fx": fx, "fy": fy, "cx": cx, "cy": cy}
 
 
-def register(api: Api, room, frames, name="room") -> str:
+def register(api: Api, room, frames, name="room", settle: bool = True) -> str:
+    """The frames uploaded one by one; with ``settle``, once the service has refined them."""
     sid = api.create_scene(name)
     for i in frames:
         img, depth = frame_files(room, i)
         r = api.post_frame(sid, img, depth, room.frames[i].pose, k_of(room), name=f"frame-{i:06d}")
         assert r.status_code == 201, r.text
-    return api.settle(sid)
+    return api.settle(sid) if settle else sid
 
 
 def localize(api: Api, sid, room, i):
@@ -268,12 +269,19 @@ def test_database_down_is_unavailable_and_the_pool_recovers(seaweed, tmp_path, m
 # ------------------------------------------------------------------------------------------------
 # replicas: real uvicorn processes, each with its own local data dir, on one database and bucket
 # ------------------------------------------------------------------------------------------------
-def test_register_through_one_replica_localize_through_the_other(cluster_env, server_factory, tmp_path, room):
+def test_register_through_one_replica_localize_through_the_other(cluster_env, server_factory, tmp_path, room,
+                                                                  monkeypatch):
+    """The queries go to b the moment the uploads to a end, as api_client.py's do: b's refiner claims the
+    frames (a would wait an hour of quiet), refines the ones each query chose first, and the query waits
+    for them (DSMLOC_REFINE_WAIT_S), so b answers as the embedded store does on the settled map."""
+    monkeypatch.setenv("DSMLOC_REFINE_AFTER_S", "3600")
     a = server_factory(tmp_path / "a")
+    monkeypatch.delenv("DSMLOC_REFINE_AFTER_S")
     b = server_factory(tmp_path / "b")
     with httpx.Client(base_url=a.url, timeout=120) as ca, httpx.Client(base_url=b.url, timeout=120) as cb:
-        sid = register(Api(ca), room, MAP)
+        sid = register(Api(ca), room, MAP, settle=False)
         answers = [localize(Api(cb), sid, room, q) for q in QUERIES]
+    assert "settle" in answers[0].json()["timings_ms"]         # the first waited for its frames
     assert not (tmp_path / "b" / "dsmloc.sqlite").exists() and not (tmp_path / "a" / "scenes").exists()
     client, _ = make_client(tmp_path / "embedded")   # the same frames in the embedded store
     with client:
