@@ -126,8 +126,9 @@ VIEW_CACHE = 64
 memory-mapped ``np.load``s, 1.3 ms, and a query opens 5-10; each kept one holds two or three open
 memory maps (file descriptors), not memory of its own."""
 VIEW_ATTEMPTS = 8
-"""Reads of one frame whose folder keeps going while it is read (:meth:`SceneStore.load_views`): a rewriter
-back to back (one every 13 ms) made 4 miss in a row once in 12 000 reads; the refiner rewrites a frame once."""
+"""Reads of one frame whose folder keeps going while it is read (:meth:`SceneStore.load_views`; the integrity
+check's too, :meth:`SceneStore.damage`): a rewriter back to back (one every 13 ms) made 4 miss in a row once
+in 12 000 reads; the refiner rewrites a frame once."""
 
 
 
