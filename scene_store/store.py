@@ -336,22 +336,32 @@ class SceneStore:
         frame's shapes need); None when the scene is healthy. Contents are not read: damage inside
         the data shows when the frame is loaded."""
         for r in self.meta.frames(scene_id):
-            problem = self.blobs.damage(scene_id, [r])
-            for _ in range(VIEW_ATTEMPTS):
+            # a frame found wanting may have been rewritten since the rows were read, its old uid gone: it
+            # is checked again under its new one. (Read again for all the rows at once, a refinement
+            # rewriting a frame every 40-50 ms while the 200 frames were checked, twice, found a rewritten
+            # one each time, and the kitchen's scene answered 409 "damaged" to every query for 10 s)
+            for moved in self._rows_as_moved(scene_id, r):
+                problem = None if moved is None else self.blobs.damage(scene_id, [moved])   # None: deleted
                 if problem is None:
                     break
-                # or rewritten since the rows were read, its old uid gone: checked again under its new one.
-                # (Read again for all the rows at once, a refinement rewriting a frame every 20-40 ms while
-                # the 200 frames were checked, twice, found a rewritten one each time, and the kitchen's
-                # scene answered 409 "damaged" to every query for 10 s over HTTP)
-                again = self.meta.frame(scene_id, r["id"])
-                if again is None or again["uid"] == r["uid"]:
-                    problem = problem if again is not None else None   # deleted meanwhile: not damage
-                    break
-                r, problem = again, self.blobs.damage(scene_id, [again])
             if problem:
                 return problem
         return None
+
+    def _rows_as_moved(self, scene_id: str, row, refetch_once: bool = False):
+        """``row``, then, each time the caller comes back (it found the frame's folder gone), the frame's
+        row read again: until it keeps its uid (once more with ``refetch_once``: the cluster cache
+        fetches an evicted folder again), up to VIEW_ATTEMPTS rows; None last where the frame was deleted."""
+        yield row
+        for attempt in range(1, VIEW_ATTEMPTS):
+            again = self.meta.frame(scene_id, row["id"])
+            if again is None:
+                yield None
+                return
+            if again["uid"] == row["uid"] and not (refetch_once and attempt == 1):
+                return
+            row = again
+            yield row
 
     # -- frames -----------------------------------------------------------------------------
     def _require_scene(self, scene_id: str) -> None:
@@ -523,14 +533,14 @@ class SceneStore:
         """:meth:`_view`, read again where the frame's folder went while it was read: the row moved to a
         new uid (a rewrite; the refiner rewrites each frame once, a query reads it a few times), or the
         cluster cache evicted it (fetched again, once). A folder that stays unreadable is damage."""
-        for attempt in range(VIEW_ATTEMPTS):
+        for moved in self._rows_as_moved(scene_id, row, refetch_once=True):
+            if moved is None:
+                break
             try:
-                return self._view(scene_id, row, keypoints_only)
-            except DamagedSceneError:
-                again = self.meta.frame(scene_id, row["id"])
-                if again is None or attempt + 1 == VIEW_ATTEMPTS or (again["uid"] == row["uid"] and attempt):
-                    raise
-                row = again
+                return self._view(scene_id, moved, keypoints_only)
+            except DamagedSceneError as e:
+                error = e
+        raise error
 
     def _view(self, scene_id: str, row, keypoints_only: bool) -> SceneView:
         """A frame as :func:`read_view` opens it, kept while its files stay the same. A uid names
