@@ -10,10 +10,12 @@ seconds a background thread refines its queued frames. Queries meanwhile see eac
 new points, both valid; ``GET /v1/scenes/{id}`` says ``refining`` until the queue has none of it.
 
 A query does not wait for the quiet: it is taken to say that the uploads are done, and the frames
-it retrieved are refined first (:meth:`MapRefiner.asked`). A client that starts localizing the moment
-its last upload ends (``../shared/tools/api_client.py`` does) would otherwise run its first queries on
-the map as registration left it for the 2 s quiet and the 7-11 s the kitchen's 200 frames take, and
-those queries were the ones that lost precision over HTTP (docs/history/accuracy.md). Uploads may go on
+it retrieved are refined first, and waited for where this process is about to refine them
+(:meth:`MapRefiner.settle`). A client that starts localizing the moment its last upload ends
+(``../shared/tools/api_client.py`` does) would otherwise run its first queries on the map as
+registration left it for the 2 s quiet and the 8-10 s the kitchen's 200 frames take
+(``dsmloc_map_refine_seconds``, docs/results/http-settled.txt), and those queries were the ones that
+lost precision over HTTP (docs/history/accuracy.md). Uploads may go on
 after a query all the same (a robot mapping while others localize): each new frame queues the frames
 it neighbours again, even one being refined at that moment, so every frame is refined against all the
 frames around it in the end, however uploads and queries interleave (a frame re-queued while one
@@ -149,8 +151,8 @@ class MapRefiner:
 
     def settle(self, scene_id: str, frame_ids, timeout_s: float) -> bool:
         """Wait, up to ``timeout_s``, while some of these frames of the scene wait for a refinement
-        this process will get to first: its loop refining them (they go first, :meth:`asked`), or idle,
-        so that it claims them now; whether it waited. A frame another process holds, or one queued
+        this process will get to first: its loop refining them (they go first, :meth:`asked`, which
+        every query's frames get here), or idle, so that it claims them now; whether it waited. A frame another process holds, or one queued
         behind the batch this loop is working through, is not waited for: a robot mapping while
         others localize re-queues frames faster than they are refined, and waiting out the cap for
         them took 14 of 75 queries to 1 s each (docs/results/http-settled.txt). Why wait at all: a
@@ -158,10 +160,10 @@ class MapRefiner:
         on frames triangulated against the frames before them alone, and over HTTP the kitchen's
         shares differed from the bench's by 0.5-1.9 points, where a settled map answers every query
         as the bench does. A query's frames take 20-40 ms each."""
-        pending = self.store.queued_frames(scene_id, list(frame_ids)) if timeout_s > 0 else {}
+        pending = self.store.queued_frames(scene_id, list(frame_ids))
         if not pending:
             return False
-        self.asked(scene_id, sorted(pending))
+        self.asked(scene_id, sorted(pending))            # refined first, waited for or not (timeout 0)
         end, waited = time.monotonic() + timeout_s, False
         while not self._stop:
             worth = [f for f, owner in pending.items() if owner == self.owner or (owner is None and not self._busy)]

@@ -100,15 +100,14 @@ def localize_request(rt: Runtime, scene_id, image, intrinsics, method, return_co
     with rt.gate.turn(gone):  # before decoding: the queue bounds the decoded images held in memory too
         rgb = decode_image(image.file.read(), "image", rt.settings.max_image_pixels)
         k.check_plausible(rgb.shape[1], rgb.shape[0])
-        settle = partial(rt.refiner.settle, timeout_s=rt.settings.refine_wait_s)   # a map still being refined
+        # a map still being refined: the frames the query chose are refined first, and waited for
+        settle = partial(rt.refiner.settle, timeout_s=rt.settings.refine_wait_s)
         if sequence_id is None:
             result = localize(rgb, k, rt.store, scene_id, rt.models, method, coordinate_map=return_coordinates,
                               settle=settle)
         else:
             result = localize_video(rgb, k, rt.store, scene_id, rt.models, rt.sequences, sequence_id, timestamp,
                                     method, coordinate_map=return_coordinates, settle=settle)
-    if result.scene_id is not None:      # a map still being refined: these frames first (service.refiner)
-        rt.refiner.asked(result.scene_id, [fid for fid, _ in result.retrieved])
     rt.metrics.observe_localize(method, result.localized, result.reason, result.timings_ms,
                                 result.extra.get("whole_image_check"))
     return response(result, return_coordinates, (rgb.shape[1], rgb.shape[0]) if return_matches else None, k)
