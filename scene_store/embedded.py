@@ -58,6 +58,15 @@ def job_row(r):
                    json.loads(r["errors"]), r["created_at"], r["updated_at"])
 
 
+def _id_chunks(frame_ids, size: int = 500):
+    """Frame ids in chunks, each with its ``?, ?, ...`` placeholders: SQLite binds 999 values at most in
+    older builds."""
+    ids = [int(f) for f in frame_ids]
+    for lo in range(0, len(ids), size):
+        chunk = ids[lo:lo + size]
+        yield chunk, ", ".join("?" * len(chunk))
+
+
 class SqliteMetadata:
     def __init__(self, root: Path):
         self.db_path = Path(root) / "dsmloc.sqlite"
@@ -231,14 +240,11 @@ class SqliteMetadata:
         return r["scene_id"], ids
 
     def _owned_rows(self, sql, owner, frame_ids, *before):
-        """``sql`` on this owner's rows of ``frame_ids`` (in chunks: SQLite binds 999 values at most in
-        older builds); how many rows it touched."""
-        ids, n = [int(f) for f in frame_ids], 0
+        """``sql`` on this owner's rows of ``frame_ids``; how many rows it touched."""
+        n = 0
         with self._tx() as db:
-            for lo in range(0, len(ids), 500):
-                chunk = ids[lo:lo + 500]
-                n += db.execute(f"{sql} WHERE owner = ? AND frame_id IN ({', '.join('?' * len(chunk))})",
-                                (*before, owner, *chunk)).rowcount
+            for chunk, marks in _id_chunks(frame_ids):
+                n += db.execute(f"{sql} WHERE owner = ? AND frame_id IN ({marks})", (*before, owner, *chunk)).rowcount
         return n
 
     def renew_refinement(self, owner, frame_ids, until):
@@ -255,13 +261,12 @@ class SqliteMetadata:
             return {r["scene_id"] for r in db.execute("SELECT DISTINCT scene_id FROM refinements")}
 
     def queued_frames(self, scene_id, frame_ids, now):
-        ids, found = [int(f) for f in frame_ids], {}
+        found = {}
         with self._db() as db:
-            for lo in range(0, len(ids), 500):       # (in chunks, as _owned_rows)
-                chunk = ids[lo:lo + 500]
+            for chunk, marks in _id_chunks(frame_ids):
                 found.update((r["frame_id"], r["owner"]) for r in db.execute(
                     "SELECT frame_id, CASE WHEN lease_until >= ? THEN owner END AS owner FROM refinements "
-                    f"WHERE scene_id = ? AND frame_id IN ({', '.join('?' * len(chunk))})", (now, scene_id, *chunk)))
+                    f"WHERE scene_id = ? AND frame_id IN ({marks})", (now, scene_id, *chunk)))
         return found
 
     def insert_job(self, job):
