@@ -159,7 +159,7 @@ class MapRefiner:
         client that localizes right after its last upload (``api_client.py``) ran its first queries
         on frames triangulated against the frames before them alone, and over HTTP the kitchen's
         shares differed from the bench's by 0.5-1.9 points, where a settled map answers every query
-        as the bench does. A query's frames take 20-40 ms each."""
+        as the bench does. A frame takes 40-50 ms to refine while queries run (the kitchen's 200 in 8-10 s)."""
         pending = self.store.queued_frames(scene_id, list(frame_ids))
         if not pending:
             return False
