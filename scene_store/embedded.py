@@ -35,7 +35,7 @@ CREATE INDEX IF NOT EXISTS frames_scene ON frames(scene_id);
 CREATE TABLE IF NOT EXISTS refinements (
     frame_id INTEGER PRIMARY KEY REFERENCES frames(id) ON DELETE CASCADE,
     scene_id TEXT NOT NULL REFERENCES scenes(id) ON DELETE CASCADE,
-    queued_at REAL NOT NULL, owner TEXT, lease_until REAL);
+    queued_at REAL NOT NULL, owner TEXT, lease_until REAL, asked_at REAL);
 CREATE INDEX IF NOT EXISTS refinements_scene ON refinements(scene_id);
 CREATE TABLE IF NOT EXISTS jobs (
     id TEXT PRIMARY KEY, scene_id TEXT NOT NULL, status TEXT NOT NULL, done INTEGER NOT NULL,
@@ -47,8 +47,13 @@ _FRAME_COLUMNS = ("scene_id", "uid", "name", "created_at", "pose", "intrinsics",
 _SCENES = "SELECT s.*, (SELECT COUNT(*) FROM frames f WHERE f.scene_id = s.id) AS n FROM scenes s"
 
 
-def _has_keypoints(db) -> bool:
-    return any(r["name"] == "keypoints" for r in db.execute("PRAGMA table_info(scenes)"))
+# columns later releases added, each to the table an earlier release's database has without it
+_ADDED_COLUMNS = (("scenes", "keypoints", "TEXT NOT NULL DEFAULT 'sift'"), ("refinements", "asked_at", "REAL"))
+
+
+def _missing_columns(db) -> list[tuple[str, str, str]]:
+    have = {t: {r["name"] for r in db.execute(f"PRAGMA table_info({t})")} for t in {t for t, _, _ in _ADDED_COLUMNS}}
+    return [c for c in _ADDED_COLUMNS if c[1] not in have[c[0]]]
 
 
 def job_row(r):
@@ -77,15 +82,15 @@ class SqliteMetadata:
 
     def _upgrade(self) -> None:
         """A database an earlier release made brought up to :data:`_SCHEMA` in place (``CREATE TABLE IF
-        NOT EXISTS`` leaves an existing table as it was): the scenes' keypoint layer, SIFT for every
-        scene made before there was a choice. Checked again inside a writer's transaction, so that
-        workers opening the data dir together add the column once."""
+        NOT EXISTS`` leaves an existing table as it was): the scenes' keypoint layer (SIFT for every
+        scene made before there was a choice) and the refinement queue's asks. Checked again inside a
+        writer's transaction, so that workers opening the data dir together add each column once."""
         with self._db() as db:
-            if _has_keypoints(db):
+            if not _missing_columns(db):
                 return
         with self._tx() as db:
-            if not _has_keypoints(db):
-                db.execute("ALTER TABLE scenes ADD COLUMN keypoints TEXT NOT NULL DEFAULT 'sift'")
+            for table, column, kind in _missing_columns(db):
+                db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {kind}")
 
     @contextmanager
     def _db(self):
@@ -256,6 +261,18 @@ class SqliteMetadata:
     def release_refinement(self, owner, frame_ids):
         self._owned_rows("UPDATE refinements SET owner = NULL, lease_until = NULL", owner, frame_ids)
 
+    def ask_refinement(self, scene_id, frame_ids, now):
+        with self._tx() as db:
+            for chunk, marks in _id_chunks(frame_ids):
+                db.execute(f"UPDATE refinements SET asked_at = ? WHERE scene_id = ? AND asked_at IS NULL "
+                           f"AND frame_id IN ({marks})", (now, scene_id, *chunk))
+
+    def asked_refinement(self, owner, scene_id):
+        with self._db() as db:
+            return [r["frame_id"] for r in db.execute(
+                "SELECT frame_id FROM refinements WHERE scene_id = ? AND owner = ? AND asked_at IS NOT NULL "
+                "ORDER BY asked_at, frame_id", (scene_id, owner))]
+
     def refining_scenes(self):
         with self._db() as db:
             return {r["scene_id"] for r in db.execute("SELECT DISTINCT scene_id FROM refinements")}
@@ -394,7 +411,7 @@ class FolderBlobs:
         return self.scene_dir(scene_id) / "frames" / uid
 
     def delete_scene(self, scene_id):
-        shutil.rmtree(self.scene_dir(scene_id), ignore_errors=True)
+        remove_folder(self.scene_dir(scene_id))   # gone at once for a reader, as a frame's folder is
 
     def damage(self, scene_id, rows):
         for r in rows:

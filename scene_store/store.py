@@ -674,6 +674,18 @@ class SceneStore:
         """Give the frames back unrefined (a process stopping), for any process to claim at once."""
         self.meta.release_refinement(owner, frame_ids)
 
+    def ask_refinement(self, scene_id: str, frame_ids: list[int]) -> None:
+        """A query wants these queued frames of the scene refined first, by whichever process holds
+        them, now or once claimed: the mark is the store's, so a replica refining a scene's frames
+        puts the ones a query on another replica waits for before its own order (service.refiner).
+        A frame keeps its first mark until it leaves the queue."""
+        if len(frame_ids):
+            self.meta.ask_refinement(scene_id, frame_ids, time.time())
+
+    def asked_refinement(self, owner: str, scene_id: str) -> list[int]:
+        """``owner``'s frames of the scene that queries asked for, the oldest ask first."""
+        return self.meta.asked_refinement(owner, scene_id)
+
     def refining_scenes(self) -> set[str]:
         return self.meta.refining_scenes()
 

@@ -10,8 +10,8 @@ seconds a background thread refines its queued frames. Queries meanwhile see eac
 new points, both valid; ``GET /v1/scenes/{id}`` says ``refining`` until the queue has none of it.
 
 A query does not wait for the quiet: it is taken to say that the uploads are done, and the frames
-it retrieved are refined first, and waited for where this process is about to refine them
-(:meth:`MapRefiner.settle`). A client that starts localizing the moment its last upload ends
+it retrieved are refined first, and waited for where a process is refining them or this one is
+about to (:meth:`MapRefiner.settle`). A client that starts localizing the moment its last upload ends
 (``../shared/tools/api_client.py`` does) would otherwise run its first queries on the map as
 registration left it for the 2 s quiet and the 8-10 s the kitchen's 200 frames take
 (``dsmloc_map_refine_seconds``, docs/results/http-settled.txt), and those queries were the ones that
@@ -20,8 +20,9 @@ after a query all the same (a robot mapping while others localize): each new fra
 it neighbours again, even one being refined at that moment, so every frame is refined against all the
 frames around it in the end, however uploads and queries interleave (a frame re-queued while one
 process refined it, and refined by another meanwhile, is queued once more when the first one's
-older result lands). The preference is this process's; in a cluster the replica that holds a
-scene's lease refines in its own order.
+older result lands). The asks are the store's: in a cluster the replica that holds a scene's frames
+refines first those a query on any replica asked for, and that query waits for them as for its own
+process's, so an answer does not depend on which replica took the uploads and which the query.
 
 The queue is the store's (SQLite on one host, PostgreSQL in the cluster), not the process's: every
 worker and replica reports the same ``refining``, whichever took the uploads; each claims a scene's
@@ -49,6 +50,7 @@ from scene_store.store import SceneStore
 log = logging.getLogger("dsmloc.refiner")
 
 LEASE_S = 60.0      # a process that stops renewing for this long is taken for dead
+POLL_S = 0.02       # a waiting query looks at the store this often (a frame takes 40-50 ms to refine)
 
 
 class MapRefiner:
@@ -58,7 +60,7 @@ class MapRefiner:
         self.on_done = on_done                    # (scene_id, frames, seconds) -> None, for metrics
         self.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self._cv = threading.Condition()
-        self._asked: dict[str, list[int]] = {}   # scene -> frames queries used since the loop last looked
+        self._asked: set[str] = set()            # scenes queries asked for since the loop last looked
         self._poked = False                      # asked since the loop last claimed
         self._stop = False
         self._busy = False                       # refining a batch (this process's loop)
@@ -76,9 +78,12 @@ class MapRefiner:
             self._cv.notify_all()
 
     def asked(self, scene_id: str, frame_ids) -> None:
-        """A query ran on these frames of the scene: if it has frames queued, refine them now, these first."""
+        """A query is about to run on these queued frames of the scene: the scene's queue is claimed
+        now, quiet or not, and these frames are refined first, by whichever process holds them (the
+        ask is the store's, :meth:`SceneStore.ask_refinement`)."""
+        self.store.ask_refinement(scene_id, [int(f) for f in frame_ids])
         with self._cv:
-            self._asked.setdefault(scene_id, []).extend(int(f) for f in frame_ids)
+            self._asked.add(scene_id)
             self._poked = True
             self._cv.notify_all()
 
@@ -124,17 +129,20 @@ class MapRefiner:
             if job is not None:
                 return job
             with self._cv:
-                self._asked.pop(scene_id, None)
+                self._asked.discard(scene_id)
         return None
 
     def _order(self, scene_id: str, frames: list[int]):
-        """The claimed frames one at a time, those queries have asked for since the last one first."""
-        pending, wanted = dict.fromkeys(frames), []
+        """The claimed frames one at a time, those queries in any process have asked for first, in the
+        order asked. The store is read before each frame (microseconds on SQLite, a round trip to
+        PostgreSQL, against 40-50 ms to refine a frame), so an ask made meanwhile counts at once."""
+        pending = dict.fromkeys(frames)
         while pending:
-            with self._cv:
-                asked = self._asked.pop(scene_id, [])
-            wanted = [f for f in dict.fromkeys([*wanted, *asked]) if f in pending]   # in the order asked
-            fid = wanted.pop(0) if wanted else next(iter(pending))
+            try:
+                wanted = [f for f in self.store.asked_refinement(self.owner, scene_id) if f in pending]
+            except StoreUnavailable:
+                wanted = []
+            fid = wanted[0] if wanted else next(iter(pending))
             del pending[fid]
             yield fid
 
@@ -151,9 +159,10 @@ class MapRefiner:
 
     def settle(self, scene_id: str, frame_ids, timeout_s: float) -> bool:
         """Wait, up to ``timeout_s``, while some of these frames of the scene wait for a refinement
-        this process will get to first: its loop refining them (they go first, :meth:`asked`, which
-        every query's frames get here), or idle, so that it claims them now; whether it waited. A frame another process holds, or one queued
-        behind the batch this loop is working through, is not waited for: a robot mapping while
+        that will get to them first: held by a process refining the scene (this one or another
+        replica: asked for here, :meth:`asked`, they go first wherever they are), or free while this
+        process's loop is idle, so that it claims them now; whether it waited. A free frame queued
+        behind the batch this loop is working through is not waited for: a robot mapping while
         others localize re-queues frames faster than they are refined, and waiting out the cap for
         them took 14 of 75 queries to 1 s each (docs/results/http-settled.txt). Why wait at all: a
         client that localizes right after its last upload (``api_client.py``) ran its first queries
@@ -166,12 +175,12 @@ class MapRefiner:
         self.asked(scene_id, sorted(pending))            # refined first, waited for or not (timeout 0)
         end, waited = time.monotonic() + timeout_s, False
         while not self._stop:
-            worth = [f for f, owner in pending.items() if owner == self.owner or (owner is None and not self._busy)]
+            worth = [f for f, owner in pending.items() if owner is not None or not self._busy]
             left = end - time.monotonic()
             if not worth or left <= 0:
                 break
-            with self._cv:                 # woken by each frame done here
-                self._cv.wait(min(left, 0.05))
+            with self._cv:                 # woken by each frame done here; another replica's, polled
+                self._cv.wait(min(left, POLL_S))
             waited = True
             pending = self.store.queued_frames(scene_id, sorted(pending))
         return waited

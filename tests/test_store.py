@@ -1,5 +1,6 @@
 """The scene store on disk: atomic frames, the persisted index checked against the database."""
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -181,7 +182,7 @@ def test_a_scene_keeps_its_keypoint_layer_and_its_frames_must_match_it(tmp_path)
 
 def old_database(data_dir) -> str:
     """A data dir whose database an earlier release made: the scenes table without a keypoints column,
-    holding one scene; returns its id."""
+    holding one scene, and the refinement queue without its asks; returns the scene's id."""
     import sqlite3
     from contextlib import closing
 
@@ -190,12 +191,16 @@ def old_database(data_dir) -> str:
         db.execute("CREATE TABLE scenes (id TEXT PRIMARY KEY, name TEXT NOT NULL, created_at REAL NOT NULL, "
                    "version INTEGER NOT NULL DEFAULT 0)")
         db.execute("INSERT INTO scenes (id, name, created_at) VALUES ('old0scene', 'from before', 1.0)")
+        db.execute("CREATE TABLE refinements (frame_id INTEGER PRIMARY KEY REFERENCES frames(id) ON DELETE CASCADE, "
+                   "scene_id TEXT NOT NULL REFERENCES scenes(id) ON DELETE CASCADE, queued_at REAL NOT NULL, "
+                   "owner TEXT, lease_until REAL)")
     return "old0scene"
 
 
 def test_a_database_made_before_keypoint_layers_is_upgraded_in_place(tmp_path):
-    """Its scenes table has no keypoints column: opening the store adds it, every old scene reads as
-    SIFT (what they were registered with), and a new scene may choose."""
+    """Its scenes table has no keypoints column and its refinement queue no asks: opening the store
+    adds them, every old scene reads as SIFT (what they were registered with), a new scene may
+    choose, and a query's ask reaches the queue."""
     import sqlite3
     from contextlib import closing
 
@@ -208,6 +213,12 @@ def test_a_database_made_before_keypoint_layers_is_upgraded_in_place(tmp_path):
     assert [s.keypoints for s in again.list_scenes()] == ["sift", "aliked"]
     with closing(sqlite3.connect(tmp_path / "dsmloc.sqlite")) as db:
         assert [r[1] for r in db.execute("PRAGMA table_info(scenes)")].count("keypoints") == 1
+        assert [r[1] for r in db.execute("PRAGMA table_info(refinements)")].count("asked_at") == 1
+    fid = again.add_frame("old0scene", record(np.random.default_rng(0), "f"))
+    again.queue_refinement("old0scene", [fid])
+    assert again.claim_refinement("a", 0, 60) == ("old0scene", [fid])
+    again.ask_refinement("old0scene", [fid])
+    assert again.asked_refinement("a", "old0scene") == [fid]
 
 
 def check_replace_keypoints(store, rng):
@@ -241,7 +252,6 @@ def check_reads_while_rewritten(store, rng, writes=100):
     keypoints, or without their pixels: a neighbour that lent an import's triangulation nothing, so two
     imports of one room stored different points (CI). Before the fix this read 0.3 % of frames partial."""
     import threading
-    import time
 
     sid = store.create_scene("busy").id
     rec = with_keypoints(record(rng, "f"), rng)
@@ -463,8 +473,9 @@ def check_refinement_queue(store, other):
     (a query asked for it); two processes never hold the same frames; frames given back, or whose
     lease ran out, are claimed again; finished ones leave the queue, unless queued again while being
     refined; and so does a deleted frame. ``queued_frames`` says which frames wait and who holds each
-    under a running lease (a query waits only for what its own process will refine), and a finish
-    says how many frames were still the finisher's."""
+    under a running lease (a query waits for what a process is refining), a query's ask reaches the
+    process holding the frames, oldest ask first, and a finish says how many frames were still the
+    finisher's."""
     rng = np.random.default_rng(8)
     scene = store.create_scene("queue")
     ids = [store.add_frame(scene.id, record(rng, f"f{i}")) for i in range(3)]
@@ -480,7 +491,13 @@ def check_refinement_queue(store, other):
     assert other.queued_frames(scene.id, ids) == {ids[0]: "a", ids[1]: "a"}
     store.queue_refinement(scene.id, [ids[2]])                                  # one more upload
     assert other.queued_frames(scene.id, ids) == {ids[0]: "a", ids[1]: "a", ids[2]: None}
+    assert store.asked_refinement("a", scene.id) == []
+    other.ask_refinement(scene.id, [ids[1], ids[2]])          # a query elsewhere wants them first
+    time.sleep(0.01)
+    other.ask_refinement(scene.id, [ids[0], ids[1]])          # ... and another, later (ids[1] keeps its mark)
+    assert store.asked_refinement("a", scene.id) == [ids[1], ids[0]]           # a's, the oldest ask first
     assert other.claim_refinement("b", 0, 60) == (scene.id, [ids[2]])           # the free one only
+    assert other.asked_refinement("b", scene.id) == [ids[2]]                    # its ask kept by the claim
     other.release_refinement("b", [ids[2]])                                     # b stops: given back
     assert store.claim_refinement("c", 0, -1) == (scene.id, [ids[2]])           # (a lease already out)
     assert store.queued_frames(scene.id, [ids[2]]) == {ids[2]: None}           # free to claim

@@ -507,10 +507,11 @@ def test_a_frame_refined_elsewhere_meanwhile_is_queued_again_when_the_older_resu
     assert b.claim_refinement("b", 0, 60) == (sid, [f])
 
 
-def test_a_query_waits_only_for_frames_this_process_will_refine_now(tmp_path):
-    """MapRefiner.settle: a frame another process is refining (its lease running) is not waited for,
-    however long the cap; the same frame given back (free) is claimed by this process's idle loop,
-    refined first, and waited for until it leaves the queue."""
+def test_a_query_waits_for_frames_any_process_is_refining_and_asks_for_them_first(tmp_path):
+    """MapRefiner.settle: a frame another process holds (its lease running) is asked for through the
+    store, so that its holder refines it first, and waited for up to the cap (this holder never ends
+    it); the same frame given back (free) is claimed by this process's idle loop, refined first, and
+    waited for until it leaves the queue; nothing queued, no wait."""
     import time
 
     from service.refiner import MapRefiner
@@ -524,8 +525,9 @@ def test_a_query_waits_only_for_frames_this_process_will_refine_now(tmp_path):
         store.queue_refinement(sid, [fid])
         assert store.claim_refinement("another process", 0, 60) == (sid, [fid])
         t0 = time.monotonic()
-        assert refiner.settle(sid, [fid], timeout_s=30) is False
-        assert time.monotonic() - t0 < 1 and store.queued_frames(sid, [fid]) == {fid: "another process"}
+        assert refiner.settle(sid, [fid], timeout_s=0.3) is True
+        assert time.monotonic() - t0 >= 0.3 and store.queued_frames(sid, [fid]) == {fid: "another process"}
+        assert store.asked_refinement("another process", sid) == [fid]
         store.release_refinement("another process", [fid])
         assert store.queued_frames(sid, [fid]) == {fid: None}
         assert refiner.settle(sid, [fid], timeout_s=30) is True
@@ -533,6 +535,41 @@ def test_a_query_waits_only_for_frames_this_process_will_refine_now(tmp_path):
         assert refiner.settle(sid, [fid], timeout_s=30) is False          # nothing queued: no wait
     finally:
         refiner.shutdown()
+
+
+def test_a_query_on_one_process_has_the_frame_another_is_refining_done_first_and_waits(tmp_path):
+    """Two processes on one store (two replicas of a cluster): a claims the scene's queue and works
+    through it; a query on b asks for its frame through the store, a refines that one next, ahead of
+    its own order, and b waits for it, not for the rest. So b answers on the settled frames, as a
+    query on a would."""
+    import time
+
+    from service.refiner import MapRefiner
+    from test_store import record
+
+    class Slow(MapRefiner):          # a frame takes 0.2 s here, so that a's queue outlasts the query
+        def _refined(self, scene_id, frame_id):
+            time.sleep(0.2)
+            super()._refined(scene_id, frame_id)
+
+    sa, sb = SceneStore(tmp_path), SceneStore(tmp_path)
+    sid = sa.create_scene("two replicas").id
+    rng = np.random.default_rng(0)
+    ids = [sa.add_frame(sid, record(rng, f"f{i}")) for i in range(8)]
+    a, b = Slow(sa, quiet_s=0.05), MapRefiner(sb, quiet_s=3600.0)
+    try:
+        sa.queue_refinement(sid, ids)
+        deadline = time.monotonic() + 30
+        while set(sb.queued_frames(sid, ids).values()) != {a.owner}:        # a holds every frame
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        assert b.settle(sid, [ids[-1]], timeout_s=30) is True
+        left = sb.queued_frames(sid, ids)
+        assert ids[-1] not in left and len(left) >= len(ids) - 3, left     # the asked one, then a's order
+        assert a.wait_idle(30)
+    finally:
+        a.shutdown()
+        b.shutdown()
 
 
 def test_frames_left_unrefined_by_one_process_are_refined_by_another(tmp_path, demo_room):
