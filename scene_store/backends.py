@@ -99,8 +99,10 @@ class Metadata(Protocol):
     def renew_refinement(self, owner: str, frame_ids: list[int], until: float) -> int: ...   # rows still ours
     def finish_refinement(self, owner: str, frame_ids: list[int]) -> int: ...  # rows removed (still ours)
     def release_refinement(self, owner: str, frame_ids: list[int]) -> None: ...
-    def ask_refinement(self, scene_id: str, frame_ids: list[int], now: float) -> None: ...  # marked once
-    def asked_refinement(self, owner: str, scene_id: str) -> list[int]: ...   # owner's asked, oldest ask first
+    def ask_refinement(self, scene_id: str, frame_ids: list[int], now: float, until: float) -> None:
+        """Mark the frames asked for until ``until``, those without an ask still live at ``now``."""
+    def asked_refinement(self, owner: str, scene_id: str, now: float) -> list[int]:
+        """``owner``'s frames with an ask live at ``now``, the one that ends first first."""
     def refining_scenes(self) -> set[str]: ...
     def queued_frames(self, scene_id: str, frame_ids: list[int], now: float) -> dict[int, str | None]: ...
 

@@ -35,7 +35,7 @@ CREATE INDEX IF NOT EXISTS frames_scene ON frames(scene_id);
 CREATE TABLE IF NOT EXISTS refinements (
     frame_id INTEGER PRIMARY KEY REFERENCES frames(id) ON DELETE CASCADE,
     scene_id TEXT NOT NULL REFERENCES scenes(id) ON DELETE CASCADE,
-    queued_at REAL NOT NULL, owner TEXT, lease_until REAL, asked_at REAL);
+    queued_at REAL NOT NULL, owner TEXT, lease_until REAL, asked_until REAL);
 CREATE INDEX IF NOT EXISTS refinements_scene ON refinements(scene_id);
 CREATE TABLE IF NOT EXISTS jobs (
     id TEXT PRIMARY KEY, scene_id TEXT NOT NULL, status TEXT NOT NULL, done INTEGER NOT NULL,
@@ -48,7 +48,7 @@ _SCENES = "SELECT s.*, (SELECT COUNT(*) FROM frames f WHERE f.scene_id = s.id) A
 
 
 # columns later releases added, each to the table an earlier release's database has without it
-_ADDED_COLUMNS = (("scenes", "keypoints", "TEXT NOT NULL DEFAULT 'sift'"), ("refinements", "asked_at", "REAL"))
+_ADDED_COLUMNS = (("scenes", "keypoints", "TEXT NOT NULL DEFAULT 'sift'"), ("refinements", "asked_until", "REAL"))
 
 
 def _missing_columns(db) -> list[tuple[str, str, str]]:
@@ -261,17 +261,20 @@ class SqliteMetadata:
     def release_refinement(self, owner, frame_ids):
         self._owned_rows("UPDATE refinements SET owner = NULL, lease_until = NULL", owner, frame_ids)
 
-    def ask_refinement(self, scene_id, frame_ids, now):
+    def ask_refinement(self, scene_id, frame_ids, now, until):
+        """A write, behind the uploads' while a robot maps: 3.3 ms at the median, 21 at most, for the
+        55 of 138 kitchen queries that had queued frames (docs/results/http-two-workers.txt, section 2)."""
         with self._tx() as db:
             for chunk, marks in _id_chunks(frame_ids):
-                db.execute(f"UPDATE refinements SET asked_at = ? WHERE scene_id = ? AND asked_at IS NULL "
-                           f"AND frame_id IN ({marks})", (now, scene_id, *chunk))
+                db.execute("UPDATE refinements SET asked_until = ? WHERE scene_id = ? AND "
+                           f"(asked_until IS NULL OR asked_until < ?) AND frame_id IN ({marks})",
+                           (until, scene_id, now, *chunk))
 
-    def asked_refinement(self, owner, scene_id):
+    def asked_refinement(self, owner, scene_id, now):
         with self._db() as db:
             return [r["frame_id"] for r in db.execute(
-                "SELECT frame_id FROM refinements WHERE scene_id = ? AND owner = ? AND asked_at IS NOT NULL "
-                "ORDER BY asked_at, frame_id", (scene_id, owner))]
+                "SELECT frame_id FROM refinements WHERE scene_id = ? AND owner = ? AND asked_until >= ? "
+                "ORDER BY asked_until, frame_id", (scene_id, owner, now))]
 
     def refining_scenes(self):
         with self._db() as db:

@@ -299,16 +299,17 @@ class PostgresMetadata:
             cur.execute("UPDATE refinements SET owner = NULL, lease_until = NULL WHERE owner = %s "
                         "AND frame_id = ANY(%s)", (owner, [int(f) for f in frame_ids]))
 
-    def ask_refinement(self, scene_id, frame_ids, now):
-        with self._tx() as cur:
-            cur.execute("UPDATE refinements SET asked_at = %s WHERE scene_id = %s AND asked_at IS NULL "
-                        "AND frame_id = ANY(%s)", (now, scene_id, [int(f) for f in frame_ids]))
+    def ask_refinement(self, scene_id, frame_ids, now, until):
+        with self._tx() as cur:   # rows with a live ask are left alone (no row lock taken)
+            cur.execute("UPDATE refinements SET asked_until = %s WHERE scene_id = %s AND frame_id = ANY(%s) "
+                        "AND (asked_until IS NULL OR asked_until < %s)",
+                        (until, scene_id, [int(f) for f in frame_ids], now))
 
-    def asked_refinement(self, owner, scene_id):
+    def asked_refinement(self, owner, scene_id, now):
         with self._tx() as cur:
             return [r["frame_id"] for r in cur.execute(
-                "SELECT frame_id FROM refinements WHERE scene_id = %s AND owner = %s AND asked_at IS NOT NULL "
-                "ORDER BY asked_at, frame_id", (scene_id, owner))]
+                "SELECT frame_id FROM refinements WHERE scene_id = %s AND owner = %s AND asked_until >= %s "
+                "ORDER BY asked_until, frame_id", (scene_id, owner, now))]
 
     def refining_scenes(self):
         with self._tx() as cur:

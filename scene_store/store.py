@@ -674,17 +674,20 @@ class SceneStore:
         """Give the frames back unrefined (a process stopping), for any process to claim at once."""
         self.meta.release_refinement(owner, frame_ids)
 
-    def ask_refinement(self, scene_id: str, frame_ids: list[int]) -> None:
-        """A query wants these queued frames of the scene refined first, by whichever process holds
-        them, now or once claimed: the mark is the store's, so a replica refining a scene's frames
-        puts the ones a query on another replica waits for before its own order (service.refiner).
-        A frame keeps its first mark until it leaves the queue."""
+    def ask_refinement(self, scene_id: str, frame_ids: list[int], for_s: float) -> None:
+        """A query wants these queued frames of the scene refined first, for the next ``for_s`` seconds
+        (as long as it may wait), by whichever process holds them, now or once claimed: the ask is the
+        store's, so a replica refining a scene's frames puts the ones a query on another replica waits
+        for before its own order (service.refiner). A frame whose ask is still live keeps it: the
+        queries that asked first are served first. An ask ends, so that the frames of queries long
+        answered do not go before those of the query waiting now."""
         if len(frame_ids):
-            self.meta.ask_refinement(scene_id, frame_ids, time.time())
+            now = time.time()
+            self.meta.ask_refinement(scene_id, frame_ids, now, now + for_s)
 
     def asked_refinement(self, owner: str, scene_id: str) -> list[int]:
-        """``owner``'s frames of the scene that queries asked for, the oldest ask first."""
-        return self.meta.asked_refinement(owner, scene_id)
+        """``owner``'s frames of the scene with a live ask, the ask that ends first first."""
+        return self.meta.asked_refinement(owner, scene_id, time.time())
 
     def refining_scenes(self) -> set[str]:
         return self.meta.refining_scenes()

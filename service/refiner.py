@@ -51,6 +51,7 @@ log = logging.getLogger("dsmloc.refiner")
 
 LEASE_S = 60.0      # a process that stops renewing for this long is taken for dead
 POLL_S = 0.02       # a waiting query looks at the store this often (a frame takes 40-50 ms to refine)
+ASK_S = 1.0         # a query's frames go first for its wait, and for this long at least (a wait of 0)
 
 
 class MapRefiner:
@@ -77,11 +78,11 @@ class MapRefiner:
         with self._cv:
             self._cv.notify_all()
 
-    def asked(self, scene_id: str, frame_ids) -> None:
+    def asked(self, scene_id: str, frame_ids, for_s: float = ASK_S) -> None:
         """A query is about to run on these queued frames of the scene: the scene's queue is claimed
-        now, quiet or not, and these frames are refined first, by whichever process holds them (the
-        ask is the store's, :meth:`SceneStore.ask_refinement`)."""
-        self.store.ask_refinement(scene_id, [int(f) for f in frame_ids])
+        now, quiet or not, and for the next ``for_s`` these frames are refined first, by whichever
+        process holds them (the ask is the store's, :meth:`SceneStore.ask_refinement`)."""
+        self.store.ask_refinement(scene_id, [int(f) for f in frame_ids], max(for_s, ASK_S))
         with self._cv:
             self._asked.add(scene_id)
             self._poked = True
@@ -135,9 +136,15 @@ class MapRefiner:
     def _order(self, scene_id: str, frames: list[int]):
         """The claimed frames one at a time, those queries in any process have asked for first, in the
         order asked. The store is read before each frame (microseconds on SQLite, a round trip to
-        PostgreSQL, against 40-50 ms to refine a frame), so an ask made meanwhile counts at once."""
+        PostgreSQL, against 40-50 ms to refine a frame), so an ask made meanwhile counts at once. An
+        ask this process took meanwhile is then spent: were it kept for a claim after the batch, a
+        robot mapping while others localize would have the scene claimed again batch after batch (700
+        frames refined during the kitchen's 200 uploads instead of 325, and the queries' p50 195 ->
+        231 ms; docs/results/http-two-workers.txt), where the quiet or a later ask claims it."""
         pending = dict.fromkeys(frames)
         while pending:
+            with self._cv:            # an ask meanwhile is this batch's to order, not a claim after it
+                self._asked.discard(scene_id)
             try:
                 wanted = [f for f in self.store.asked_refinement(self.owner, scene_id) if f in pending]
             except StoreUnavailable:
@@ -172,7 +179,7 @@ class MapRefiner:
         pending = self.store.queued_frames(scene_id, list(frame_ids))
         if not pending:
             return False
-        self.asked(scene_id, sorted(pending))            # refined first, waited for or not (timeout 0)
+        self.asked(scene_id, sorted(pending), timeout_s)  # refined first, waited for or not (timeout 0)
         end, waited = time.monotonic() + timeout_s, False
         while not self._stop:
             worth = [f for f, owner in pending.items() if owner is not None or not self._busy]

@@ -213,11 +213,11 @@ def test_a_database_made_before_keypoint_layers_is_upgraded_in_place(tmp_path):
     assert [s.keypoints for s in again.list_scenes()] == ["sift", "aliked"]
     with closing(sqlite3.connect(tmp_path / "dsmloc.sqlite")) as db:
         assert [r[1] for r in db.execute("PRAGMA table_info(scenes)")].count("keypoints") == 1
-        assert [r[1] for r in db.execute("PRAGMA table_info(refinements)")].count("asked_at") == 1
+        assert [r[1] for r in db.execute("PRAGMA table_info(refinements)")].count("asked_until") == 1
     fid = again.add_frame("old0scene", record(np.random.default_rng(0), "f"))
     again.queue_refinement("old0scene", [fid])
     assert again.claim_refinement("a", 0, 60) == ("old0scene", [fid])
-    again.ask_refinement("old0scene", [fid])
+    again.ask_refinement("old0scene", [fid], 60)
     assert again.asked_refinement("a", "old0scene") == [fid]
 
 
@@ -474,8 +474,8 @@ def check_refinement_queue(store, other):
     lease ran out, are claimed again; finished ones leave the queue, unless queued again while being
     refined; and so does a deleted frame. ``queued_frames`` says which frames wait and who holds each
     under a running lease (a query waits for what a process is refining), a query's ask reaches the
-    process holding the frames, oldest ask first, and a finish says how many frames were still the
-    finisher's."""
+    process holding the frames, the first ask first, and lasts as long as asked, and a finish says how
+    many frames were still the finisher's."""
     rng = np.random.default_rng(8)
     scene = store.create_scene("queue")
     ids = [store.add_frame(scene.id, record(rng, f"f{i}")) for i in range(3)]
@@ -492,12 +492,13 @@ def check_refinement_queue(store, other):
     store.queue_refinement(scene.id, [ids[2]])                                  # one more upload
     assert other.queued_frames(scene.id, ids) == {ids[0]: "a", ids[1]: "a", ids[2]: None}
     assert store.asked_refinement("a", scene.id) == []
-    other.ask_refinement(scene.id, [ids[1], ids[2]])          # a query elsewhere wants them first
-    time.sleep(0.01)
-    other.ask_refinement(scene.id, [ids[0], ids[1]])          # ... and another, later (ids[1] keeps its mark)
-    assert store.asked_refinement("a", scene.id) == [ids[1], ids[0]]           # a's, the oldest ask first
+    other.ask_refinement(scene.id, [ids[1], ids[2]], 60)      # a query elsewhere wants them first
+    other.ask_refinement(scene.id, [ids[0], ids[1]], 120)     # ... and another, later (ids[1] keeps its ask)
+    assert store.asked_refinement("a", scene.id) == [ids[1], ids[0]]           # a's, the first ask first
     assert other.claim_refinement("b", 0, 60) == (scene.id, [ids[2]])           # the free one only
     assert other.asked_refinement("b", scene.id) == [ids[2]]                    # its ask kept by the claim
+    store.ask_refinement(scene.id, [ids[2]], -1)              # a live ask is not shortened
+    assert other.asked_refinement("b", scene.id) == [ids[2]]
     other.release_refinement("b", [ids[2]])                                     # b stops: given back
     assert store.claim_refinement("c", 0, -1) == (scene.id, [ids[2]])           # (a lease already out)
     assert store.queued_frames(scene.id, [ids[2]]) == {ids[2]: None}           # free to claim
@@ -514,6 +515,16 @@ def check_refinement_queue(store, other):
     assert store.claim_refinement("b", 0, 60) == (scene.id, [ids[0]])
     store.delete_scene(scene.id)
     assert scene.id not in other.refining_scenes()
+    later = store.create_scene("asks end")
+    fid = store.add_frame(later.id, record(rng, "g"))
+    store.queue_refinement(later.id, [fid])
+    assert store.claim_refinement("a", 0, 60) == (later.id, [fid])
+    other.ask_refinement(later.id, [fid], 0.05)
+    assert store.asked_refinement("a", later.id) == [fid]
+    time.sleep(0.1)
+    assert store.asked_refinement("a", later.id) == []       # ended: the holder's own order again
+    other.ask_refinement(later.id, [fid], 60)                # asked again: live again
+    assert store.asked_refinement("a", later.id) == [fid]
 
 
 def test_refinement_queue(tmp_path):
