@@ -519,9 +519,9 @@ def check_refinement_queue(store, other):
     fid = store.add_frame(later.id, record(rng, "g"))
     store.queue_refinement(later.id, [fid])
     assert store.claim_refinement("a", 0, 60) == (later.id, [fid])
-    other.ask_refinement(later.id, [fid], 0.05)
+    other.ask_refinement(later.id, [fid], 1.0)
     assert store.asked_refinement("a", later.id) == [fid]
-    time.sleep(0.1)
+    time.sleep(1.1)
     assert store.asked_refinement("a", later.id) == []       # ended: the holder's own order again
     other.ask_refinement(later.id, [fid], 60)                # asked again: live again
     assert store.asked_refinement("a", later.id) == [fid]
