@@ -108,6 +108,19 @@ class Gate:
             self._run.release()
             self._slots.release()
 
+    @contextmanager
+    def aside(self):
+        """Inside a turn: give the computation's place back while the request waits on work done
+        elsewhere (its frames' refinement, by the refiner's thread or another replica), and take one
+        again after. It keeps its place in the queue meanwhile, so the decoded images held stay
+        bounded. Why: a request waiting on a refinement computes nothing, yet held one of the few
+        places (two by default) from the requests behind it."""
+        self._run.release()
+        try:
+            yield
+        finally:
+            self._run.acquire()
+
     def _wait_for_run(self, gone: Callable[[], bool] | None) -> None:
         deadline = time.monotonic() + self.wait_s
         step = self.wait_s if gone is None else POLL_S

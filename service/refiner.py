@@ -38,6 +38,7 @@ import socket
 import threading
 import time
 import uuid
+from contextlib import nullcontext
 
 import numpy as np
 
@@ -164,7 +165,7 @@ class MapRefiner:
         with self._cv:
             self._cv.notify_all()
 
-    def settle(self, scene_id: str, frame_ids, timeout_s: float) -> bool:
+    def settle(self, scene_id: str, frame_ids, timeout_s: float, aside=nullcontext) -> bool:
         """Wait, up to ``timeout_s``, while some of these frames of the scene wait for a refinement
         that will get to them first: held by a process refining the scene (this one or another
         replica: asked for here, :meth:`asked`, they go first wherever they are), or free while this
@@ -175,22 +176,26 @@ class MapRefiner:
         client that localizes right after its last upload (``api_client.py``) ran its first queries
         on frames triangulated against the frames before them alone, and over HTTP the kitchen's
         shares differed from the bench's by 0.5-1.9 points, where a settled map answers every query
-        as the bench does. A frame takes 40-50 ms to refine while queries run (the kitchen's 200 in 8-10 s)."""
+        as the bench does. A frame takes 40-50 ms to refine while queries run (the kitchen's 200 in 8-10 s).
+        ``aside``: entered for the wait itself (the route's :meth:`service.limits.Gate.aside`)."""
         pending = self.store.queued_frames(scene_id, list(frame_ids))
         if not pending:
             return False
         self.asked(scene_id, sorted(pending), timeout_s)  # refined first, waited for or not (timeout 0)
-        end, waited = time.monotonic() + timeout_s, False
-        while not self._stop:
+        end = time.monotonic() + timeout_s
+
+        def waiting() -> bool:
             worth = [f for f, owner in pending.items() if owner is not None or not self._busy]
-            left = end - time.monotonic()
-            if not worth or left <= 0:
-                break
-            with self._cv:                 # woken by each frame done here; another replica's, polled
-                self._cv.wait(min(left, POLL_S))
-            waited = True
-            pending = self.store.queued_frames(scene_id, sorted(pending))
-        return waited
+            return bool(worth) and not self._stop and time.monotonic() < end
+
+        if not waiting():
+            return False
+        with aside():
+            while waiting():
+                with self._cv:             # woken by each frame done here; another replica's, polled
+                    self._cv.wait(max(0.0, min(end - time.monotonic(), POLL_S)))
+                pending = self.store.queued_frames(scene_id, sorted(pending))
+        return True
 
     def _refine(self, scene_id: str, frames: list[int]) -> None:
         t0 = renewed = time.monotonic()

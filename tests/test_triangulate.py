@@ -571,6 +571,45 @@ def test_a_query_on_one_process_has_the_frame_another_is_refining_done_first_and
         b.shutdown()
 
 
+def test_a_query_waiting_for_its_frames_gives_its_place_back_meanwhile(tmp_path):
+    """The route passes its Gate's ``aside`` to MapRefiner.settle: while a query waits on frames
+    another process refines, a request behind it computes (one place here), and the waiting query
+    takes a place again once its frames are done."""
+    import threading
+    import time
+
+    from service.limits import Gate
+    from service.refiner import MapRefiner
+    from test_store import record
+
+    store = SceneStore(tmp_path)
+    sid = store.create_scene("one place").id
+    fid = store.add_frame(sid, record(np.random.default_rng(0), "f"))
+    refiner, gate = MapRefiner(store, quiet_s=3600.0), Gate(concurrency=1, queue=1, wait_s=10)
+    waited = []
+
+    def query():
+        with gate.turn():
+            waited.append(refiner.settle(sid, [fid], timeout_s=60, aside=gate.aside))
+
+    try:
+        store.queue_refinement(sid, [fid])
+        assert store.claim_refinement("another process", 0, 60) == (sid, [fid])
+        first = threading.Thread(target=query)
+        first.start()
+        deadline = time.monotonic() + 30
+        while not store.asked_refinement("another process", sid):       # it is waiting now
+            assert first.is_alive() and time.monotonic() < deadline
+            time.sleep(0.01)
+        with gate.turn():                  # the next request's turn (Busy after 10 s without one)
+            assert first.is_alive() and waited == []
+        assert store.finish_refinement("another process", [fid]) == 1    # its frame refined elsewhere
+        first.join(30)
+        assert waited == [True] and gate.occupied == 0
+    finally:
+        refiner.shutdown()
+
+
 def test_frames_left_unrefined_by_one_process_are_refined_by_another(tmp_path, demo_room):
     """The refinement queue is the store's: a second worker on the same data says ``refining`` for
     frames the first one took, and refines them, here while the first one (which would wait an hour

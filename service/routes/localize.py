@@ -101,7 +101,8 @@ def localize_request(rt: Runtime, scene_id, image, intrinsics, method, return_co
         rgb = decode_image(image.file.read(), "image", rt.settings.max_image_pixels)
         k.check_plausible(rgb.shape[1], rgb.shape[0])
         # a map still being refined: the frames the query chose are refined first, and waited for
-        settle = partial(rt.refiner.settle, timeout_s=rt.settings.refine_wait_s)
+        # (its place given back meanwhile)
+        settle = partial(rt.refiner.settle, timeout_s=rt.settings.refine_wait_s, aside=rt.gate.aside)
         if sequence_id is None:
             result = localize(rgb, k, rt.store, scene_id, rt.models, method, coordinate_map=return_coordinates,
                               settle=settle)
