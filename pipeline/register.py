@@ -15,7 +15,7 @@ from scene_store.store import FrameRecord, JobInfo, SceneStore
 
 from . import sparse, triangulate
 from .camera import Intrinsics
-from .errors import DsmlocError, NotFoundError
+from .errors import ConflictError, DsmlocError, NotFoundError
 from .features import Backbone
 from .frames import RGBDFrame, make_frame
 from .scene_coords import coordinate_pyramid
@@ -79,17 +79,29 @@ def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None, worker
     release the GIL; the writes take the store's writer lock one at a time). ``frame_ids`` is read
     lazily, at most ``workers`` frames ahead. ``stop()`` true ends the pass between two frames (a
     server shutting down); ``done(frame_id)`` is called after each frame, its points replaced where
-    they changed (the refiner then takes it off the queue, for the queries waiting on it).
-    Returns how many keypoints are triangulated now."""
+    they changed (the refiner then takes it off the queue, for the queries waiting on it). A frame
+    deleted meanwhile is passed over, as a neighbour too: before, it ended the pass, and the refiner
+    dropped the batch's other frames from its queue unrefined. Returns how many keypoints are
+    triangulated now."""
     ids, poses, _ = store.cameras(scene_id)
     known = {int(i) for i in ids}
 
     def load(fids):                     # the store keeps the frames it opened lately
-        return store.load_views(scene_id, fids, keypoints_only=True)
+        try:
+            return store.load_views(scene_id, fids, keypoints_only=True)
+        except ConflictError:           # one deleted since the pass read the cameras: the others
+            return [v for f in fids for v in load_alive(f)]
+
+    def load_alive(fid) -> list:
+        try:
+            return store.load_views(scene_id, [fid], keypoints_only=True)
+        except ConflictError:
+            return []
 
     def placed(fid: int):
-        view = load([fid])[0]
-        if view.kp_xyz is None or view.kp_uv is None or not len(view.kp_xyz):
+        views = load([fid])
+        view = views[0] if views else None
+        if view is None or view.kp_xyz is None or view.kp_uv is None or not len(view.kp_xyz):
             return fid, None, 0, False
         start = view.kp_lifted if view.kp_lifted is not None else view.kp_xyz
         xyz, n = _against_neighbours(view, start, ids, poses, load)
@@ -98,7 +110,10 @@ def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None, worker
     def write(job) -> int:
         fid, xyz, n, changed = job.result()
         if changed:
-            store.replace_keypoints(scene_id, fid, xyz)
+            try:
+                store.replace_keypoints(scene_id, fid, xyz)
+            except NotFoundError:       # deleted meanwhile (with its scene: the next read says so)
+                n = 0
         if done is not None:
             done(fid)
         return n

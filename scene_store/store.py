@@ -524,8 +524,10 @@ class SceneStore:
         views = []
         for fid in frame_ids:
             r = rows.get(fid)
-            if r is None:
-                raise DamagedSceneError(f"scene {scene_id}: index names frame {fid} that is not stored")
+            if r is None:   # deleted after retrieval chose it (the index follows the rows' version)
+                self._require_scene(scene_id)                 # ... with its scene: 404
+                raise ConflictError(f"scene {scene_id}: frame {fid} was deleted while this request ran; "
+                                    "send it again")
             views.append(self._view_again(scene_id, r, keypoints_only))
         return views
 

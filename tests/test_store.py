@@ -463,7 +463,10 @@ def test_opened_frames_are_kept_only_while_their_files_stay_the_same(tmp_path):
     with pytest.raises(DamagedSceneError):
         store.load_views(scene.id, [fid])
     other.delete_frame(scene.id, fid)
-    with pytest.raises(DamagedSceneError, match="not stored"):
+    with pytest.raises(ConflictError, match="was deleted while this request ran"):   # not damage
+        store.load_views(scene.id, [fid])
+    other.delete_scene(scene.id)
+    with pytest.raises(NotFoundError):
         store.load_views(scene.id, [fid])
 
 

@@ -366,6 +366,39 @@ def test_the_final_triangulation_on_threads_places_every_point_as_on_one(tmp_pat
     assert not all(np.array_equal(a, b.kp_xyz) for a, b in zip(before, one))   # (the pass did move points)
 
 
+def test_a_frame_deleted_during_the_pass_is_passed_over_and_the_others_are_refined(tmp_path, demo_room, models):
+    """A client deletes a frame while the map is refined (an import's last step, or the refiner's
+    batch): the pass goes on without it, as a frame and as a neighbour, and the frames after the
+    DELETE get the points a pass over the map without that frame gives. Before, the deleted frame's
+    read ended the pass, and the refiner dropped the rest of its batch unrefined."""
+    import shutil
+
+    from pipeline.register import register_frames, retriangulate
+
+    store = SceneStore(tmp_path / "during")
+    sid = store.create_scene("walk").id
+    k = Intrinsics(*demo_room.intrinsics)
+    makers = [lambda f=f: RGBDFrame(f.rgb, f.depth_m, f.pose, k) for f in demo_room.frames[0:16:2]]
+    ids = [fid for fid, _ in register_frames(store, models.backbone, sid, makers)]
+    shutil.copytree(tmp_path / "during", tmp_path / "before")
+    gone, done = ids[3], []
+
+    def deleting(fid):             # a DELETE once the first frame is done (the frame is its neighbour)
+        done.append(fid)
+        if len(done) == 1:
+            store.delete_frame(sid, gone)
+
+    assert retriangulate(store, sid, ids, done=deleting) > 0
+    assert done == ids and gone not in [f.id for f in store.list_frames(sid)]   # each passed, it too
+    without = SceneStore(tmp_path / "before")
+    without.delete_frame(sid, gone)
+    retriangulate(without, sid, ids)
+    rest = [f for f in ids[1:] if f != gone]
+    got, want = (s.load_views(sid, rest, keypoints_only=True) for s in (store, without))
+    assert all(np.array_equal(a.kp_xyz, b.kp_xyz) for a, b in zip(got, want))
+    assert max(_triangulated_share(v) for v in got) > 0.1
+
+
 def upload(api, sid: str, room, frames) -> list[int]:
     """The room's ``frames`` POSTed one by one, as a client without an archive does; their ids."""
     import cv2
