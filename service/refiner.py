@@ -223,7 +223,7 @@ class MapRefiner:
             log.info("refined %d frame(s) of scene %s in %.1f s", len(frames), scene_id, time.monotonic() - t0)
         except StoreUnavailable:                  # the store is down: the lease runs out, and they are
             log.warning("refinement of scene %s postponed: store unavailable", scene_id)   # claimed again
-        except DsmlocError as e:                  # the scene or a frame was deleted meanwhile
+        except DsmlocError as e:                  # the scene deleted meanwhile, or a frame damaged
             log.info("refinement of scene %s skipped: %s", scene_id, e)
             self._finish_quietly(frames)
         except Exception:                         # never take the thread down with one scene
