@@ -90,17 +90,10 @@ def retriangulate(store: SceneStore, scene_id: str, frame_ids, stop=None, worker
         try:
             return store.load_views(scene_id, fids, keypoints_only=True)
         except ConflictError:           # one deleted since the pass read the cameras: the others
-            return [v for f in fids for v in load_alive(f)]
-
-    def load_alive(fid) -> list:
-        try:
-            return store.load_views(scene_id, [fid], keypoints_only=True)
-        except ConflictError:
-            return []
+            return [] if len(fids) == 1 else [v for f in fids for v in load([f])]
 
     def placed(fid: int):
-        views = load([fid])
-        view = views[0] if views else None
+        view = next(iter(load([fid])), None)
         if view is None or view.kp_xyz is None or view.kp_uv is None or not len(view.kp_xyz):
             return fid, None, 0, False
         start = view.kp_lifted if view.kp_lifted is not None else view.kp_xyz

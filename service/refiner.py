@@ -79,10 +79,10 @@ class MapRefiner:
         with self._cv:
             self._cv.notify_all()
 
-    def asked(self, scene_id: str, frame_ids, for_s: float = ASK_S) -> None:
+    def asked(self, scene_id: str, frame_ids, for_s: float) -> None:
         """A query is about to run on these queued frames of the scene: the scene's queue is claimed
-        now, quiet or not, and for the next ``for_s`` these frames are refined first, by whichever
-        process holds them (the ask is the store's, :meth:`SceneStore.ask_refinement`)."""
+        now, quiet or not, and for the next ``for_s`` (ASK_S at least) these frames are refined first,
+        by whichever process holds them (the ask is the store's, :meth:`SceneStore.ask_refinement`)."""
         self.store.ask_refinement(scene_id, [int(f) for f in frame_ids], max(for_s, ASK_S))
         with self._cv:
             self._asked.add(scene_id)
@@ -139,9 +139,9 @@ class MapRefiner:
         order asked. The store is read before each frame (microseconds on SQLite, a round trip to
         PostgreSQL, against 40-50 ms to refine a frame), so an ask made meanwhile counts at once. An
         ask this process took meanwhile is then spent: were it kept for a claim after the batch, a
-        robot mapping while others localize would have the scene claimed again batch after batch (700
-        frames refined during the kitchen's 200 uploads instead of 325, and the queries' p50 195 ->
-        231 ms; docs/results/http-two-workers.txt), where the quiet or a later ask claims it."""
+        robot mapping while others localize would have the scene claimed again batch after batch (611-730
+        frames refined during the kitchen's 200 uploads instead of 310-340, and the queries' p50 195 ->
+        231 ms; docs/results/http-two-workers.txt, section 2), where the quiet or a later ask claims it."""
         pending = dict.fromkeys(frames)
         while pending:
             with self._cv:            # an ask meanwhile is this batch's to order, not a claim after it

@@ -342,18 +342,26 @@ def test_the_map_is_the_same_whichever_way_its_frames_came(tmp_path, demo_room, 
     assert all(np.array_equal(a.kp_lifted, b.kp_lifted) for a, b in zip(up, im))
 
 
+def _imported_walk(root, room, models, frames):
+    """A store at ``root`` with one scene of the room's ``frames``, stored as an import stores them
+    (depth-lifted points, before its last pass): (store, scene id, frame ids)."""
+    from pipeline.register import register_frames
+
+    store = SceneStore(root)
+    sid = store.create_scene("walk").id
+    k = Intrinsics(*room.intrinsics)
+    makers = [lambda f=f: RGBDFrame(f.rgb, f.depth_m, f.pose, k) for f in (room.frames[i] for i in frames)]
+    return store, sid, [fid for fid, _ in register_frames(store, models.backbone, sid, makers)]
+
+
 def test_the_final_triangulation_on_threads_places_every_point_as_on_one(tmp_path, demo_room, models):
     """An import spreads its last step over threads (register.IMPORT_WORKERS): the frames are
     independent, so the map is the same to the bit, whatever the threads' order."""
     import shutil
 
-    from pipeline.register import register_frames, retriangulate
+    from pipeline.register import retriangulate
 
-    store = SceneStore(tmp_path / "one")
-    sid = store.create_scene("walk").id
-    k = Intrinsics(*demo_room.intrinsics)
-    makers = [lambda f=f: RGBDFrame(f.rgb, f.depth_m, f.pose, k) for f in demo_room.frames[0:20:2]]
-    ids = [fid for fid, _ in register_frames(store, models.backbone, sid, makers)]
+    store, sid, ids = _imported_walk(tmp_path / "one", demo_room, models, range(0, 20, 2))
     shutil.copytree(tmp_path / "one", tmp_path / "three")
     other = SceneStore(tmp_path / "three")
     before = [v.kp_xyz.copy() for v in store.load_views(sid, ids, keypoints_only=True)]
@@ -373,13 +381,9 @@ def test_a_frame_deleted_during_the_pass_is_passed_over_and_the_others_are_refin
     read ended the pass, and the refiner dropped the rest of its batch unrefined."""
     import shutil
 
-    from pipeline.register import register_frames, retriangulate
+    from pipeline.register import retriangulate
 
-    store = SceneStore(tmp_path / "during")
-    sid = store.create_scene("walk").id
-    k = Intrinsics(*demo_room.intrinsics)
-    makers = [lambda f=f: RGBDFrame(f.rgb, f.depth_m, f.pose, k) for f in demo_room.frames[0:16:2]]
-    ids = [fid for fid, _ in register_frames(store, models.backbone, sid, makers)]
+    store, sid, ids = _imported_walk(tmp_path / "during", demo_room, models, range(0, 16, 2))
     shutil.copytree(tmp_path / "during", tmp_path / "before")
     gone, done = ids[3], []
 
